@@ -1,0 +1,3 @@
+from drake_gnc.cli import main
+
+raise SystemExit(main())

@@ -1,0 +1,279 @@
+"""Typed mission configuration: `mission.yaml` -> `Mission`, validated at the edge.
+
+Every key but `map` is optional; defaults are the paper's values (Sec. 3) where it gives one.
+Unknown keys, wrong types and out-of-range values raise `InputError(file, key, ...)`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import yaml
+
+from drake_gnc.errors import InputError
+
+
+def _f(default, yaml_key=None, lo=None, hi=None, lo_open=False, doc=""):
+    """A float field with its YAML key and range (lo < v if lo_open else lo <= v; v <= hi)."""
+    meta = {"yaml": yaml_key, "lo": lo, "hi": hi, "lo_open": lo_open, "doc": doc}
+    return field(default=default, metadata=meta)
+
+
+@dataclass(frozen=True)
+class TrajectoryConfig:
+    """Weights of the Riccati generator (Sec. 2.3.2): S = diag(s_b, s_v, s_a) per axis, Q = q I,
+    R = r I. Q = 0 makes the optimum exactly piecewise degree-7 polynomial (ERRATA 5)."""
+
+    s_position: float = _f(1.0e6, lo=0.0, lo_open=True)
+    s_velocity: float = _f(1.0e5, lo=0.0, lo_open=True)
+    s_acceleration: float = _f(1.0e3, lo=0.0, lo_open=True)
+    q: float = _f(0.0, lo=0.0)
+    r: float = _f(1.0, lo=0.0, lo_open=True)
+
+
+@dataclass(frozen=True)
+class VehicleConfig:
+    """Quadrotor of Sec. 3: m = 4.34 kg, J = diag(0.0820, 0.0845, 0.1377) kg m^2 (the printed
+    0.820 is a misprint, README of the paper); arm and rotor moment ratio only shape the mixer."""
+
+    mass_kg: float = _f(4.34, "mass", lo=0.0, lo_open=True)
+    inertia_kg_m2: tuple = field(default=(0.0820, 0.0845, 0.1377), metadata={"yaml": "inertia"})
+    gravity_m_s2: float = _f(9.81, "gravity", lo=0.0, lo_open=True)
+    arm_length_m: float = _f(0.315, "arm_length", lo=0.0, lo_open=True)
+    moment_ratio_m: float = _f(0.0245, "moment_ratio", lo=0.0, lo_open=True)
+    max_thrust_n: float = _f(120.0, "max_thrust", lo=0.0, lo_open=True)
+
+
+@dataclass(frozen=True)
+class SensorConfig:
+    """IMU of Sec. 3.4: k = 2 known inertial directions seen in the body frame plus the gyro,
+    each with additive white noise of variance 5e-4 per component, sampled at 500 Hz."""
+
+    rate_hz: float = _f(500.0, lo=1.0, hi=10000.0)
+    vector_noise_variance: float = _f(5.0e-4, lo=0.0)
+    gyro_noise_variance: float = _f(5.0e-4, lo=0.0)
+    position_noise_std_m: float = _f(0.0, "position_noise_std", lo=0.0)
+    velocity_noise_std_m_s: float = _f(0.0, "velocity_noise_std", lo=0.0)
+    # r_1: "up" as an accelerometer at rest sees it; r_2: a local magnetic field direction
+    # (inclination 60 deg, pointing north and down).
+    gravity_direction: tuple = field(default=(0.0, 0.0, 1.0), metadata={"yaml": None})
+    magnetic_direction: tuple = field(default=(0.0, 0.5, -0.8660254037844386), metadata={})
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    """Gains of the vector-measurement geometric controller (Eqs. 21-31, ERRATA 13-20)."""
+
+    k_x: float = _f(120.0, lo=0.0, lo_open=True, doc="position gain, N/m")
+    k_v: float = _f(45.0, lo=0.0, lo_open=True, doc="velocity gain, N s/m")
+    rho: tuple = field(default=(60.0, 30.0), metadata={"doc": "weights of the measured vectors"})
+    k_omega: float = _f(18.0, lo=0.0, lo_open=True, doc="angular-rate gain (ERRATA 16), 1/s")
+    max_position_feedback_n: float = _f(
+        20.0, "max_position_feedback", lo=0.0, lo_open=True, doc="saturation (ERRATA 20)"
+    )
+    attitude_filter: str = field(default="mahony", metadata={"choices": ("none", "mahony")})
+    filter_k_p: float = _f(2.0, lo=0.0, lo_open=True, doc="Mahony vector gain, 1/s")
+    filter_k_rate: float = _f(40.0, lo=0.0, lo_open=True, doc="rate-observer gain, 1/s")
+    singular_cone: float = _f(0.2, lo=0.0, lo_open=True, hi=0.9, doc="ERRATA 14 blend width")
+
+
+@dataclass(frozen=True)
+class ReplannerConfig:
+    """Improved APF (Eqs. 14-19, ERRATA 8-12)."""
+
+    d_det_m: float = _f(2.1, "d_det", lo=0.0, lo_open=True)
+    d_o_m: float = _f(2.1, "d_o", lo=0.0, lo_open=True)
+    k_att: float = _f(1.0, lo=0.0, lo_open=True)
+    k_rep: float = _f(2.0, lo=0.0, lo_open=True)
+    n: float = _f(2.0, lo=0.0, lo_open=True)
+    max_speed_m_s: float = _f(1.0, "max_speed", lo=0.0, lo_open=True)
+    max_accel_m_s2: float = _f(1.0, "max_accel", lo=0.0, lo_open=True)
+    clearance_m: float = _f(0.6, "clearance", lo=0.0)
+
+
+@dataclass(frozen=True)
+class Obstacle:
+    """A vertical cylinder standing on the ground, unknown to the planner (Sec. 3.5)."""
+
+    x: float
+    y: float
+    radius: float
+    height: float
+
+
+@dataclass(frozen=True)
+class Mission:
+    path: Path
+    map: Path
+    dem: Path | None = None
+    altitude_agl_m: float = _f(2.0, "altitude_agl", lo=0.0, lo_open=True)
+    cruise_speed_m_s: float = _f(1.0, "cruise_speed", lo=0.0, lo_open=True, hi=20.0)
+    waypoint_interval_s: float = _f(4.0, "waypoint_interval", lo=0.0, lo_open=True)
+    swath_width_m: float = _f(2.5, "swath_width", lo=0.0, lo_open=True)
+    safety_radius_m: float = _f(0.3, "safety_radius", lo=0.0)
+    pointing_target: str | tuple = "centroid"
+    obstacles: tuple = ()
+    seed: int = 0
+    trajectory: TrajectoryConfig = TrajectoryConfig()
+    vehicle: VehicleConfig = VehicleConfig()
+    sensors: SensorConfig = SensorConfig()
+    controller: ControllerConfig = ControllerConfig()
+    replanner: ReplannerConfig = ReplannerConfig()
+
+    def with_seed(self, seed: int) -> Mission:
+        return dataclasses.replace(self, seed=int(seed))
+
+
+_SECTIONS = {
+    "trajectory": TrajectoryConfig,
+    "vehicle": VehicleConfig,
+    "sensors": SensorConfig,
+    "controller": ControllerConfig,
+    "replanner": ReplannerConfig,
+}
+
+
+def _yaml_key(f):
+    return f.metadata.get("yaml") or f.name
+
+
+def _number(file, key, value):
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise InputError(file, key, f"expected a number, got {value!r}")
+    value = float(value)
+    if not math.isfinite(value):
+        raise InputError(file, key, f"expected a finite number, got {value!r}")
+    return value
+
+
+def _check_range(file, key, value, meta):
+    lo, hi = meta.get("lo"), meta.get("hi")
+    if lo is not None and (value <= lo if meta.get("lo_open") else value < lo):
+        raise InputError(file, key, f"must be {'>' if meta.get('lo_open') else '>='} {lo}")
+    if hi is not None and value > hi:
+        raise InputError(file, key, f"must be <= {hi}")
+
+
+def _vector(file, key, value, n):
+    if not isinstance(value, (list, tuple)) or len(value) != n:
+        raise InputError(file, key, f"expected a list of {n} numbers, got {value!r}")
+    return tuple(_number(file, f"{key}[{i}]", v) for i, v in enumerate(value))
+
+
+def _parse_fields(cls, data, file, prefix, skip=()):
+    """Fill the dataclass `cls` from the mapping `data`, checking keys, types and ranges."""
+    if not isinstance(data, dict):
+        raise InputError(file, prefix or "(top level)", "expected a mapping")
+    fields = {_yaml_key(f): f for f in dataclasses.fields(cls) if f.name not in skip}
+    for key in data:
+        if key not in fields:
+            raise InputError(file, f"{prefix}{key}", "unknown key")
+    values = {}
+    for key, f in fields.items():
+        if key not in data:
+            continue
+        full = f"{prefix}{key}"
+        value = data[key]
+        if isinstance(f.default, float):
+            value = _number(file, full, value)
+            _check_range(file, full, value, f.metadata)
+        elif isinstance(f.default, tuple) and f.default:
+            value = _vector(file, full, value, len(f.default))
+        elif "choices" in f.metadata:
+            if value not in f.metadata["choices"]:
+                raise InputError(file, full, f"must be one of {', '.join(f.metadata['choices'])}")
+        values[f.name] = value
+    return values
+
+
+def _parse_obstacle(file, i, item):
+    key = f"obstacles[{i}]"
+    if not isinstance(item, dict):
+        raise InputError(file, key, "expected a mapping with x, y, radius, height")
+    for k in item:
+        if k not in ("x", "y", "radius", "height"):
+            raise InputError(file, f"{key}.{k}", "unknown key")
+    vals = {}
+    for k in ("x", "y", "radius", "height"):
+        if k not in item:
+            raise InputError(file, f"{key}.{k}", "missing")
+        vals[k] = _number(file, f"{key}.{k}", item[k])
+    for k in ("radius", "height"):
+        if vals[k] <= 0:
+            raise InputError(file, f"{key}.{k}", "must be > 0")
+    return Obstacle(**vals)
+
+
+def load_mission(path) -> Mission:
+    """Read and validate `mission.yaml`; relative paths in it are relative to the file."""
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except OSError as e:
+        raise InputError(path, "(file)", f"cannot read: {e.strerror or e}") from None
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as e:
+        mark = getattr(e, "problem_mark", None)
+        where = f"line {mark.line + 1}" if mark else "(file)"
+        raise InputError(path, where, f"not valid YAML: {getattr(e, 'problem', e)}") from None
+    if not isinstance(data, dict):
+        raise InputError(path, "(top level)", "expected a mapping of keys")
+    data = dict(data)
+    special = ("map", "dem", "pointing_target", "obstacles", "seed", *_SECTIONS)
+    plain = {k: v for k, v in data.items() if k not in special}
+    values = _parse_fields(
+        Mission, plain, path, "", skip=("path", "map", "dem", "pointing_target", "obstacles",
+                                        "seed", *_SECTIONS)
+    )
+    if "map" not in data:
+        raise InputError(path, "map", "missing (path of the ROS occupancy map YAML)")
+    for key in ("map", "dem"):
+        if key in data and data[key] is not None:
+            if not isinstance(data[key], str) or not data[key]:
+                raise InputError(path, key, f"expected a file path, got {data[key]!r}")
+            values[key] = (path.parent / data[key]).resolve()
+    if "pointing_target" in data:
+        pt = data["pointing_target"]
+        values["pointing_target"] = (
+            "centroid" if pt == "centroid" else _vector(path, "pointing_target", pt, 3)
+        )
+    if "seed" in data:
+        seed = data["seed"]
+        if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+            raise InputError(path, "seed", f"expected a non-negative integer, got {seed!r}")
+        values["seed"] = seed
+    obstacles = data.get("obstacles") or []
+    if not isinstance(obstacles, list):
+        raise InputError(path, "obstacles", "expected a list of cylinders")
+    values["obstacles"] = tuple(_parse_obstacle(path, i, o) for i, o in enumerate(obstacles))
+    for name, cls in _SECTIONS.items():
+        if name in data:
+            values[name] = cls(**_parse_fields(cls, data[name], path, f"{name}."))
+    mission = Mission(path=path.resolve(), **values)
+    _check_consistency(mission)
+    return mission
+
+
+def _check_consistency(m: Mission):
+    p = m.path
+    if min(m.vehicle.inertia_kg_m2) <= 0:
+        raise InputError(p, "vehicle.inertia", "must be positive")
+    if min(m.controller.rho) <= 0:
+        raise InputError(p, "controller.rho", "must be positive")
+    for key, v in (("gravity_direction", m.sensors.gravity_direction),
+                   ("magnetic_direction", m.sensors.magnetic_direction)):
+        if math.hypot(*v) < 1e-9:
+            raise InputError(p, f"sensors.{key}", "must be a non-zero vector")
+    g = _unit(m.sensors.gravity_direction)
+    b = _unit(m.sensors.magnetic_direction)
+    if abs(sum(x * y for x, y in zip(g, b, strict=True))) > 0.99:
+        raise InputError(p, "sensors.magnetic_direction", "nearly parallel to gravity's")
+
+
+def _unit(v):
+    n = math.hypot(*v)
+    return tuple(x / n for x in v)

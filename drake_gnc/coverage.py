@@ -1,0 +1,386 @@
+"""Coverage path by the Iterative Structured Orientation Algorithm (paper Sec. 2.2, ISOA.md).
+
+A beam of parallel main lines `swath_width` apart at orientation theta, cut by the inflated
+obstacles into main segments, joined by auxiliary segments into one boustrophedon path.
+Beyond the original (ISOA.md, "weak points"):
+- theta is refined coarse to fine; the objective is the estimated path length *plus* a penalty
+  on free cells the beam leaves uncovered, so lines on the vine rows never win;
+- the beam's offset is searched: it starts at the phase of the free corridors (the first
+  Fourier coefficient of the free cells' cross-track position, period `swath_width`) and is
+  refined, so main lines run down the corridors' centres;
+- auxiliary segments are straight where free, else the shortest 8-connected grid path,
+  shortened by line-of-sight;
+- the visiting order is nearest-end greedy from each extreme segment, the shortest kept.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.sparse import csr_matrix
+from scipy.sparse.csgraph import dijkstra
+from scipy.spatial import cKDTree
+
+from drake_gnc.terrain import OccupancyGrid
+
+_UNCOVERED_PENALTY = 8.0  # metres of path charged per metre of swath left uncovered
+_SEGMENT_CHARGE = 2.0  # swaths of path charged per main segment: its join and two stops
+_SIDE_REACH = 0.16  # swaths: how far beside a main line the corridor should stay free
+_NEAR_PENALTY = 1.0  # metres of path charged per metre of line that hugs an obstacle
+_OBJECTIVE_CELLS = 60_000  # free cells sampled to score an orientation
+_COVERAGE_CELLS = 400_000  # free cells sampled to report coverage on big maps
+
+
+@dataclass
+class CoveragePath:
+    """The planned path: corners in flight order and its figures."""
+
+    vertices: np.ndarray  # (M, 2) corners of the polyline, m, map frame
+    kinds: list  # per piece vertices[k] -> vertices[k+1]: "main" or "aux"
+    theta_rad: float  # orientation of the main lines (from +x, counter-clockwise)
+    offset_m: float  # cross-track position of the beam (line k at offset + k * swath)
+    n_main_segments: int
+    length_m: float
+    turns: int
+    coverage_fraction: float
+    min_clearance_m: float
+    planning_time_s: float
+    main_segments: list = field(default_factory=list)  # [(p_start, p_end)] in flight order
+
+    @property
+    def theta_deg(self):
+        return float(np.degrees(self.theta_rad))
+
+
+def _axes(theta):
+    d = np.array([np.cos(theta), np.sin(theta)])
+    n = np.array([-np.sin(theta), np.cos(theta)])
+    return d, n
+
+
+class _Beam:
+    """Main lines at one orientation: free samples along each line, cut into segments."""
+
+    def __init__(self, planner, theta, offset, step_cells=0.5):
+        self.theta, self.offset = theta, offset
+        p = planner
+        d, n = _axes(theta)
+        s_all = p.corners @ n
+        u_all = p.corners @ d
+        w = p.swath
+        k0 = int(np.floor((s_all.min() - offset) / w))
+        k1 = int(np.ceil((s_all.max() - offset) / w))
+        self.k = np.arange(k0, k1 + 1)
+        self.s = offset + self.k * w
+        self.h = p.grid.resolution * step_cells
+        self.u = np.arange(u_all.min(), u_all.max() + self.h, self.h)
+        X = self.s[:, None] * n[0] + self.u[None, :] * d[0]
+        Y = self.s[:, None] * n[1] + self.u[None, :] * d[1]
+        self.free = p.inflated.is_free(X, Y)  # (lines, samples)
+        self.d, self.n = d, n
+        # Free samples with an inflated obstacle within _SIDE_REACH of the line, either side:
+        # lines off the corridors' centres (or crossing them at an angle) pay for it.
+        m = _SIDE_REACH * w
+        self.near = self.free & ~(
+            p.inflated.is_free(X + m * n[0], Y + m * n[1])
+            & p.inflated.is_free(X - m * n[0], Y - m * n[1]))
+        self.segments = self._cut(p.min_segment)
+
+    def _cut(self, min_len):
+        f = np.pad(self.free, ((0, 0), (1, 1)))
+        diff = np.diff(f.astype(np.int8), axis=1)
+        li, st = np.nonzero(diff == 1)
+        _, en = np.nonzero(diff == -1)  # row-major order pairs starts and ends
+        u0 = self.u[st]
+        u1 = self.u[en - 1]
+        keep = (u1 - u0) >= min_len
+        return [(int(i), float(a), float(b)) for i, a, b in zip(li[keep], u0[keep], u1[keep],
+                                                                 strict=True)]
+
+    def cost(self, planner):
+        """Estimated path length (main lengths + a charge per segment) + uncovered penalty."""
+        lengths = sum(b - a for _, a, b in self.segments)
+        near = float(self.near.sum()) * self.h
+        uncovered = (1.0 - self.coverage(planner.sample_xy)) * planner.free_area / planner.swath
+        return (lengths + len(self.segments) * _SEGMENT_CHARGE * planner.swath
+                + _NEAR_PENALTY * near + _UNCOVERED_PENALTY * uncovered)
+
+    def coverage(self, xy):
+        """Share of the points xy within swath/2 of a free sample of their nearest line."""
+        if not self.segments:
+            return 0.0
+        s = xy @ self.n
+        u = xy @ self.d
+        li = np.rint((s - self.s[0]) / (self.s[1] - self.s[0] if len(self.s) > 1 else 1.0))
+        li = li.astype(int)
+        ok = (li >= 0) & (li < len(self.s))
+        cover = np.zeros(len(xy), bool)
+        half = 0.5 * (self.s[1] - self.s[0]) if len(self.s) > 1 else 0.0
+        ds = np.abs(s[ok] - self.s[li[ok]])
+        reach = np.sqrt(np.maximum(half**2 - ds**2, 0.0))
+        # A free sample within `reach` along the line: cumulative count over a window.
+        csum = np.concatenate([np.zeros((len(self.s), 1)), np.cumsum(self.free, axis=1)], axis=1)
+        lo = np.clip(np.searchsorted(self.u, u[ok] - reach, "left"), 0, len(self.u))
+        hi = np.clip(np.searchsorted(self.u, u[ok] + reach, "right"), 0, len(self.u))
+        cover[ok] = csum[li[ok], hi] - csum[li[ok], lo] > 0
+        return float(cover.mean())
+
+
+class ISOAPlanner:
+    def __init__(self, grid: OccupancyGrid, inflated: OccupancyGrid, swath_width_m: float):
+        self.grid, self.inflated, self.swath = grid, inflated, float(swath_width_m)
+        self.min_segment = max(2 * grid.resolution, 0.2 * self.swath)
+        i, j = np.nonzero(grid.free)
+        x, y = grid.cell_centres(i, j)
+        self.free_xy = np.column_stack([x, y])
+        self.free_area = len(x) * grid.resolution**2
+        rng = np.random.default_rng(0)  # fixed: planning is deterministic
+        pick = rng.choice(len(x), min(len(x), _OBJECTIVE_CELLS), replace=False)
+        self.sample_xy = self.free_xy[np.sort(pick)]
+        fi, fj = np.nonzero(inflated.free)
+        if len(fi) == 0:
+            raise ValueError("no free cell left after inflating the obstacles")
+        fx, fy = inflated.cell_centres(fi, fj)
+        pick = rng.choice(len(fx), min(len(fx), _OBJECTIVE_CELLS), replace=False)
+        self.inflated_xy = np.column_stack([fx[pick], fy[pick]])
+        x0, x1, y0, y1 = grid.extent
+        self.corners = np.array([[x0, y0], [x1, y0], [x0, y1], [x1, y1]])
+
+    def corridor_offset(self, theta):
+        """Beam offset that centres the lines in the free corridors at this orientation: the
+        phase of the first Fourier coefficient of the inflated-free cells' cross-track position."""
+        _, n = _axes(theta)
+        s = self.inflated_xy @ n
+        z = np.exp(2j * np.pi * s / self.swath).sum()
+        return (np.angle(z) / (2 * np.pi)) * self.swath
+
+    def beam_at(self, theta, step_cells=1.0):
+        """The beam at this orientation, its offset at the corridors' phase (cheap scoring)."""
+        beam = _Beam(self, theta, self.corridor_offset(theta), step_cells)
+        return beam.cost(self), beam
+
+    def refine_offset(self, theta):
+        """Best offset at a fixed orientation: a descent from the corridor phase."""
+        c, beam = self.beam_at(theta, 0.5)
+        step = 0.1 * self.swath
+        while step > 0.004 * self.swath:
+            for sgn in (-1, 1):
+                cand = _Beam(self, theta, beam.offset + sgn * step)
+                cc = cand.cost(self)
+                if cc < c - 1e-9:
+                    c, beam = cc, cand
+                    break
+            else:
+                step *= 0.5
+        return beam
+
+    def search(self):
+        """Coarse-to-fine orientation search over [-90, 90) degrees, then the offset."""
+        coarse = np.radians(np.arange(-90.0, 90.0, 10.0))
+        scored = [(self.beam_at(t)[0], t) for t in coarse]
+        c, theta = min(scored)
+        step = np.radians(5.0)
+        while step > np.radians(0.05):
+            for t in (theta - step, theta + step):
+                cc = self.beam_at(t)[0]
+                if cc < c - 1e-9:
+                    c, theta = cc, t
+            step *= 0.5
+        return self.refine_offset(theta)
+
+
+def plan_coverage(grid: OccupancyGrid, inflated: OccupancyGrid, swath_width_m: float,
+                  theta_rad: float | None = None) -> CoveragePath:
+    """Plan the coverage path (ISOA, Sec. 2.2). `theta_rad` fixes the orientation (no search)."""
+    t_start = time.perf_counter()
+    planner = ISOAPlanner(grid, inflated, swath_width_m)
+    beam = planner.search() if theta_rad is None else planner.refine_offset(theta_rad)
+    if not beam.segments:
+        raise ValueError("no main segment fits in the free space")
+    segs = [(beam.s[i] * beam.n + a * beam.d, beam.s[i] * beam.n + b * beam.d)
+            for i, a, b in beam.segments]
+    order = _visiting_order(segs)
+    vertices, kinds, mains = _join(order, inflated)
+    length = float(np.linalg.norm(np.diff(vertices, axis=0), axis=1).sum())
+    samples = _densify(vertices, grid.resolution)
+    return CoveragePath(
+        vertices=vertices,
+        kinds=kinds,
+        theta_rad=float(beam.theta),
+        offset_m=float(beam.offset),
+        n_main_segments=len(segs),
+        length_m=length,
+        turns=len(vertices) - 2,
+        coverage_fraction=coverage_fraction(grid, vertices, swath_width_m),
+        min_clearance_m=min_clearance(grid, samples),
+        planning_time_s=time.perf_counter() - t_start,
+        main_segments=mains,
+    )
+
+
+def _visiting_order(segs):
+    """Segments oriented and ordered: nearest-end greedy from each extreme segment's ends."""
+    ends = np.array([[a, b] for a, b in segs])  # (S, 2, 2)
+    n = len(segs)
+    starts = {0, n - 1}
+    best = None
+    for s in starts:
+        for e in (0, 1):
+            order = _greedy(ends, s, e)
+            length = _order_length(ends, order)
+            if best is None or length < best[0] - 1e-9:
+                best = (length, order)
+    return [(ends[i, e], ends[i, 1 - e]) for i, e in best[1]]
+
+
+def _greedy(ends, first, first_entry):
+    n = len(ends)
+    visited = np.zeros(n, bool)
+    order = [(first, first_entry)]
+    visited[first] = True
+    pos = ends[first, 1 - first_entry]
+    for _ in range(n - 1):
+        d = np.linalg.norm(ends - pos, axis=2)  # (S, 2)
+        d[visited] = np.inf
+        i, e = np.unravel_index(np.argmin(d), d.shape)
+        order.append((int(i), int(e)))
+        visited[i] = True
+        pos = ends[i, 1 - e]
+    return order
+
+
+def _order_length(ends, order):
+    total = 0.0
+    for (i, e), (j, f) in zip(order[:-1], order[1:], strict=True):
+        total += np.linalg.norm(ends[j, f] - ends[i, 1 - e])
+    return total
+
+
+def _densify(vertices, step):
+    pts = [vertices[:1]]
+    for a, b in zip(vertices[:-1], vertices[1:], strict=True):
+        k = max(int(np.ceil(np.linalg.norm(b - a) / step)), 1)
+        pts.append(a + (b - a) * (np.arange(1, k + 1)[:, None] / k))
+    return np.concatenate(pts)
+
+
+def segment_is_free(grid: OccupancyGrid, a, b):
+    pts = _densify(np.array([a, b]), grid.resolution * 0.5)
+    return bool(grid.is_free(pts[:, 0], pts[:, 1]).all())
+
+
+def _join(order, inflated):
+    """Chain the oriented main segments with auxiliary segments into one polyline."""
+    vertices = [order[0][0], order[0][1]]
+    kinds = ["main"]
+    mains = [order[0]]
+    for a, b in order[1:]:
+        aux = grid_path(inflated, vertices[-1], a)
+        vertices.extend(aux[1:])
+        kinds.extend(["aux"] * (len(aux) - 1))
+        vertices.append(b)
+        kinds.append("main")
+        mains.append((a, b))
+    v = np.array(vertices)
+    keep = np.ones(len(v), bool)
+    keep[1:] = np.linalg.norm(np.diff(v, axis=0), axis=1) > 1e-9
+    return v[keep], [k for k, ok in zip(kinds, keep[1:], strict=True) if ok], mains
+
+
+def grid_path(grid: OccupancyGrid, a, b, margin_m=5.0):
+    """Shortest collision-free path from a to b: straight when free, else Dijkstra on the
+    8-connected free cells of a window (grown until a path exists), then shortcut."""
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    if segment_is_free(grid, a, b):
+        return [a, b]
+    h, w = grid.shape
+    margin = margin_m
+    while True:
+        (ia, ja), (ib, jb) = grid.to_cell(a[0], a[1]), grid.to_cell(b[0], b[1])
+        m = int(np.ceil(margin / grid.resolution))
+        i0, i1 = max(min(ia, ib) - m, 0), min(max(ia, ib) + m + 1, h)
+        j0, j1 = max(min(ja, jb) - m, 0), min(max(ja, jb) + m + 1, w)
+        path = _dijkstra_window(grid, (i0, i1, j0, j1), (ia, ja), (ib, jb))
+        if path is not None:
+            break
+        if i0 == 0 and j0 == 0 and i1 == h and j1 == w:
+            raise ValueError(f"no collision-free join from {a.round(2)} to {b.round(2)}")
+        margin *= 3
+    x, y = grid.cell_centres(path[:, 0], path[:, 1])
+    pts = [a, *np.column_stack([x, y])[1:-1], b]
+    return _shortcut(grid, pts)
+
+
+def _dijkstra_window(grid, window, start, goal):
+    i0, i1, j0, j1 = window
+    free = grid.free[i0:i1, j0:j1]
+    H, W = free.shape
+    si, sj = start[0] - i0, start[1] - j0
+    gi, gj = goal[0] - i0, goal[1] - j0
+    free = free.copy()
+    free[si, sj] = free[gi, gj] = True  # the ends sit on the inflated boundary
+    idx = np.arange(H * W).reshape(H, W)
+    rows, cols, wts = [], [], []
+    for di, dj in ((0, 1), (1, 0), (1, 1), (1, -1)):
+        r1, c0, c1 = H - di, max(0, -dj), W - max(0, dj)
+        src = (slice(0, r1), slice(c0, c1))
+        dst = (slice(di, r1 + di), slice(c0 + dj, c1 + dj))
+        ok = free[src] & free[dst]
+        rows.append(idx[src][ok])
+        cols.append(idx[dst][ok])
+        wts.append(np.full(ok.sum(), np.hypot(di, dj)))
+    r, c, wt = np.concatenate(rows), np.concatenate(cols), np.concatenate(wts)
+    g = csr_matrix((np.concatenate([wt, wt]), (np.concatenate([r, c]), np.concatenate([c, r]))),
+                   shape=(H * W, H * W))
+    dist, pred = dijkstra(g, indices=idx[si, sj], return_predecessors=True)
+    if not np.isfinite(dist[idx[gi, gj]]):
+        return None
+    node, path = idx[gi, gj], []
+    while node >= 0:
+        path.append(node)
+        node = pred[node]
+    path = np.array(path[::-1])
+    return np.column_stack([path // W + i0, path % W + j0])
+
+
+def _shortcut(grid, pts):
+    """Line-of-sight shortening of a grid path (keeps it collision-free)."""
+    out, i = [pts[0]], 0
+    while i < len(pts) - 1:
+        j = len(pts) - 1
+        while j > i + 1 and not segment_is_free(grid, pts[i], pts[j]):
+            j -= 1
+        out.append(pts[j])
+        i = j
+    return out
+
+
+def coverage_fraction(grid: OccupancyGrid, path_xy, swath_width_m) -> float:
+    """Share of the map's free cells within swath/2 of the polyline (sampled on big maps)."""
+    i, j = np.nonzero(grid.free)
+    if len(i) > _COVERAGE_CELLS:
+        pick = np.random.default_rng(1).choice(len(i), _COVERAGE_CELLS, replace=False)
+        i, j = i[pick], j[pick]
+    x, y = grid.cell_centres(i, j)
+    pts = _densify(np.asarray(path_xy)[:, :2], grid.resolution)
+    d, _ = cKDTree(pts).query(np.column_stack([x, y]), distance_upper_bound=swath_width_m)
+    return float(np.mean(d <= 0.5 * swath_width_m + 0.5 * grid.resolution))
+
+
+def min_clearance(grid: OccupancyGrid, path_xy) -> float:
+    """Smallest distance from the path to an occupied cell's edge (or the map's edge), m."""
+    occ = np.pad(~grid.free, 1, constant_values=True)
+    inner = occ[1:-1, 1:-1]
+    boundary = inner & ~(occ[:-2, 1:-1] & occ[2:, 1:-1] & occ[1:-1, :-2] & occ[1:-1, 2:])
+    i, j = np.nonzero(boundary)
+    x0, x1, y0, y1 = grid.extent
+    xy = np.column_stack(grid.cell_centres(i, j)) if len(i) else np.zeros((0, 2))
+    tree = cKDTree(xy) if len(xy) else None
+    p = np.asarray(path_xy)[:, :2]
+    edge = np.minimum.reduce([p[:, 0] - x0, x1 - p[:, 0], p[:, 1] - y0, y1 - p[:, 1]])
+    if tree is None:
+        return float(edge.min())
+    d, _ = tree.query(p, distance_upper_bound=float(edge.max()) + 1.0)
+    return float(min((d - 0.5 * grid.resolution).min(), edge.min()))

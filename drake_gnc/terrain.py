@@ -1,0 +1,268 @@
+"""Maps (paper Sec. 2.1): the occupancy grid of the field and the digital elevation model.
+
+Occupancy maps are ROS map_server maps (YAML + PNG/PGM, read with Pillow); DEMs are
+single-band GeoTIFFs placed by their tie point and pixel scale (read with rasterio).
+Grid convention here: `free[i, j]` is row i counted from the *bottom* (y grows with i),
+column j (x grows with j); cell centres at origin + (j + 1/2, i + 1/2) * resolution.
+"""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import yaml
+from PIL import Image, UnidentifiedImageError
+from scipy import ndimage
+
+from drake_gnc.errors import InputError
+
+
+@dataclass
+class OccupancyGrid:
+    free: np.ndarray  # bool (rows, cols): True where the cell is known free (paper's M_ij = 1)
+    resolution: float  # m per cell
+    origin: np.ndarray  # (x, y) of the lower-left corner of the lower-left cell, m
+
+    @property
+    def shape(self):
+        return self.free.shape
+
+    @property
+    def extent(self):
+        """(xmin, xmax, ymin, ymax) of the map's cells' outer edges, m."""
+        h, w = self.free.shape
+        x0, y0 = self.origin
+        return (x0, x0 + w * self.resolution, y0, y0 + h * self.resolution)
+
+    def cell_centres(self, i, j):
+        return (self.origin[0] + (np.asarray(j) + 0.5) * self.resolution,
+                self.origin[1] + (np.asarray(i) + 0.5) * self.resolution)
+
+    def to_cell(self, x, y):
+        """Indices (i, j) of the cells holding (x, y); may fall outside the grid."""
+        j = np.floor((np.asarray(x) - self.origin[0]) / self.resolution).astype(np.int64)
+        i = np.floor((np.asarray(y) - self.origin[1]) / self.resolution).astype(np.int64)
+        return i, j
+
+    def is_free(self, x, y):
+        """True where (x, y) is inside the map and in a free cell (outside counts occupied)."""
+        i, j = self.to_cell(x, y)
+        h, w = self.free.shape
+        inside = (i >= 0) & (i < h) & (j >= 0) & (j < w)
+        out = np.zeros(np.shape(i), dtype=bool)
+        out[inside] = self.free[i[inside], j[inside]]
+        return out
+
+    def inflated(self, radius_m: float) -> OccupancyGrid:
+        """Free space shrunk by `radius_m`: a cell stays free only if every point of it is at
+        least `radius_m` from every occupied cell (and the map's edge). Cell centres are hence
+        kept radius + (1 + sqrt 2)/2 cells apart."""
+        occ = np.pad(~self.free, 1, constant_values=True)
+        if radius_m <= 0:
+            return OccupancyGrid(self.free.copy(), self.resolution, self.origin.copy())
+        radius_m = radius_m + 0.5 * (1 + np.sqrt(2)) * self.resolution
+        r = int(np.floor(radius_m / self.resolution + 1e-9))
+        yy, xx = np.mgrid[-r : r + 1, -r : r + 1]
+        disk = (xx**2 + yy**2) * self.resolution**2 <= radius_m**2 + 1e-12
+        grown = ndimage.binary_dilation(occ, structure=disk)
+        return OccupancyGrid(~grown[1:-1, 1:-1], self.resolution, self.origin.copy())
+
+
+def _ros_key(data, file, key, kind):
+    if key not in data:
+        raise InputError(file, key, "missing")
+    v = data[key]
+    if kind == "number":
+        if isinstance(v, bool) or not isinstance(v, (int, float)):
+            raise InputError(file, key, f"expected a number, got {v!r}")
+        return float(v)
+    return v
+
+
+def load_occupancy_map(yaml_path) -> OccupancyGrid:
+    """Read a ROS map_server map: `image`, `resolution`, `origin`, `negate`, `occupied_thresh`,
+    `free_thresh`, optional `mode` (trinary, scale or raw). Unknown cells are not free."""
+    yaml_path = Path(yaml_path)
+    try:
+        data = yaml.safe_load(yaml_path.read_text())
+    except OSError as e:
+        raise InputError(yaml_path, "(file)", f"cannot read: {e.strerror or e}") from None
+    except yaml.YAMLError as e:
+        raise InputError(yaml_path, "(file)", f"not valid YAML: {e}") from None
+    if not isinstance(data, dict):
+        raise InputError(yaml_path, "(top level)", "expected a mapping")
+    known = {"image", "resolution", "origin", "negate", "occupied_thresh", "free_thresh", "mode"}
+    for k in data:
+        if k not in known:
+            raise InputError(yaml_path, k, "unknown key of a ROS map")
+    image = _ros_key(data, yaml_path, "image", "str")
+    if not isinstance(image, str):
+        raise InputError(yaml_path, "image", f"expected a file name, got {image!r}")
+    res = _ros_key(data, yaml_path, "resolution", "number")
+    if res <= 0:
+        raise InputError(yaml_path, "resolution", "must be > 0")
+    origin = data.get("origin")
+    if (not isinstance(origin, list) or len(origin) != 3
+            or any(isinstance(v, bool) or not isinstance(v, (int, float)) for v in origin)):
+        raise InputError(yaml_path, "origin", f"expected [x, y, yaw], got {origin!r}")
+    if abs(origin[2]) > 1e-12:
+        raise InputError(yaml_path, "origin", "a rotated map (yaw != 0) is not supported")
+    negate = data.get("negate", 0)
+    if negate not in (0, 1, True, False):
+        raise InputError(yaml_path, "negate", f"expected 0 or 1, got {negate!r}")
+    occ_t = _ros_key(data, yaml_path, "occupied_thresh", "number")
+    free_t = _ros_key(data, yaml_path, "free_thresh", "number")
+    if not 0 <= free_t <= occ_t <= 1:
+        raise InputError(yaml_path, "free_thresh", "need 0 <= free_thresh <= occupied_thresh <= 1")
+    mode = data.get("mode", "trinary")
+    if mode not in ("trinary", "scale", "raw"):
+        raise InputError(yaml_path, "mode", f"expected trinary, scale or raw, got {mode!r}")
+    img_path = yaml_path.parent / image
+    try:
+        with Image.open(img_path) as im:
+            im.load()
+            pixels = _grey_pixels(im)
+    except FileNotFoundError:
+        raise InputError(yaml_path, "image", f"file not found: {img_path}") from None
+    except (UnidentifiedImageError, OSError, ValueError) as e:
+        raise InputError(yaml_path, "image", f"not a readable image: {e}") from None
+    if mode == "raw":
+        free = pixels <= free_t * 100.0  # raw: the pixel value is the occupancy percentage
+    else:
+        # ROS: p = (255 - x) / 255 (x / 255 when negate); free if p < free_thresh.
+        p = pixels / 255.0 if negate else (255.0 - pixels) / 255.0
+        free = p < free_t
+    # Image row 0 is the top of the map; our row 0 is the bottom.
+    return OccupancyGrid(np.ascontiguousarray(free[::-1]), res, np.array(origin[:2], float))
+
+
+def _grey_pixels(im):
+    """Lightness 0-255 of each pixel as ROS map_server takes it (mean of colour channels)."""
+    if im.mode in ("L", "P", "1", "I", "I;16", "F"):
+        arr = np.asarray(im.convert("L") if im.mode in ("P", "1") else im, dtype=float)
+        if im.mode.startswith("I;16") or im.mode == "I":
+            arr = arr / 257.0
+        return arr
+    rgb = np.asarray(im.convert("RGB"), dtype=float)
+    return rgb.mean(axis=2)
+
+
+class Terrain:
+    """Ground height z(x, y) in the map frame: bilinear in a DEM, or flat z = 0."""
+
+    def __init__(self, heights=None, x0=0.0, y0=0.0, dx=1.0, dy=1.0):
+        # heights[i, j] at (x0 + j dx, y0 + i dy): pixel centres, i growing with y.
+        self.heights = heights
+        self.x0, self.y0, self.dx, self.dy = x0, y0, dx, dy
+
+    @property
+    def flat(self):
+        return self.heights is None
+
+    def height(self, x, y):
+        x = np.asarray(x, float)
+        y = np.asarray(y, float)
+        if self.heights is None:
+            return np.zeros(np.broadcast(x, y).shape)
+        h, w = self.heights.shape
+        fx = np.clip((x - self.x0) / self.dx, 0.0, w - 1.0)
+        fy = np.clip((y - self.y0) / self.dy, 0.0, h - 1.0)
+        j = np.minimum(np.floor(fx).astype(int), max(w - 2, 0))
+        i = np.minimum(np.floor(fy).astype(int), max(h - 2, 0))
+        tx, ty = fx - j, fy - i
+        H = self.heights
+        j1 = np.minimum(j + 1, w - 1)
+        i1 = np.minimum(i + 1, h - 1)
+        return ((1 - ty) * ((1 - tx) * H[i, j] + tx * H[i, j1])
+                + ty * ((1 - tx) * H[i1, j] + tx * H[i1, j1]))
+
+
+def load_dem(path, grid: OccupancyGrid) -> Terrain:
+    """Read a single-band GeoTIFF DEM (metres) placed in the map frame by its tie point and
+    pixel scale; it must cover the whole map and hold no NaN or no-data value."""
+    import rasterio
+    from rasterio.errors import NotGeoreferencedWarning, RasterioIOError
+
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(path, "(file)", "DEM file not found")
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", NotGeoreferencedWarning)
+            with rasterio.open(path) as ds:
+                if ds.count != 1:
+                    raise InputError(path, "bands", f"expected 1 band, found {ds.count}")
+                t = ds.transform
+                z = ds.read(1).astype(float)
+                nodata = ds.nodata
+    except RasterioIOError as e:
+        raise InputError(path, "(file)", f"not a readable GeoTIFF: {e}") from None
+    if abs(t.b) > 1e-12 or abs(t.d) > 1e-12:
+        raise InputError(path, "transform", "rotated DEMs are not supported")
+    if t.a <= 0 or t.e == 0:
+        raise InputError(path, "pixel_scale", "missing or invalid model pixel scale")
+    if nodata is not None and np.any(z == nodata):
+        raise InputError(path, "nodata", "the DEM has no-data cells")
+    if not np.all(np.isfinite(z)):
+        raise InputError(path, "values", "the DEM holds NaN or infinite heights")
+    # Pixel (row r, col c) centre: x = c0 + (c + 1/2) a, y = f + (r + 1/2) e (e < 0: north-up).
+    dx, dy = t.a, t.e
+    xc0 = t.c + 0.5 * dx
+    yc0 = t.f + 0.5 * dy
+    if dy < 0:
+        z = z[::-1]
+        yc0 = yc0 + (z.shape[0] - 1) * dy
+        dy = -dy
+    xmin, xmax, ymin, ymax = grid.extent
+    dem_ext = (t.c, t.c + z.shape[1] * t.a, yc0 - 0.5 * dy, yc0 + (z.shape[0] - 0.5) * dy)
+    tol = 1e-6
+    if (dem_ext[0] > xmin + tol or dem_ext[1] < xmax - tol
+            or dem_ext[2] > ymin + tol or dem_ext[3] < ymax - tol):
+        raise InputError(
+            path, "extent",
+            f"DEM covers x {dem_ext[0]:.2f}..{dem_ext[1]:.2f}, y {dem_ext[2]:.2f}..{dem_ext[3]:.2f}"
+            f" m but the map spans x {xmin:.2f}..{xmax:.2f}, y {ymin:.2f}..{ymax:.2f} m",
+        )
+    return Terrain(z, xc0, yc0, dx, dy)
+
+
+def write_dem(path, heights_north_up, x_left, y_top, pixel_size):
+    """Write a single-band float32 GeoTIFF DEM (row 0 at the north edge) with rasterio."""
+    import rasterio
+    from rasterio.transform import from_origin
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        with rasterio.open(
+            path, "w", driver="GTiff", height=heights_north_up.shape[0],
+            width=heights_north_up.shape[1], count=1, dtype="float32",
+            transform=from_origin(x_left, y_top, pixel_size, pixel_size),
+        ) as ds:
+            ds.write(heights_north_up.astype(np.float32), 1)
+
+
+@dataclass
+class Field:
+    """The mission's terrain: occupancy grid, its inflated copy and the ground."""
+
+    grid: OccupancyGrid
+    inflated: OccupancyGrid
+    terrain: Terrain
+    safety_radius_m: float
+
+    def centroid(self):
+        """Centroid (x, y) of the field's free cells: the paper's polygon centroid S_p."""
+        i, j = np.nonzero(self.grid.free)
+        x, y = self.grid.cell_centres(i, j)
+        return float(x.mean()), float(y.mean())
+
+
+def load_field(mission) -> Field:
+    grid = load_occupancy_map(mission.map)
+    if not grid.free.any():
+        raise InputError(mission.map, "image", "the map has no free cell: nothing to cover")
+    terrain = load_dem(mission.dem, grid) if mission.dem else Terrain()
+    return Field(grid, grid.inflated(mission.safety_radius_m), terrain, mission.safety_radius_m)
