@@ -27,9 +27,9 @@ class TrajectoryConfig:
     """Weights of the Riccati generator (Sec. 2.3.2): S = diag(s_b, s_v, s_a) per axis, Q = q I,
     R = r I. Q = 0 makes the optimum exactly piecewise degree-7 polynomial (ERRATA 5)."""
 
-    s_position: float = _f(1.0e6, lo=0.0, lo_open=True)
-    s_velocity: float = _f(1.0e5, lo=0.0, lo_open=True)
-    s_acceleration: float = _f(1.0e3, lo=0.0, lo_open=True)
+    s_position: float = _f(1.0e4, lo=0.0, lo_open=True)
+    s_velocity: float = _f(1.0e3, lo=0.0, lo_open=True)
+    s_acceleration: float = _f(10.0, lo=0.0, lo_open=True)
     q: float = _f(0.0, lo=0.0)
     r: float = _f(1.0, lo=0.0, lo_open=True)
 

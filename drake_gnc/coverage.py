@@ -75,6 +75,7 @@ class _Beam:
         self.k = np.arange(k0, k1 + 1)
         self.s = offset + self.k * w
         self.h = p.grid.resolution * step_cells
+        self.cell = p.grid.resolution
         self.u = np.arange(u_all.min(), u_all.max() + self.h, self.h)
         X = self.s[:, None] * n[0] + self.u[None, :] * d[0]
         Y = self.s[:, None] * n[1] + self.u[None, :] * d[1]
@@ -93,8 +94,9 @@ class _Beam:
         diff = np.diff(f.astype(np.int8), axis=1)
         li, st = np.nonzero(diff == 1)
         _, en = np.nonzero(diff == -1)  # row-major order pairs starts and ends
-        u0 = self.u[st]
-        u1 = self.u[en - 1]
+        # Ends pulled in by a cell so a smoothed trajectory's overshoot stays in free space.
+        u0 = self.u[st] + self.cell
+        u1 = self.u[en - 1] - self.cell
         keep = (u1 - u0) >= min_len
         return [(int(i), float(a), float(b)) for i, a, b in zip(li[keep], u0[keep], u1[keep],
                                                                  strict=True)]

@@ -1,0 +1,126 @@
+"""The offline half of the pipeline: mission -> terrain -> ISOA path -> way-points -> trajectory.
+
+`plan_mission` runs the stages; `write_plan` writes the files of DESIGN.md (`waypoints.csv`,
+`trajectory.npz`, `plan.json`, `plan.png`) into a folder.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from drake_gnc.config import Mission
+from drake_gnc.coverage import CoveragePath, plan_coverage
+from drake_gnc.errors import InputError
+from drake_gnc.riccati import (
+    MinSnapTrajectory,
+    corridor_deviation,
+    default_weights,
+    sample_times,
+    solve_min_snap,
+)
+from drake_gnc.terrain import Field, load_field
+from drake_gnc.waypoints import Waypoints, make_waypoints
+
+
+@dataclass
+class Plan:
+    mission: Mission
+    field: Field
+    path: CoveragePath
+    waypoints: Waypoints
+    trajectory: MinSnapTrajectory
+    weights: tuple  # S, Q, R
+    x0: np.ndarray
+    samples_t: np.ndarray
+    samples_X: np.ndarray  # (K, 12)
+    samples_U: np.ndarray  # (K, 3)
+    corridor_deviation_m: float
+    leaves_corridor: bool
+    trajectory_time_s: float
+
+    def pointing_target(self):
+        """S_p (Sec. 3.4): the field polygon's centroid at ground height, or the mission's."""
+        pt = self.mission.pointing_target
+        if pt != "centroid":
+            return np.array(pt, float)
+        x, y = self.field.centroid()
+        return np.array([x, y, float(self.field.terrain.height(x, y))])
+
+
+def plan_mission(mission: Mission) -> Plan:
+    field = load_field(mission)
+    try:
+        path = plan_coverage(field.grid, field.inflated, mission.swath_width_m)
+    except ValueError as e:
+        raise InputError(mission.map, "image", f"nothing to cover: {e}") from None
+    wps = make_waypoints(path.vertices, field.terrain, mission.altitude_agl_m,
+                         mission.cruise_speed_m_s, mission.waypoint_interval_s)
+    tc = mission.trajectory
+    S, Q, R = default_weights(tc.s_position, tc.s_velocity, tc.s_acceleration, tc.q, tc.r)
+    x0 = np.zeros(12)
+    x0[:3] = wps.position[0]
+    t_start = time.perf_counter()
+    traj = solve_min_snap(wps.t, wps.Y, x0, S, Q, R)
+    t_solve = time.perf_counter() - t_start
+    t = sample_times(traj, 100.0)
+    D = traj.derivatives(t)
+    dev, _ = corridor_deviation(D[:, :2], path.vertices)
+    leaves = not bool(field.inflated.is_free(D[:, 0], D[:, 1]).all())
+    return Plan(mission, field, path, wps, traj, (S, Q, R), x0, t, D[:, :12], D[:, 12:], dev,
+                leaves, t_solve)
+
+
+def plan_summary(plan: Plan) -> dict:
+    p, tr = plan.path, plan.trajectory
+    res = np.abs(tr.residuals)
+    return {
+        "mission": str(plan.mission.path),
+        "coverage": {
+            "orientation_deg": p.theta_deg,
+            "offset_m": p.offset_m,
+            "main_segments": p.n_main_segments,
+            "path_length_m": p.length_m,
+            "turns": p.turns,
+            "coverage_fraction": p.coverage_fraction,
+            "min_clearance_m": p.min_clearance_m,
+            "planning_time_s": p.planning_time_s,
+        },
+        "waypoints": {
+            "count": len(plan.waypoints),
+            "corners": int(plan.waypoints.corner.sum()),
+            "duration_s": float(plan.waypoints.t[-1]),
+        },
+        "trajectory": {
+            "cost_J": tr.cost,
+            "max_residual_position_m": float(res[:, :3].max()),
+            "max_residual_velocity_m_s": float(res[:, 3:6].max()),
+            "max_residual_acceleration_m_s2": float(res[:, 6:].max()),
+            "max_lateral_deviation_m": plan.corridor_deviation_m,
+            "leaves_corridor": plan.leaves_corridor,
+            "solve_time_s": plan.trajectory_time_s,
+            "weights": {k: getattr(plan.mission.trajectory, k)
+                        for k in ("s_position", "s_velocity", "s_acceleration", "q", "r")},
+        },
+        "pointing_target": plan.pointing_target().tolist(),
+    }
+
+
+def write_plan(plan: Plan, folder):
+    """Write waypoints.csv, trajectory.npz, plan.json and plan.png into `folder`."""
+    from drake_gnc.report import plot_plan
+
+    w = plan.waypoints
+    rows = np.column_stack([w.t, w.position, w.velocity, w.acceleration, w.corner.astype(int)])
+    np.savetxt(folder / "waypoints.csv", rows, delimiter=",",
+               header="t,x,y,z,vx,vy,vz,ax,ay,az,corner", comments="",
+               fmt=["%.6f"] * 10 + ["%d"])
+    S, Q, R = plan.weights
+    np.savez(folder / "trajectory.npz", t0=np.float64(plan.trajectory.t0), x0=plan.x0,
+             t_wp=w.t, Y=w.Y, S=S, Q=Q, R=R, t=plan.samples_t, X=plan.samples_X,
+             U=plan.samples_U)
+    (folder / "plan.json").write_text(json.dumps(plan_summary(plan), indent=2) + "\n")
+    plot_plan(plan, folder / "plan.png")
