@@ -58,15 +58,15 @@ class OccupancyGrid:
 
     def inflated(self, radius_m: float) -> OccupancyGrid:
         """Free space shrunk by `radius_m`: a cell stays free only if every point of it is at
-        least `radius_m` from every occupied cell (and the map's edge). Cell centres are hence
-        kept radius + (1 + sqrt 2)/2 cells apart."""
+        least `radius_m` from every occupied cell (and the map's edge)."""
         occ = np.pad(~self.free, 1, constant_values=True)
         if radius_m <= 0:
             return OccupancyGrid(self.free.copy(), self.resolution, self.origin.copy())
-        radius_m = radius_m + 0.5 * (1 + np.sqrt(2)) * self.resolution
-        r = int(np.floor(radius_m / self.resolution + 1e-9))
+        r = int(np.ceil(radius_m / self.resolution)) + 1
         yy, xx = np.mgrid[-r : r + 1, -r : r + 1]
-        disk = (xx**2 + yy**2) * self.resolution**2 <= radius_m**2 + 1e-12
+        # Distance between the two cells' squares, not their centres.
+        gap = np.hypot(np.maximum(np.abs(xx) - 1, 0), np.maximum(np.abs(yy) - 1, 0))
+        disk = gap * self.resolution < radius_m - 1e-9
         grown = ndimage.binary_dilation(occ, structure=disk)
         return OccupancyGrid(~grown[1:-1, 1:-1], self.resolution, self.origin.copy())
 

@@ -1,0 +1,131 @@
+"""`drake-gnc plan`: the files of DESIGN.md, and bad input as one line with exit code 2."""
+
+import csv
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+FLAT = ROOT / "maps" / "flat_rectangle"
+
+
+def run(*args, cwd=None):
+    return subprocess.run([sys.executable, "-m", "drake_gnc", *map(str, args)],
+                          capture_output=True, text=True, cwd=cwd)
+
+
+@pytest.fixture
+def scenario(tmp_path):
+    d = tmp_path / "sc"
+    shutil.copytree(FLAT, d)
+    return d
+
+
+def test_plan_writes_design_files(tmp_path):
+    out = tmp_path / "out"
+    r = run("plan", FLAT / "mission.yaml", "--out", out)
+    assert r.returncode == 0, r.stderr
+    with open(out / "waypoints.csv") as f:
+        rows = list(csv.reader(f))
+    assert rows[0] == "t,x,y,z,vx,vy,vz,ax,ay,az,corner".split(",")
+    data = np.array(rows[1:], float)
+    assert data[0, 10] == 1 and data[-1, 10] == 1
+    npz = np.load(out / "trajectory.npz")
+    assert sorted(npz.files) == sorted(["t0", "x0", "t_wp", "Y", "S", "Q", "R", "t", "X", "U"])
+    assert npz["X"].shape[1] == 12 and npz["U"].shape[1] == 3
+    assert np.all(np.isin(npz["t_wp"], npz["t"]))
+    assert np.diff(npz["t"]).max() <= 0.01 + 1e-9
+    assert (out / "plan.png").stat().st_size > 1000
+    assert (out / "plan.json").exists()
+
+
+def _bad(scenario, tmp_path, text=None, files=None, key=None):
+    if text is not None:
+        (scenario / "mission.yaml").write_text(text)
+    for name, content in (files or {}).items():
+        (scenario / name).write_bytes(content)
+    out = tmp_path / "bad_out"
+    r = run("plan", scenario / "mission.yaml", "--out", out)
+    assert r.returncode == 2, r.stderr
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: "), r.stderr
+    assert "Traceback" not in r.stderr
+    if key:
+        assert f": {key}:" in lines[0], lines[0]
+    assert not out.exists()
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".bad_out")]
+    return lines[0]
+
+
+BASE = "map: ogm.yaml\ndem: dem.tif\n"
+
+
+def test_missing_mission(tmp_path):
+    r = run("plan", tmp_path / "nope.yaml", "--out", tmp_path / "o")
+    assert r.returncode == 2 and r.stderr.startswith("error: ")
+
+
+@pytest.mark.parametrize(
+    "text,key",
+    [
+        ("map: [ogm.yaml\n", "line 2"),
+        (BASE + "altitude_agl: high\n", "altitude_agl"),
+        (BASE + "altitude_agl: -2\n", "altitude_agl"),
+        (BASE + "cruise_speed: 0\n", "cruise_speed"),
+        (BASE + "colour: red\n", "colour"),
+        (BASE + "trajectory: {s_velocity: -1}\n", "trajectory.s_velocity"),
+        (BASE + "seed: 1.5\n", "seed"),
+        ("dem: dem.tif\n", "map"),
+        (BASE + "obstacles: [{x: 1, y: 2, radius: -0.3, height: 2}]\n", "obstacles[0].radius"),
+        (BASE + "obstacles: [{x: 1, y: 2, height: 2}]\n", "obstacles[0].radius"),
+    ],
+)
+def test_bad_mission_values(scenario, tmp_path, text, key):
+    _bad(scenario, tmp_path, text, key=key)
+
+
+def test_missing_map_file(scenario, tmp_path):
+    (scenario / "ogm.png").unlink()
+    _bad(scenario, tmp_path, key="image")
+
+
+def test_image_not_an_image(scenario, tmp_path):
+    _bad(scenario, tmp_path, files={"ogm.png": b"this is not a png"}, key="image")
+
+
+def test_map_with_nothing_to_cover(scenario, tmp_path):
+    from PIL import Image
+
+    Image.new("L", (50, 40), 0).save(scenario / "ogm.png")
+    _bad(scenario, tmp_path, text="map: ogm.yaml\n", key="image")
+
+
+def test_dem_off_map(scenario, tmp_path):
+    from drake_gnc.terrain import write_dem
+
+    write_dem(scenario / "dem.tif", np.zeros((4, 4)), 100.0, 104.0, 1.0)
+    line = _bad(scenario, tmp_path, key="extent")
+    assert "dem.tif" in line
+
+
+def test_dem_with_nan(scenario, tmp_path):
+    from drake_gnc.terrain import write_dem
+
+    z = np.zeros((40, 60))
+    z[3, 3] = np.nan
+    write_dem(scenario / "dem.tif", z, -10.0, 20.0, 1.0)
+    _bad(scenario, tmp_path, key="values")
+
+
+def test_failed_plan_keeps_previous_output(scenario, tmp_path):
+    out = tmp_path / "bad_out"
+    assert run("plan", scenario / "mission.yaml", "--out", out).returncode == 0
+    before = (out / "plan.json").read_text()
+    (scenario / "mission.yaml").write_text(BASE + "swath_width: -1\n")
+    r = run("plan", scenario / "mission.yaml", "--out", out)
+    assert r.returncode == 2
+    assert (out / "plan.json").read_text() == before

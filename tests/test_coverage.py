@@ -1,0 +1,88 @@
+"""ISOA on synthetic vineyards: row direction, every corridor covered, no inflated obstacle."""
+
+import numpy as np
+import pytest
+
+from drake_gnc.coverage import _densify, plan_coverage
+from drake_gnc.terrain import Terrain
+from drake_gnc.waypoints import make_waypoints
+from fields import vineyard
+
+
+def _check(grid, path, swath=2.5):
+    inflated = grid.inflated(0.3)
+    pts = _densify(path.vertices, 0.02)
+    assert grid.inflated(0.3 - 0.02).is_free(pts[:, 0], pts[:, 1]).all(), "enters an obstacle"
+    assert path.min_clearance_m >= 0.3 - 1e-6
+    return inflated
+
+
+def _corridors_flown(path, theta_deg, offsets):
+    """Every corridor (midway between rows, and outside the outer rows) has a main segment
+    along its centre line, within 0.2 m."""
+    t = np.radians(theta_deg)
+    n = np.array([-np.sin(t), np.cos(t)])
+    s_main = [float(a @ n) for a, b in path.main_segments]
+    centres = [(a + b) / 2 for a, b in zip(offsets[:-1], offsets[1:], strict=True)]
+    return all(min(abs(s - c) for s in s_main) < 0.2 for c in centres)
+
+
+@pytest.mark.parametrize("theta", [0.0, 27.0, 63.0, -41.0, 89.0])
+def test_finds_row_direction_and_covers(theta):
+    c, s = np.cos(np.radians(theta)), np.sin(np.radians(theta))
+    R = np.array([[c, -s], [s, c]])
+    box = (np.array([[-1, -2.5], [19, -2.5], [19, 10], [-1, 10]]) @ R.T).tolist()
+    offsets = [0.0, 2.5, 5.0, 7.5]
+    grid = vineyard(box, theta, offsets)
+    path = plan_coverage(grid, grid.inflated(0.3), 2.5)
+    err = (path.theta_deg - theta + 90) % 180 - 90
+    assert abs(err) < 1.0
+    _check(grid, path)
+    assert _corridors_flown(path, theta, offsets)
+    assert path.coverage_fraction > 0.97
+
+
+def test_row_with_gap_still_covers():
+    grid = vineyard([(-1, -2.5), (24, -2.5), (24, 10), (-1, 10)], 0.0, [0.0, 2.5, 5.0, 7.5],
+                    gaps=[(1, 9.0, 12.0)])
+    path = plan_coverage(grid, grid.inflated(0.3), 2.5)
+    assert abs(path.theta_deg) < 1.0
+    _check(grid, path)
+    assert _corridors_flown(path, 0.0, [0.0, 2.5, 5.0, 7.5])
+    assert path.coverage_fraction > 0.97
+
+
+def test_l_shaped_field():
+    poly = [(-1, -2.5), (30, -2.5), (30, 5), (12, 5), (12, 15), (-1, 15)]
+    offsets = [2.5 * k for k in range(6)]
+    grid = vineyard(poly, 0.0, offsets, headland=1.5)
+    path = plan_coverage(grid, grid.inflated(0.3), 2.5)
+    assert abs(path.theta_deg) < 1.0
+    _check(grid, path)
+    assert path.coverage_fraction > 0.95
+    # The visiting order wastes no distance: no aux join longer than the field's width.
+    v = path.vertices
+    aux = [np.linalg.norm(b - a) for (a, b), k in zip(zip(v[:-1], v[1:], strict=True),
+                                                      path.kinds, strict=True) if k == "aux"]
+    assert sum(aux) < 3 * 2.5 * len(path.main_segments)
+
+
+def test_sloped_ground_sets_waypoint_heights():
+    grid = vineyard([(-1, -2.5), (19, -2.5), (19, 10), (-1, 10)], 0.0, [0.0, 2.5, 5.0, 7.5])
+    path = plan_coverage(grid, grid.inflated(0.3), 2.5)
+    xs = np.arange(-3.0, 22.0, 0.5)
+    ys = np.arange(-6.0, 14.0, 0.5)
+    X, Y = np.meshgrid(xs, ys)
+    ter = Terrain(0.1 * X + 0.05 * Y, xs[0], ys[0], 0.5, 0.5)
+    w = make_waypoints(path.vertices, ter, 2.0, 1.0, 4.0)
+    p = w.position
+    np.testing.assert_allclose(p[:, 2], 0.1 * p[:, 0] + 0.05 * p[:, 1] + 2.0, atol=1e-9)
+    steps = np.linalg.norm(np.diff(p[:, :2], axis=0), axis=1)
+    assert steps.max() <= 4.0 + 1e-9
+    assert np.all(np.linalg.norm(w.velocity[w.corner], axis=1) == 0)
+    inner = ~w.corner
+    np.testing.assert_allclose(np.linalg.norm(w.velocity[inner, :2], axis=1), 1.0)
+    # vz follows the slope along the segment
+    vz_expected = 0.1 * w.velocity[inner, 0] + 0.05 * w.velocity[inner, 1]
+    np.testing.assert_allclose(w.velocity[inner, 2], vz_expected, atol=1e-6)
+    np.testing.assert_allclose(np.diff(w.t), 4.0)

@@ -1,0 +1,92 @@
+"""Map loading against hand-made files: ROS thresholds, negate, origin; GeoTIFF DEMs."""
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from drake_gnc.errors import InputError
+from drake_gnc.terrain import load_dem, load_occupancy_map, write_dem
+
+
+def _map(tmp_path, pixels, negate=0, origin=(0.0, 0.0, 0.0), res=0.5, ext="png", **kw):
+    img = tmp_path / f"m.{ext}"
+    Image.fromarray(np.asarray(pixels, np.uint8), mode="L").save(img)
+    y = tmp_path / "m.yaml"
+    extra = "".join(f"{k}: {v}\n" for k, v in kw.items())
+    y.write_text(f"image: m.{ext}\nresolution: {res}\norigin: [{origin[0]}, {origin[1]}, "
+                 f"{origin[2]}]\nnegate: {negate}\noccupied_thresh: 0.65\nfree_thresh: 0.196\n"
+                 + extra)
+    return y
+
+
+def test_ros_thresholds_and_orientation(tmp_path):
+    # Top row of the image is the map's north edge; 254 free, 0 occupied, 205 unknown.
+    px = [[254, 0, 205], [254, 254, 100]]
+    g = load_occupancy_map(_map(tmp_path, px))
+    # Our row 0 is the bottom (south) row of the image.
+    assert g.free.tolist() == [[True, True, False], [True, False, False]]
+    # p = (255 - 100)/255 = 0.61: neither free (< 0.196) nor occupied: unknown, not free.
+
+
+def test_negate_inverts(tmp_path):
+    px = [[254, 0]]
+    g = load_occupancy_map(_map(tmp_path, px, negate=1))
+    assert g.free.tolist() == [[False, True]]
+
+
+def test_origin_places_lower_left_cell(tmp_path):
+    px = [[0, 0, 0], [0, 0, 254]]  # free cell: bottom-right
+    g = load_occupancy_map(_map(tmp_path, px, origin=(10.0, -4.0, 0.0), res=0.5))
+    assert g.is_free(np.array([11.25]), np.array([-3.75]))[0]
+    assert not g.is_free(np.array([10.25]), np.array([-3.75]))[0]
+    assert g.extent == (10.0, 11.5, -4.0, -3.0)
+
+
+def test_pgm_image(tmp_path):
+    g = load_occupancy_map(_map(tmp_path, [[254, 0]], ext="pgm"))
+    assert g.free.tolist() == [[True, False]]
+
+
+def test_inflation_keeps_radius_from_every_point(tmp_path):
+    px = np.full((41, 41), 254, np.uint8)
+    px[20, 20] = 0
+    g = load_occupancy_map(_map(tmp_path, px, res=0.1))
+    inf = g.inflated(0.3)
+    i, j = np.nonzero(inf.free)
+    x, y = g.cell_centres(i, j)
+    ox, oy = g.cell_centres(20, 20)
+    # Distance between a free cell's square and the occupied cell's square (side 0.1 m).
+    gap = np.hypot(np.maximum(np.abs(x - ox) - 0.1, 0), np.maximum(np.abs(y - oy) - 0.1, 0))
+    assert gap.min() >= 0.3 - 1e-9
+    # ... and no tighter than it needs to be: a cell whose square is 0.3 m away stays free.
+    assert not inf.free[20, 23] and inf.free[20, 24]
+
+
+def test_dem_bilinear_plane(tmp_path):
+    px = np.full((20, 30), 254, np.uint8)
+    g = load_occupancy_map(_map(tmp_path, px, origin=(2.0, 3.0, 0.0), res=0.5))
+    xs = 1.0 + (np.arange(18) + 0.5)
+    ys = 2.0 + (np.arange(13) + 0.5)
+    X, Y = np.meshgrid(xs, ys[::-1])
+    write_dem(tmp_path / "d.tif", 0.1 * X - 0.05 * Y + 3.0, 1.0, 15.0, 1.0)
+    t = load_dem(tmp_path / "d.tif", g)
+    rng = np.random.default_rng(3)
+    px_, py_ = rng.uniform(2, 17, 50), rng.uniform(3, 13, 50)
+    # Bilinear interpolation reproduces a plane exactly.
+    np.testing.assert_allclose(t.height(px_, py_), 0.1 * px_ - 0.05 * py_ + 3.0, atol=1e-5)
+
+
+def test_dem_must_cover_map(tmp_path):
+    g = load_occupancy_map(_map(tmp_path, np.full((20, 30), 254, np.uint8), res=0.5))
+    write_dem(tmp_path / "d.tif", np.zeros((5, 5)), 0.0, 5.0, 1.0)
+    with pytest.raises(InputError, match="extent"):
+        load_dem(tmp_path / "d.tif", g)
+
+
+def test_dem_nan_rejected(tmp_path):
+    g = load_occupancy_map(_map(tmp_path, np.full((4, 4), 254, np.uint8), res=0.5))
+    z = np.zeros((4, 4))
+    z[1, 2] = np.nan
+    write_dem(tmp_path / "d.tif", z, -1.0, 3.0, 1.0)
+    with pytest.raises(InputError, match="NaN"):
+        load_dem(tmp_path / "d.tif", g)
