@@ -12,8 +12,8 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install --quiet -e '.[test]'
 	touch $(STAMP)
 
-fly: $(STAMP)
-	$(PY) -m drake_gnc fly maps/$(SCENARIO)/mission.yaml --out reports/$(SCENARIO)
+# For now the main job is the plan; the closed-loop flight and its report come next.
+fly: plan
 
 plan: $(STAMP)
 	$(PY) -m drake_gnc plan maps/$(SCENARIO)/mission.yaml --out reports/$(SCENARIO)

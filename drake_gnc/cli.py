@@ -1,4 +1,4 @@
-"""Command line: `drake-gnc plan MISSION.yaml --out DIR`, `drake-gnc fly ... [--seed N]`.
+"""Command line: `drake-gnc plan MISSION.yaml --out DIR`.
 
 Bad input exits 2 with one line `error: FILE: KEY: what is wrong`; outputs are built in a
 temporary folder beside DIR and renamed into place, so DIR is never half-written.
@@ -14,7 +14,7 @@ import tempfile
 from contextlib import contextmanager
 from pathlib import Path
 
-from drake_gnc.errors import FlightError, InputError
+from drake_gnc.errors import InputError
 
 
 @contextmanager
@@ -49,21 +49,6 @@ def _plan(args):
     return 0
 
 
-def _fly(args):
-    from drake_gnc.config import load_mission
-    from drake_gnc.flight import fly_mission
-
-    mission = load_mission(args.mission)
-    if args.seed is not None:
-        if args.seed < 0:
-            raise InputError("--seed", "seed", "must be >= 0")
-        mission = mission.with_seed(args.seed)
-    with atomic_folder(args.out) as tmp:
-        metrics = fly_mission(mission, tmp, progress=not args.quiet)
-    print(f"report written to {Path(args.out).resolve() / 'report.html'}")
-    return 0 if metrics.get("mission_completed") else 1
-
-
 def main(argv=None):
     ap = argparse.ArgumentParser(prog="drake-gnc", description=__doc__.splitlines()[0])
     sub = ap.add_subparsers(dest="command", required=True)
@@ -71,21 +56,12 @@ def main(argv=None):
     p.add_argument("mission", type=Path)
     p.add_argument("--out", type=Path, required=True)
     p.set_defaults(run=_plan)
-    f = sub.add_parser("fly", help="plan, simulate the closed loop and write the report")
-    f.add_argument("mission", type=Path)
-    f.add_argument("--out", type=Path, required=True)
-    f.add_argument("--seed", type=int, default=None)
-    f.add_argument("--quiet", action="store_true", help="no progress bar")
-    f.set_defaults(run=_fly)
     args = ap.parse_args(argv)
     try:
         return args.run(args)
     except InputError as e:
         print(f"error: {e.file}: {e.key}: {e.message}", file=sys.stderr)
         return 2
-    except FlightError as e:
-        print(f"error: flight: {e}", file=sys.stderr)
-        return 1
     except KeyboardInterrupt:
         print("error: interrupted; no output written", file=sys.stderr)
         return 130

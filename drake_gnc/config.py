@@ -67,10 +67,10 @@ class SensorConfig:
 class ControllerConfig:
     """Gains of the vector-measurement geometric controller (Eqs. 21-31, ERRATA 13-20)."""
 
-    k_x: float = _f(120.0, lo=0.0, lo_open=True, doc="position gain, N/m")
-    k_v: float = _f(45.0, lo=0.0, lo_open=True, doc="velocity gain, N s/m")
-    rho: tuple = field(default=(60.0, 30.0), metadata={"doc": "weights of the measured vectors"})
-    k_omega: float = _f(18.0, lo=0.0, lo_open=True, doc="angular-rate gain (ERRATA 16), 1/s")
+    k_x: float = _f(70.0, lo=0.0, lo_open=True, doc="position gain, N/m")
+    k_v: float = _f(31.0, lo=0.0, lo_open=True, doc="velocity gain, N s/m")
+    rho: tuple = field(default=(300.0, 150.0), metadata={"doc": "weights of the vectors, 1/s^2"})
+    k_omega: float = _f(40.0, lo=0.0, lo_open=True, doc="angular-rate gain (ERRATA 16), 1/s")
     max_position_feedback_n: float = _f(
         20.0, "max_position_feedback", lo=0.0, lo_open=True, doc="saturation (ERRATA 20)"
     )
@@ -226,8 +226,11 @@ def load_mission(path) -> Mission:
     special = ("map", "dem", "pointing_target", "obstacles", "seed", *_SECTIONS)
     plain = {k: v for k, v in data.items() if k not in special}
     values = _parse_fields(
-        Mission, plain, path, "", skip=("path", "map", "dem", "pointing_target", "obstacles",
-                                        "seed", *_SECTIONS)
+        Mission,
+        plain,
+        path,
+        "",
+        skip=("path", "map", "dem", "pointing_target", "obstacles", "seed", *_SECTIONS),
     )
     if "map" not in data:
         raise InputError(path, "map", "missing (path of the ROS occupancy map YAML)")
@@ -264,8 +267,10 @@ def _check_consistency(m: Mission):
         raise InputError(p, "vehicle.inertia", "must be positive")
     if min(m.controller.rho) <= 0:
         raise InputError(p, "controller.rho", "must be positive")
-    for key, v in (("gravity_direction", m.sensors.gravity_direction),
-                   ("magnetic_direction", m.sensors.magnetic_direction)):
+    for key, v in (
+        ("gravity_direction", m.sensors.gravity_direction),
+        ("magnetic_direction", m.sensors.magnetic_direction),
+    ):
         if math.hypot(*v) < 1e-9:
             raise InputError(p, f"sensors.{key}", "must be a non-zero vector")
     g = _unit(m.sensors.gravity_direction)

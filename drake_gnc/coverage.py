@@ -86,7 +86,8 @@ class _Beam:
         m = _SIDE_REACH * w
         self.near = self.free & ~(
             p.inflated.is_free(X + m * n[0], Y + m * n[1])
-            & p.inflated.is_free(X - m * n[0], Y - m * n[1]))
+            & p.inflated.is_free(X - m * n[0], Y - m * n[1])
+        )
         self.segments = self._cut(p.min_segment)
 
     def _cut(self, min_len):
@@ -98,16 +99,22 @@ class _Beam:
         u0 = self.u[st] + self.cell
         u1 = self.u[en - 1] - self.cell
         keep = (u1 - u0) >= min_len
-        return [(int(i), float(a), float(b)) for i, a, b in zip(li[keep], u0[keep], u1[keep],
-                                                                 strict=True)]
+        return [
+            (int(i), float(a), float(b))
+            for i, a, b in zip(li[keep], u0[keep], u1[keep], strict=True)
+        ]
 
     def cost(self, planner):
         """Estimated path length (main lengths + a charge per segment) + uncovered penalty."""
         lengths = sum(b - a for _, a, b in self.segments)
         near = float(self.near.sum()) * self.h
         uncovered = (1.0 - self.coverage(planner.sample_xy)) * planner.free_area / planner.swath
-        return (lengths + len(self.segments) * _SEGMENT_CHARGE * planner.swath
-                + _NEAR_PENALTY * near + _UNCOVERED_PENALTY * uncovered)
+        return (
+            lengths
+            + len(self.segments) * _SEGMENT_CHARGE * planner.swath
+            + _NEAR_PENALTY * near
+            + _UNCOVERED_PENALTY * uncovered
+        )
 
     def coverage(self, xy):
         """Share of the points xy within swath/2 of a free sample of their nearest line."""
@@ -193,16 +200,22 @@ class ISOAPlanner:
         return self.refine_offset(theta)
 
 
-def plan_coverage(grid: OccupancyGrid, inflated: OccupancyGrid, swath_width_m: float,
-                  theta_rad: float | None = None) -> CoveragePath:
+def plan_coverage(
+    grid: OccupancyGrid,
+    inflated: OccupancyGrid,
+    swath_width_m: float,
+    theta_rad: float | None = None,
+) -> CoveragePath:
     """Plan the coverage path (ISOA, Sec. 2.2). `theta_rad` fixes the orientation (no search)."""
     t_start = time.perf_counter()
     planner = ISOAPlanner(grid, inflated, swath_width_m)
     beam = planner.search() if theta_rad is None else planner.refine_offset(theta_rad)
     if not beam.segments:
         raise ValueError("no main segment fits in the free space")
-    segs = [(beam.s[i] * beam.n + a * beam.d, beam.s[i] * beam.n + b * beam.d)
-            for i, a, b in beam.segments]
+    segs = [
+        (beam.s[i] * beam.n + a * beam.d, beam.s[i] * beam.n + b * beam.d)
+        for i, a, b in beam.segments
+    ]
     order = _visiting_order(segs)
     vertices, kinds, mains = _join(order, inflated)
     length = float(np.linalg.norm(np.diff(vertices, axis=0), axis=1).sum())
@@ -334,8 +347,10 @@ def _dijkstra_window(grid, window, start, goal):
         cols.append(idx[dst][ok])
         wts.append(np.full(ok.sum(), np.hypot(di, dj)))
     r, c, wt = np.concatenate(rows), np.concatenate(cols), np.concatenate(wts)
-    g = csr_matrix((np.concatenate([wt, wt]), (np.concatenate([r, c]), np.concatenate([c, r]))),
-                   shape=(H * W, H * W))
+    g = csr_matrix(
+        (np.concatenate([wt, wt]), (np.concatenate([r, c]), np.concatenate([c, r]))),
+        shape=(H * W, H * W),
+    )
     dist, pred = dijkstra(g, indices=idx[si, sj], return_predecessors=True)
     if not np.isfinite(dist[idx[gi, gj]]):
         return None

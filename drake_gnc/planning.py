@@ -57,8 +57,13 @@ def plan_mission(mission: Mission) -> Plan:
         path = plan_coverage(field.grid, field.inflated, mission.swath_width_m)
     except ValueError as e:
         raise InputError(mission.map, "image", f"nothing to cover: {e}") from None
-    wps = make_waypoints(path.vertices, field.terrain, mission.altitude_agl_m,
-                         mission.cruise_speed_m_s, mission.waypoint_interval_s)
+    wps = make_waypoints(
+        path.vertices,
+        field.terrain,
+        mission.altitude_agl_m,
+        mission.cruise_speed_m_s,
+        mission.waypoint_interval_s,
+    )
     tc = mission.trajectory
     S, Q, R = default_weights(tc.s_position, tc.s_velocity, tc.s_acceleration, tc.q, tc.r)
     x0 = np.zeros(12)
@@ -70,8 +75,21 @@ def plan_mission(mission: Mission) -> Plan:
     D = traj.derivatives(t)
     dev, _ = corridor_deviation(D[:, :2], path.vertices)
     leaves = not bool(field.inflated.is_free(D[:, 0], D[:, 1]).all())
-    return Plan(mission, field, path, wps, traj, (S, Q, R), x0, t, D[:, :12], D[:, 12:], dev,
-                leaves, t_solve)
+    return Plan(
+        mission,
+        field,
+        path,
+        wps,
+        traj,
+        (S, Q, R),
+        x0,
+        t,
+        D[:, :12],
+        D[:, 12:],
+        dev,
+        leaves,
+        t_solve,
+    )
 
 
 def plan_summary(plan: Plan) -> dict:
@@ -102,8 +120,10 @@ def plan_summary(plan: Plan) -> dict:
             "max_lateral_deviation_m": plan.corridor_deviation_m,
             "leaves_corridor": plan.leaves_corridor,
             "solve_time_s": plan.trajectory_time_s,
-            "weights": {k: getattr(plan.mission.trajectory, k)
-                        for k in ("s_position", "s_velocity", "s_acceleration", "q", "r")},
+            "weights": {
+                k: getattr(plan.mission.trajectory, k)
+                for k in ("s_position", "s_velocity", "s_acceleration", "q", "r")
+            },
         },
         "pointing_target": plan.pointing_target().tolist(),
     }
@@ -115,12 +135,27 @@ def write_plan(plan: Plan, folder):
 
     w = plan.waypoints
     rows = np.column_stack([w.t, w.position, w.velocity, w.acceleration, w.corner.astype(int)])
-    np.savetxt(folder / "waypoints.csv", rows, delimiter=",",
-               header="t,x,y,z,vx,vy,vz,ax,ay,az,corner", comments="",
-               fmt=["%.6f"] * 10 + ["%d"])
+    np.savetxt(
+        folder / "waypoints.csv",
+        rows,
+        delimiter=",",
+        header="t,x,y,z,vx,vy,vz,ax,ay,az,corner",
+        comments="",
+        fmt=["%.6f"] * 10 + ["%d"],
+    )
     S, Q, R = plan.weights
-    np.savez(folder / "trajectory.npz", t0=np.float64(plan.trajectory.t0), x0=plan.x0,
-             t_wp=w.t, Y=w.Y, S=S, Q=Q, R=R, t=plan.samples_t, X=plan.samples_X,
-             U=plan.samples_U)
+    np.savez(
+        folder / "trajectory.npz",
+        t0=np.float64(plan.trajectory.t0),
+        x0=plan.x0,
+        t_wp=w.t,
+        Y=w.Y,
+        S=S,
+        Q=Q,
+        R=R,
+        t=plan.samples_t,
+        X=plan.samples_X,
+        U=plan.samples_U,
+    )
     (folder / "plan.json").write_text(json.dumps(plan_summary(plan), indent=2) + "\n")
     plot_plan(plan, folder / "plan.png")

@@ -144,8 +144,7 @@ class MinSnapTrajectory:
             nxt = zs[-1] @ self.H.T
             fact *= j
             zs.append(nxt)
-            if not np.any(nxt) or (np.abs(nxt[:, :3]).max() * h**j / fact < tol * scale
-                                   and j >= 8):
+            if not np.any(nxt) or (np.abs(nxt[:, :3]).max() * h**j / fact < tol * scale and j >= 8):
                 break
         coeffs = np.stack([zz[:, :3] for zz in zs], axis=1)
         facts = np.cumprod([1.0] + list(range(1, len(zs))))
@@ -230,12 +229,13 @@ def solve_min_snap(t_wp, Y, x0, S, Q, R, t0=None) -> MinSnapTrajectory:
     for key in cache:
         # Van Loan: int_0^h e^{H^T s} W e^{H s} ds from one exponential.
         E = expm(np.block([[-H.T, W], [np.zeros_like(H), H]]) * key)
-        grams[key] = E[2 * NX:, 2 * NX:].T @ E[:2 * NX, 2 * NX:]
+        grams[key] = E[2 * NX :, 2 * NX :].T @ E[: 2 * NX, 2 * NX :]
     integral = sum(z[k] @ grams[round(float(h[k]), 12)] @ z[k] for k in range(K))
     penalty = np.einsum("ij,jk,ik->", residuals, S, residuals)
     cost = 0.5 * (penalty + integral)
-    return MinSnapTrajectory(knots, z, P_plus, eta_plus, H, Rinv_Bt, float(cost), residuals,
-                             t_wp, x_end)
+    return MinSnapTrajectory(
+        knots, z, P_plus, eta_plus, H, Rinv_Bt, float(cost), residuals, t_wp, x_end
+    )
 
 
 def sample_times(traj: MinSnapTrajectory, rate_hz=100.0):
@@ -251,8 +251,10 @@ def to_piecewise_polynomial(traj: MinSnapTrajectory):
     from pydrake.trajectories import PiecewisePolynomial
 
     coeffs = traj.taylor_coefficients()
-    polys = [np.array([[Polynomial(coeffs[k, :, a])] for a in range(3)], dtype=object)
-             for k in range(len(coeffs))]
+    polys = [
+        np.array([[Polynomial(coeffs[k, :, a])] for a in range(3)], dtype=object)
+        for k in range(len(coeffs))
+    ]
     return PiecewisePolynomial(polys, list(map(float, traj.knots)))
 
 
@@ -267,3 +269,20 @@ def corridor_deviation(positions_xy, path_vertices_xy):
         s = np.clip(((p - a) @ d) / L2, 0.0, 1.0) if L2 > 0 else np.zeros(len(p))
         best = np.minimum(best, np.linalg.norm(p - (a + s[:, None] * d), axis=1))
     return float(best.max()), best
+
+
+def make_reference_source(traj: MinSnapTrajectory):
+    """Drake's C++ TrajectorySource over the exact polynomials.
+
+    Output port `y` (15): reference position (m), velocity (m/s), acceleration (m/s^2),
+    jerk (m/s^3) and snap (m/s^4), map frame, at the context's time. Past the last
+    way-point the last interval's polynomial continues (the flight ends there)."""
+    from pydrake.systems.primitives import TrajectorySource
+
+    src = TrajectorySource(
+        to_piecewise_polynomial(traj),
+        output_derivative_order=4,
+        zero_derivatives_beyond_limits=False,
+    )
+    src.set_name("reference")
+    return src

@@ -38,8 +38,10 @@ class OccupancyGrid:
         return (x0, x0 + w * self.resolution, y0, y0 + h * self.resolution)
 
     def cell_centres(self, i, j):
-        return (self.origin[0] + (np.asarray(j) + 0.5) * self.resolution,
-                self.origin[1] + (np.asarray(i) + 0.5) * self.resolution)
+        return (
+            self.origin[0] + (np.asarray(j) + 0.5) * self.resolution,
+            self.origin[1] + (np.asarray(i) + 0.5) * self.resolution,
+        )
 
     def to_cell(self, x, y):
         """Indices (i, j) of the cells holding (x, y); may fall outside the grid."""
@@ -105,8 +107,11 @@ def load_occupancy_map(yaml_path) -> OccupancyGrid:
     if res <= 0:
         raise InputError(yaml_path, "resolution", "must be > 0")
     origin = data.get("origin")
-    if (not isinstance(origin, list) or len(origin) != 3
-            or any(isinstance(v, bool) or not isinstance(v, (int, float)) for v in origin)):
+    if (
+        not isinstance(origin, list)
+        or len(origin) != 3
+        or any(isinstance(v, bool) or not isinstance(v, (int, float)) for v in origin)
+    ):
         raise InputError(yaml_path, "origin", f"expected [x, y, yaw], got {origin!r}")
     if abs(origin[2]) > 1e-12:
         raise InputError(yaml_path, "origin", "a rotated map (yaw != 0) is not supported")
@@ -176,8 +181,9 @@ class Terrain:
         H = self.heights
         j1 = np.minimum(j + 1, w - 1)
         i1 = np.minimum(i + 1, h - 1)
-        return ((1 - ty) * ((1 - tx) * H[i, j] + tx * H[i, j1])
-                + ty * ((1 - tx) * H[i1, j] + tx * H[i1, j1]))
+        return (1 - ty) * ((1 - tx) * H[i, j] + tx * H[i, j1]) + ty * (
+            (1 - tx) * H[i1, j] + tx * H[i1, j1]
+        )
 
 
 def load_dem(path, grid: OccupancyGrid) -> Terrain:
@@ -219,10 +225,15 @@ def load_dem(path, grid: OccupancyGrid) -> Terrain:
     xmin, xmax, ymin, ymax = grid.extent
     dem_ext = (t.c, t.c + z.shape[1] * t.a, yc0 - 0.5 * dy, yc0 + (z.shape[0] - 0.5) * dy)
     tol = 1e-6
-    if (dem_ext[0] > xmin + tol or dem_ext[1] < xmax - tol
-            or dem_ext[2] > ymin + tol or dem_ext[3] < ymax - tol):
+    if (
+        dem_ext[0] > xmin + tol
+        or dem_ext[1] < xmax - tol
+        or dem_ext[2] > ymin + tol
+        or dem_ext[3] < ymax - tol
+    ):
         raise InputError(
-            path, "extent",
+            path,
+            "extent",
             f"DEM covers x {dem_ext[0]:.2f}..{dem_ext[1]:.2f}, y {dem_ext[2]:.2f}..{dem_ext[3]:.2f}"
             f" m but the map spans x {xmin:.2f}..{xmax:.2f}, y {ymin:.2f}..{ymax:.2f} m",
         )
@@ -237,8 +248,13 @@ def write_dem(path, heights_north_up, x_left, y_top, pixel_size):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         with rasterio.open(
-            path, "w", driver="GTiff", height=heights_north_up.shape[0],
-            width=heights_north_up.shape[1], count=1, dtype="float32",
+            path,
+            "w",
+            driver="GTiff",
+            height=heights_north_up.shape[0],
+            width=heights_north_up.shape[1],
+            count=1,
+            dtype="float32",
             transform=from_origin(x_left, y_top, pixel_size, pixel_size),
         ) as ds:
             ds.write(heights_north_up.astype(np.float32), 1)

@@ -176,8 +176,9 @@ def zoh_min_snap(t_wp, Y, x0, S, Q, R, steps_per_interval):
         c0 += a @ Gq @ a
     U = np.linalg.solve(Hm, -gv)
     J = 0.5 * (U @ Hm @ U + 2 * gv @ U + c0)
-    xs = np.array([Tx[i * steps_per_interval] @ x0 + Tu[i * steps_per_interval] @ U
-                   for i in range(K + 1)])
+    xs = np.array(
+        [Tx[i * steps_per_interval] @ x0 + Tu[i * steps_per_interval] @ U for i in range(K + 1)]
+    )
     return J, xs
 
 
@@ -192,14 +193,23 @@ def sweep_ode(t_wp, Y, x0, S, Q, R, misprint_eq10=False, misprint_eq13=False):
     eta = -C.T @ S @ Y[-1]
     store = [None] * N
     for i in range(N - 1, 0, -1):
+
         def rhs(t, w):
             Pm = w[:144].reshape(12, 12)
             e = w[144:]
             dP = -Pm @ A - A.T @ Pm - Q + Pm @ G @ Pm
             de = (-A.T + Pm @ G) @ e
             return np.concatenate([dP.ravel(), de])
-        sol = solve_ivp(rhs, (t_wp[i], t_wp[i - 1]), np.concatenate([P.ravel(), eta]),
-                        rtol=1e-11, atol=1e-11, dense_output=True, method="DOP853")
+
+        sol = solve_ivp(
+            rhs,
+            (t_wp[i], t_wp[i - 1]),
+            np.concatenate([P.ravel(), eta]),
+            rtol=1e-11,
+            atol=1e-11,
+            dense_output=True,
+            method="DOP853",
+        )
         store[i - 1] = sol
         Pp = sol.y[:144, -1].reshape(12, 12)
         ep = sol.y[144:, -1]

@@ -14,8 +14,12 @@ FLAT = ROOT / "maps" / "flat_rectangle"
 
 
 def run(*args, cwd=None):
-    return subprocess.run([sys.executable, "-m", "drake_gnc", *map(str, args)],
-                          capture_output=True, text=True, cwd=cwd)
+    return subprocess.run(
+        [sys.executable, "-m", "drake_gnc", *map(str, args)],
+        capture_output=True,
+        text=True,
+        cwd=cwd,
+    )
 
 
 @pytest.fixture

@@ -2,11 +2,11 @@
 
 import numpy as np
 import pytest
+from fields import vineyard
 
 from drake_gnc.coverage import _densify, plan_coverage
 from drake_gnc.terrain import Terrain
 from drake_gnc.waypoints import make_waypoints
-from fields import vineyard
 
 
 def _check(grid, path, swath=2.5):
@@ -43,8 +43,12 @@ def test_finds_row_direction_and_covers(theta):
 
 
 def test_row_with_gap_still_covers():
-    grid = vineyard([(-1, -2.5), (24, -2.5), (24, 10), (-1, 10)], 0.0, [0.0, 2.5, 5.0, 7.5],
-                    gaps=[(1, 9.0, 12.0)])
+    grid = vineyard(
+        [(-1, -2.5), (24, -2.5), (24, 10), (-1, 10)],
+        0.0,
+        [0.0, 2.5, 5.0, 7.5],
+        gaps=[(1, 9.0, 12.0)],
+    )
     path = plan_coverage(grid, grid.inflated(0.3), 2.5)
     assert abs(path.theta_deg) < 1.0
     _check(grid, path)
@@ -62,8 +66,11 @@ def test_l_shaped_field():
     assert path.coverage_fraction > 0.95
     # The visiting order wastes no distance: no aux join longer than the field's width.
     v = path.vertices
-    aux = [np.linalg.norm(b - a) for (a, b), k in zip(zip(v[:-1], v[1:], strict=True),
-                                                      path.kinds, strict=True) if k == "aux"]
+    aux = [
+        np.linalg.norm(b - a)
+        for (a, b), k in zip(zip(v[:-1], v[1:], strict=True), path.kinds, strict=True)
+        if k == "aux"
+    ]
     assert sum(aux) < 3 * 2.5 * len(path.main_segments)
 
 

@@ -13,9 +13,10 @@ def _map(tmp_path, pixels, negate=0, origin=(0.0, 0.0, 0.0), res=0.5, ext="png",
     Image.fromarray(np.asarray(pixels, np.uint8), mode="L").save(img)
     y = tmp_path / "m.yaml"
     extra = "".join(f"{k}: {v}\n" for k, v in kw.items())
-    y.write_text(f"image: m.{ext}\nresolution: {res}\norigin: [{origin[0]}, {origin[1]}, "
-                 f"{origin[2]}]\nnegate: {negate}\noccupied_thresh: 0.65\nfree_thresh: 0.196\n"
-                 + extra)
+    y.write_text(
+        f"image: m.{ext}\nresolution: {res}\norigin: [{origin[0]}, {origin[1]}, "
+        f"{origin[2]}]\nnegate: {negate}\noccupied_thresh: 0.65\nfree_thresh: 0.196\n" + extra
+    )
     return y
 
 

@@ -1,0 +1,334 @@
+"""Geometric SE(3) tracking from raw vector measurements (paper Sec. 2.4.2, ERRATA 13-20).
+
+The controller never reads the attitude: its inputs are the measured body-frame directions
+b_i = R^T r_i (i = 1: "up", i = 2: the magnetic field), the gyro, position and velocity, and
+the reference. 3-vector algebra is written out on tuples: at this size it is ~10x faster than
+numpy, and this runs 500 times per simulated second.
+
+Choices where the paper is silent or misprinted (see README):
+- Eq. 23 with a = x_d'' (ERRATA 13) and the position feedback saturated (ERRATA 20).
+- Pointing (Eqs. 21-22): near the singular case s || b3d the projected pointing direction is
+  blended with a fixed horizontal fallback heading (ERRATA 14), continuously.
+- Omega_d, Omega_d' analytic from the reference's jerk and snap (ERRATA 18); the feedback's
+  own derivatives are left out (they are of the order of the mm errors).
+- Eq. 27 with the gain k_Omega (ERRATA 16) and Lee's transported rate error
+  e_Omega = Omega - E Omega_d, E = R^T R_d (ERRATA 15), where E comes from the measurements
+  alone by TRIAD (b_i = E b_id). Its feed-forward is E Omega_d' - Omega x E Omega_d, which at
+  E = I is Omega_d' + Omega_d x Omega (the printed e_Omega2 = Omega_d x Omega has the other sign).
+- Thrust f = F_d . (R e3) = |F_d| E_33 (ERRATA 17): the projection, from the measurements.
+- Measured vectors are used as they come (not re-normalised, ERRATA 19): their noise is part
+  of the paper's test; TRIAD normalises its own frame.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+
+def _dot(a, b):
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
+def _cross(a, b):
+    return (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
+
+
+def _add(a, b, k=1.0):
+    return (a[0] + k * b[0], a[1] + k * b[1], a[2] + k * b[2])
+
+
+def _scale(a, k):
+    return (a[0] * k, a[1] * k, a[2] * k)
+
+
+def _unit_derivs(w, w1, w2):
+    """u = w/|w| and its first two time derivatives from w, w', w''."""
+    n = math.sqrt(_dot(w, w))
+    u = _scale(w, 1.0 / n)
+    n1 = _dot(u, w1)
+    u1 = _scale(_add(w1, u, -n1), 1.0 / n)
+    n2 = _dot(u1, w1) + _dot(u, w2)
+    u2 = _scale(_add(_add(w2, u, -n2), u1, -2.0 * n1), 1.0 / n)
+    return u, u1, u2
+
+
+def _project_derivs(s, s1, s2, b, b1, b2):
+    """p = s - (s.b) b and two derivatives (b a unit vector)."""
+    c = _dot(s, b)
+    c1 = _dot(s1, b) + _dot(s, b1)
+    c2 = _dot(s2, b) + 2.0 * _dot(s1, b1) + _dot(s, b2)
+    p = _add(s, b, -c)
+    p1 = _add(_add(s1, b, -c1), b1, -c)
+    p2 = _add(_add(_add(s2, b, -c2), b1, -2.0 * c1), b2, -c)
+    return p, p1, p2
+
+
+def triad(v1, v2):
+    """Orthonormal frame (rows t1, t2, t3) from two non-collinear vectors, v1 exact in t1."""
+    n1 = math.sqrt(_dot(v1, v1))
+    t1 = _scale(v1, 1.0 / n1)
+    c = _cross(v1, v2)
+    t2 = _scale(c, 1.0 / math.sqrt(_dot(c, c)))
+    return t1, t2, _cross(t1, t2)
+
+
+def _frame_map(T, U, x):
+    """E x with E = T^T U for frames given as rows: E maps U's frame onto T's."""
+    a = (_dot(U[0], x), _dot(U[1], x), _dot(U[2], x))
+    return (
+        T[0][0] * a[0] + T[1][0] * a[1] + T[2][0] * a[2],
+        T[0][1] * a[0] + T[1][1] * a[1] + T[2][1] * a[2],
+        T[0][2] * a[0] + T[1][2] * a[1] + T[2][2] * a[2],
+    )
+
+
+@dataclass(frozen=True)
+class Gains:
+    mass: float
+    inertia: tuple  # (Jxx, Jyy, Jzz), kg m^2
+    gravity: float
+    k_x: float
+    k_v: float
+    rho: tuple  # (rho_1, rho_2)
+    k_omega: float
+    max_feedback: float  # N, saturation of -k_x e_x - k_v e_v (ERRATA 20)
+    r1: tuple  # inertial direction seen by sensor 1 (unit)
+    r2: tuple  # inertial direction seen by sensor 2 (unit)
+    pointing_target: tuple  # S_p, m
+    fallback_heading: tuple  # unit horizontal vector used near s || b3d (ERRATA 14)
+    singular_cone: float  # blend width on |s - (s.b3d) b3d|
+
+
+def desired_attitude(g: Gains, x, v, ref):
+    """Eqs. 21-26 and 31: b3d from the position loop, b2d from the pointing direction, and
+    Omega_d, Omega_d' (body frame of R_d). Returns (|F|, (b1d, b2d, b3d), Omega_d, dOmega_d)."""
+    xd, vd, ad, jd, sd = ref[0:3], ref[3:6], ref[6:9], ref[9:12], ref[12:15]
+    m = g.mass
+    fb = (
+        -g.k_x * (x[0] - xd[0]) - g.k_v * (v[0] - vd[0]),
+        -g.k_x * (x[1] - xd[1]) - g.k_v * (v[1] - vd[1]),
+        -g.k_x * (x[2] - xd[2]) - g.k_v * (v[2] - vd[2]),
+    )
+    nfb = math.sqrt(_dot(fb, fb))
+    if nfb > g.max_feedback:
+        fb = _scale(fb, g.max_feedback / nfb)
+    F = (fb[0] + m * ad[0], fb[1] + m * ad[1], fb[2] + m * (ad[2] + g.gravity))  # Eq. 23
+    F1 = _scale(jd, m)
+    F2 = _scale(sd, m)
+    b3, b31, b32 = _unit_derivs(F, F1, F2)
+    w = (g.pointing_target[0] - xd[0], g.pointing_target[1] - xd[1], g.pointing_target[2] - xd[2])
+    s, s1, s2 = _unit_derivs(w, _scale(vd, -1.0), _scale(ad, -1.0))  # Eq. 21
+    p, p1, p2 = _project_derivs(s, s1, s2, b3, b31, b32)  # Eq. 22 before normalising
+    r = math.sqrt(_dot(p, p))
+    delta = g.singular_cone
+    if r < delta:  # ERRATA 14: add mu(r) times the projected fallback heading
+        h = g.fallback_heading
+        q, q1, q2 = _project_derivs(h, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), b3, b31, b32)
+        a = 1.0 - r / delta
+        mu = delta * a**3
+        if r > 1e-12:
+            ph = _scale(p, 1.0 / r)
+            r1 = _dot(ph, p1)
+            ph1 = _scale(_add(p1, ph, -r1), 1.0 / r)
+            r2 = _dot(ph1, p1) + _dot(ph, p2)
+            mu_r, mu_rr = -3.0 * a * a, 6.0 * a / delta
+            mu1 = mu_r * r1
+            mu2 = mu_rr * r1 * r1 + mu_r * r2
+        else:
+            mu1 = mu2 = 0.0
+        p2 = _add(_add(_add(p2, q, mu2), q1, 2.0 * mu1), q2, mu)
+        p1 = _add(_add(p1, q, mu1), q1, mu)
+        p = _add(p, q, mu)
+    b2, b21, b22 = _unit_derivs(p, p1, p2)
+    b1 = _cross(b2, b3)  # Eq. 26
+    b11 = _add(_cross(b21, b3), _cross(b2, b31))
+    b12 = _add(_add(_cross(b22, b3), _cross(b21, b31), 2.0), _cross(b2, b32))
+    # Eq. 31, Omega_d = vex(R_d^T R_d'), and its derivative vex(skew(R_d^T R_d'')).
+    Wd = (
+        0.5 * (_dot(b3, b21) - _dot(b2, b31)),
+        0.5 * (_dot(b1, b31) - _dot(b3, b11)),
+        0.5 * (_dot(b2, b11) - _dot(b1, b21)),
+    )
+    dWd = (
+        0.5 * (_dot(b3, b22) - _dot(b2, b32)),
+        0.5 * (_dot(b1, b32) - _dot(b3, b12)),
+        0.5 * (_dot(b2, b12) - _dot(b1, b22)),
+    )
+    return math.sqrt(_dot(F, F)), (b1, b2, b3), Wd, dWd
+
+
+def control_law(g: Gains, bm1, bm2, omega, x, v, ref):
+    """Eqs. 27-31 with ERRATA 15-17: (f, tau, b2d, b3d) from measurements and the reference."""
+    fmag, (b1, b2, b3), Wd, dWd = desired_attitude(g, x, v, ref)
+    r1, r2 = g.r1, g.r2
+    # b_id = R_d^T r_i: the directions as the desired body frame would see them.
+    bd1 = (_dot(b1, r1), _dot(b2, r1), _dot(b3, r1))
+    bd2 = (_dot(b1, r2), _dot(b2, r2), _dot(b3, r2))
+    rho1, rho2 = g.rho
+    z = _add(_scale(_cross(bd1, bm1), rho1), _scale(_cross(bd2, bm2), rho2))  # Eq. 28
+    T = triad(bm1, bm2)
+    U = triad(bd1, bd2)
+    EWd = _frame_map(T, U, Wd)
+    EdWd = _frame_map(T, U, dWd)
+    e3E = _frame_map(T, U, (0.0, 0.0, 1.0))
+    f = fmag * e3E[2]  # ERRATA 17: F_d . R e3 = |F_d| (E^T e3)_3 = |F_d| (E e3)_3
+    eW = _add(omega, EWd, -1.0)
+    Jx, Jy, Jz = g.inertia
+    JW = (Jx * omega[0], Jy * omega[1], Jz * omega[2])
+    acc = _add(_add(_add(EdWd, _cross(omega, EWd), -1.0), z), eW, -g.k_omega)
+    gyro = _cross(omega, JW)
+    tau = (gyro[0] + Jx * acc[0], gyro[1] + Jy * acc[1], gyro[2] + Jz * acc[2])  # Eq. 27
+    return f, tau, b2, b3
+
+
+def _rotate_inv(q, v):
+    """R(q)^T v for a unit quaternion q = (w, x, y, z)."""
+    w = q[0]
+    u = (-q[1], -q[2], -q[3])
+    t = _scale(_cross(u, v), 2.0)
+    return _add(_add(v, t, w), _cross(u, t))
+
+
+def mahony_step(g: Gains, k_p, k_rate, dt, q, W, bm1, bm2, omega_m, tau):
+    """Our improvement: one step of a complementary attitude filter on the raw vectors.
+
+    R_hat follows the rate estimate corrected by the measured vectors (Mahony et al. 2008):
+    R_hat' = R_hat [Omega_hat + k_p sum_i w_i b_i x b_hat_i]x, b_hat_i = R_hat^T r_i; the rate
+    is a model-based observer driven by the commanded torque,
+    Omega_hat' = J^-1 (tau - Omega_hat x J Omega_hat) + k_rate (Omega_m - Omega_hat).
+    Returns the new (q, Omega_hat) and the filtered vectors b_hat_1, b_hat_2, which feed the
+    unchanged control law."""
+    bh1, bh2 = _rotate_inv(q, g.r1), _rotate_inv(q, g.r2)
+    rho1, rho2 = g.rho
+    s = rho1 + rho2
+    corr = _add(_scale(_cross(bm1, bh1), rho1 / s), _scale(_cross(bm2, bh2), rho2 / s))
+    Jx, Jy, Jz = g.inertia
+    gyro = _cross(W, (Jx * W[0], Jy * W[1], Jz * W[2]))
+    W = (
+        W[0] + dt * ((tau[0] - gyro[0]) / Jx + k_rate * (omega_m[0] - W[0])),
+        W[1] + dt * ((tau[1] - gyro[1]) / Jy + k_rate * (omega_m[1] - W[1])),
+        W[2] + dt * ((tau[2] - gyro[2]) / Jz + k_rate * (omega_m[2] - W[2])),
+    )
+    rate = _add(W, corr, k_p)
+    speed = math.sqrt(_dot(rate, rate))
+    w, x, y, z = q
+    if speed > 1e-15:
+        half = 0.5 * speed * dt
+        k = math.sin(half) / speed
+        a, b, c, d = math.cos(half), rate[0] * k, rate[1] * k, rate[2] * k
+        w, x, y, z = (
+            w * a - x * b - y * c - z * d,
+            w * b + x * a + y * d - z * c,
+            w * c - x * d + y * a + z * b,
+            w * d + x * c - y * b + z * a,
+        )
+        n = math.sqrt(w * w + x * x + y * y + z * z)
+        q = (w / n, x / n, y / n, z / n)
+    return q, W, _rotate_inv(q, g.r1), _rotate_inv(q, g.r2)
+
+
+def make_gains(mission, pointing_target, fallback_heading) -> Gains:
+    v, c, s = mission.vehicle, mission.controller, mission.sensors
+
+    def unit(a):
+        a = tuple(float(x) for x in a)
+        n = math.sqrt(_dot(a, a))
+        return tuple(x / n for x in a)
+
+    return Gains(
+        mass=v.mass_kg,
+        inertia=tuple(v.inertia_kg_m2),
+        gravity=v.gravity_m_s2,
+        k_x=c.k_x,
+        k_v=c.k_v,
+        rho=tuple(c.rho),
+        k_omega=c.k_omega,
+        max_feedback=c.max_position_feedback_n,
+        r1=unit(s.gravity_direction),
+        r2=unit(s.magnetic_direction),
+        pointing_target=tuple(float(x) for x in pointing_target),
+        fallback_heading=unit(fallback_heading),
+        singular_cone=c.singular_cone,
+    )
+
+
+def _make_system():
+    from pydrake.systems.framework import BasicVector, LeafSystem
+
+    class GeometricController(LeafSystem):
+        """Discrete-time (zero-order hold) vector-measurement SE(3) controller.
+
+        Inputs: `imu` (9): measured b_1, b_2 (body frame, unitless) and gyro (rad/s, body);
+        `position_velocity` (6): measured position (m) and velocity (m/s), map frame;
+        `reference` (15): position, velocity, acceleration, jerk, snap (m, s), map frame.
+        No input carries the attitude. Outputs: `command` (4): thrust f (N) and torque tau
+        (N m, body frame); `pointing` (6): commanded pointing direction b2d and thrust
+        direction b3d (unit, map frame). Period: 1 / sensors.rate_hz."""
+
+        def __init__(self, gains: Gains, period, use_filter, k_p, k_rate):
+            super().__init__()
+            self.set_name("controller")
+            self.gains, self.period = gains, period
+            self.use_filter, self.k_p, self.k_rate = use_filter, k_p, k_rate
+            self._imu = self.DeclareVectorInputPort("imu", 9)
+            self._pv = self.DeclareVectorInputPort("position_velocity", 6)
+            self._ref = self.DeclareVectorInputPort("reference", 15)
+            x0 = np.zeros(17)
+            x0[0] = gains.mass * gains.gravity
+            x0[13] = 1.0
+            self._xd = self.DeclareDiscreteState(x0)
+            self.DeclarePeriodicDiscreteUpdateEvent(period, 0.0, self._update)
+            self.DeclareStateOutputPort("state", self._xd)
+            self.DeclareVectorOutputPort(
+                "command", 4, self._command, {self.discrete_state_ticket(self._xd)}
+            )
+            self.DeclareVectorOutputPort(
+                "pointing", 6, self._pointing, {self.discrete_state_ticket(self._xd)}
+            )
+
+        def _update(self, context, state):
+            old = context.get_discrete_state(self._xd).get_value()
+            m = self._imu.Eval(context)
+            pv = self._pv.Eval(context)
+            ref = self._ref.Eval(context)
+            bm1, bm2, om = (m[0], m[1], m[2]), (m[3], m[4], m[5]), (m[6], m[7], m[8])
+            new = state.get_mutable_vector(self._xd).get_mutable_value()
+            if self.use_filter:
+                q, W, bm1, bm2 = mahony_step(
+                    self.gains,
+                    self.k_p,
+                    self.k_rate,
+                    self.period,
+                    (old[13], old[14], old[15], old[16]),
+                    (old[10], old[11], old[12]),
+                    bm1,
+                    bm2,
+                    om,
+                    (old[1], old[2], old[3]),
+                )
+                om = W
+                new[10:13] = W
+                new[13:17] = q
+            f, tau, b2d, b3d = control_law(
+                self.gains, bm1, bm2, om, (pv[0], pv[1], pv[2]), (pv[3], pv[4], pv[5]), ref
+            )
+            new[0] = f
+            new[1:4] = tau
+            new[4:7] = b2d
+            new[7:10] = b3d
+
+        def _command(self, context, output: BasicVector):
+            output.SetFromVector(context.get_discrete_state(self._xd).get_value()[:4])
+
+        def _pointing(self, context, output: BasicVector):
+            output.SetFromVector(context.get_discrete_state(self._xd).get_value()[4:10])
+
+    return GeometricController
+
+
+def GeometricController(gains, period, use_filter, k_p, k_rate):  # noqa: N802
+    """Factory for the Drake system (pydrake imported lazily: the math above needs none)."""
+    return _make_system()(gains, period, use_filter, k_p, k_rate)

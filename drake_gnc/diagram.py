@@ -1,0 +1,211 @@
+"""The closed loop as one Drake diagram (stages 4-7), and its simulation.
+
+reference (C++ TrajectorySource) -> [replanner] -> controller (Python, 500 Hz, ZOH)
+-> mixer (C++ MatrixGain) -> propellers (C++) -> plant (C++ MultibodyPlant) -> IMU (Python,
+noise from a C++ RandomSource) and position/velocity sensor (C++ MatrixGain) -> controller.
+
+Integrator: fixed-step second-order Runge-Kutta at the controller's period (2 ms). The input is
+held between controller samples, so the step cannot usefully exceed it; at that step RK2's
+error on this smooth flight is far below the mm-level tracking error, it keeps the quaternion
+close to unit norm (MultibodyPlant normalises it when it evaluates poses), and it needs two
+derivative evaluations per step where error-controlled RK3 needs three and would be held at
+the same 2 ms by the discrete events anyway.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+from pydrake.common import RandomDistribution, RandomGenerator
+from pydrake.common.eigen_geometry import Quaternion
+from pydrake.systems.analysis import ResetIntegratorFromFlags, Simulator
+from pydrake.systems.framework import DiagramBuilder
+from pydrake.systems.primitives import (
+    Adder,
+    MatrixGain,
+    RandomSource,
+    VectorLogSink,
+)
+
+from drake_gnc.controller import GeometricController, make_gains
+from drake_gnc.errors import FlightError
+from drake_gnc.plant import add_quadrotor
+from drake_gnc.riccati import make_reference_source
+from drake_gnc.sensors import Imu
+
+
+@dataclass
+class ClosedLoop:
+    diagram: object
+    plant: object
+    scene_graph: object
+    controller: object
+    imu: object
+    loggers: dict
+    period: float
+    t_final: float
+    x0: np.ndarray  # initial position
+
+
+def fallback_heading(plan):
+    """ERRATA 14: the horizontal direction across the main lines (the pointing direction's
+    stand-in where it is parallel to b3d)."""
+    t = plan.path.theta_rad
+    return (-np.sin(t), np.cos(t), 0.0)
+
+
+def build_closed_loop(plan, use_filter=None, trajectory=None):
+    """The diagram for `plan` (a planning.Plan); `trajectory` overrides the reference."""
+    mission = plan.mission
+    sens, ctrl = mission.sensors, mission.controller
+    period = 1.0 / sens.rate_hz
+    use_filter = (ctrl.attitude_filter == "mahony") if use_filter is None else use_filter
+    traj = plan.trajectory if trajectory is None else trajectory
+    b = DiagramBuilder()
+    plant, scene_graph, mixer = add_quadrotor(b, mission.vehicle)
+    ref = b.AddSystem(make_reference_source(traj))
+    gains = make_gains(mission, plan.pointing_target(), fallback_heading(plan))
+    controller = b.AddSystem(
+        GeometricController(gains, period, use_filter, ctrl.filter_k_p, ctrl.filter_k_rate)
+    )
+    imu = b.AddSystem(Imu(sens))
+    noise = b.AddSystem(RandomSource(RandomDistribution.kGaussian, 9, period))
+    noise.set_name("imu_noise")
+    b.Connect(noise.get_output_port(), imu.GetInputPort("noise"))
+    b.Connect(plant.get_state_output_port(), imu.GetInputPort("plant_state"))
+    # Position/velocity sensor: select p and v from the plant state (+ optional noise).
+    sel = np.zeros((6, 13))
+    sel[0:3, 4:7] = np.eye(3)
+    sel[3:6, 10:13] = np.eye(3)
+    pv = b.AddSystem(MatrixGain(sel))
+    pv.set_name("position_velocity_sensor")
+    b.Connect(plant.get_state_output_port(), pv.get_input_port())
+    pv_out = pv.get_output_port()
+    if sens.position_noise_std_m > 0 or sens.velocity_noise_std_m_s > 0:
+        pv_noise = b.AddSystem(RandomSource(RandomDistribution.kGaussian, 6, period))
+        pv_noise.set_name("position_velocity_noise")
+        scale = b.AddSystem(
+            MatrixGain(np.diag([sens.position_noise_std_m] * 3 + [sens.velocity_noise_std_m_s] * 3))
+        )
+        add = b.AddSystem(Adder(2, 6))
+        b.Connect(pv_noise.get_output_port(), scale.get_input_port())
+        b.Connect(scale.get_output_port(), add.get_input_port(1))
+        b.Connect(pv_out, add.get_input_port(0))
+        pv_out = add.get_output_port()
+    b.Connect(pv_out, controller.GetInputPort("position_velocity"))
+    b.Connect(imu.get_output_port(), controller.GetInputPort("imu"))
+    b.Connect(ref.get_output_port(), controller.GetInputPort("reference"))
+    b.Connect(controller.GetOutputPort("command"), mixer.get_input_port())
+    loggers = {}
+    for name, port in (
+        ("state", plant.get_state_output_port()),
+        ("reference", ref.get_output_port()),
+        ("command", controller.GetOutputPort("command")),
+        ("pointing", controller.GetOutputPort("pointing")),
+        ("imu", imu.get_output_port()),
+    ):
+        log = b.AddSystem(VectorLogSink(port.size(), period))
+        log.set_name(f"log_{name}")
+        b.Connect(port, log.get_input_port())
+        loggers[name] = log
+    diagram = b.Build()
+    diagram.set_name("vineyard_flight")
+    return ClosedLoop(
+        diagram,
+        plant,
+        scene_graph,
+        controller,
+        imu,
+        loggers,
+        period,
+        traj.t_final,
+        traj.state([traj.t0])[0, :3],
+    )
+
+
+def simulate(
+    loop: ClosedLoop,
+    seed=0,
+    t_final=None,
+    initial_rotation=None,
+    initial_position=None,
+    progress=None,
+    divergence_m=2.0,
+):
+    """Simulate from rest at the first way-point (Eq. 45); returns (log dict, wall time s).
+
+    Stops with FlightError on NaN, divergence (position error over `divergence_m`) or a
+    thrust beyond the airframe's limit."""
+    diagram = loop.diagram
+    sim = Simulator(diagram)
+    ctx = sim.get_mutable_context()
+    diagram.SetRandomContext(ctx, RandomGenerator(int(seed)))
+    pctx = loop.plant.GetMyMutableContextFromRoot(ctx)
+    q = np.zeros(7)
+    quat = Quaternion(np.asarray(initial_rotation)) if initial_rotation is not None else None
+    q[:4] = quat.wxyz() if quat is not None else [1.0, 0.0, 0.0, 0.0]
+    q[4:] = loop.x0 if initial_position is None else initial_position
+    loop.plant.SetPositions(pctx, q)
+    loop.plant.SetVelocities(pctx, np.zeros(6))
+    ResetIntegratorFromFlags(sim, "runge_kutta2", loop.period)
+    sim.get_mutable_integrator().set_fixed_step_mode(True)
+    sim.Initialize()
+    t_end = loop.t_final if t_final is None else t_final
+    wall0 = time.perf_counter()
+    chunk = 1.0
+    t = 0.0
+    while t < t_end - 1e-12:
+        t = min(t + chunk, t_end)
+        sim.AdvanceTo(t)
+        x = loop.plant.GetPositionsAndVelocities(pctx)
+        if not np.all(np.isfinite(x)):
+            raise FlightError(f"NaN in the vehicle state at t = {t:.2f} s")
+        ref = loop.loggers["reference"].FindLog(ctx).data()
+        if ref.shape[1]:
+            err = np.linalg.norm(x[4:7] - ref[:3, -1])
+            if err > divergence_m:
+                raise FlightError(f"diverged: position error {err:.2f} m at t = {t:.2f} s")
+        if progress:
+            progress(t, t_end, time.perf_counter() - wall0)
+    wall = time.perf_counter() - wall0
+    return collect_log(loop, ctx), wall
+
+
+def collect_log(loop: ClosedLoop, ctx):
+    logs = {k: v.FindLog(ctx) for k, v in loop.loggers.items()}
+    t = logs["state"].sample_times()
+    X = logs["state"].data().T
+    n = len(t)
+    quat = X[:, :4] / np.linalg.norm(X[:, :4], axis=1, keepdims=True)
+    R = np.array([Quaternion(qq).rotation() for qq in quat])
+    out = {
+        "t": t,
+        "position": X[:, 4:7],
+        "velocity": X[:, 10:13],
+        "quaternion_wxyz": quat,
+        "attitude": R,
+        "angular_velocity_world": X[:, 7:10],
+        "b2": R[:, :, 1],
+        "b3": R[:, :, 2],
+    }
+    ref = logs["reference"].data().T[:n]
+    cmd = logs["command"].data().T[:n]
+    pnt = logs["pointing"].data().T[:n]
+    imu = logs["imu"].data().T[:n]
+    out.update(
+        {
+            "reference_position": ref[:, :3],
+            "reference_velocity": ref[:, 3:6],
+            "reference_acceleration": ref[:, 6:9],
+            "thrust": cmd[:, 0],
+            "torque": cmd[:, 1:4],
+            "pointing_command": pnt[:, :3],
+            "thrust_direction_command": pnt[:, 3:6],
+            "measured_b1": imu[:, 0:3],
+            "measured_b2": imu[:, 3:6],
+            "measured_gyro": imu[:, 6:9],
+        }
+    )
+    return out

@@ -1,0 +1,83 @@
+"""The quadrotor (paper Eq. 20) as Drake C++ systems: a MultibodyPlant rigid body driven by
+four Drake `Propeller`s through a `MatrixGain` mixer, so the plant's hot path has no Python.
+
+Input of the mixer: [f (N), tau (N m, body frame)]. Plant state (13): quaternion
+(w, x, y, z) of R (body to map), position (m), angular velocity in the map frame (rad/s),
+velocity (m/s). The body is registered with the SceneGraph for visualisation.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from pydrake.geometry import Box, Cylinder, Sphere
+from pydrake.math import RigidTransform, RotationMatrix
+from pydrake.multibody.plant import AddMultibodyPlantSceneGraph, Propeller, PropellerInfo
+from pydrake.multibody.tree import SpatialInertia, UnitInertia
+from pydrake.systems.primitives import MatrixGain
+
+BODY = "quadrotor"
+
+
+def allocation_matrix(arm, moment_ratio):
+    """[f, tau_x, tau_y, tau_z] = M @ rotor thrusts, rotors on +x, +y, -x, -y ("+" frame)."""
+    M = np.zeros((4, 4))
+    for k, (x, y, spin) in enumerate(_rotors(arm)):
+        M[:, k] = [1.0, y, -x, spin * moment_ratio]
+    return M
+
+
+def _rotors(arm):
+    return [(arm, 0.0, 1.0), (0.0, arm, -1.0), (-arm, 0.0, 1.0), (0.0, -arm, -1.0)]
+
+
+def add_quadrotor(builder, vehicle):
+    """Add plant, scene graph, propellers and mixer; returns (plant, scene_graph, mixer)."""
+    plant, scene_graph = AddMultibodyPlantSceneGraph(builder, 0.0)
+    m = vehicle.mass_kg
+    J = np.array(vehicle.inertia_kg_m2)
+    body = plant.AddRigidBody(BODY, SpatialInertia(m, np.zeros(3), UnitInertia(*(J / m))))
+    _register_shape(plant, body, vehicle.arm_length_m)
+    plant.mutable_gravity_field().set_gravity_vector([0.0, 0.0, -vehicle.gravity_m_s2])
+    plant.Finalize()
+    plant.set_name("plant")
+    props = builder.AddSystem(
+        Propeller(
+            [
+                PropellerInfo(
+                    body.index(), RigidTransform([x, y, 0.0]), 1.0, spin * vehicle.moment_ratio_m
+                )
+                for x, y, spin in _rotors(vehicle.arm_length_m)
+            ]
+        )
+    )
+    props.set_name("propellers")
+    builder.Connect(
+        props.get_spatial_forces_output_port(), plant.get_applied_spatial_force_input_port()
+    )
+    builder.Connect(plant.get_body_poses_output_port(), props.get_body_poses_input_port())
+    mixer = builder.AddSystem(
+        MatrixGain(np.linalg.inv(allocation_matrix(vehicle.arm_length_m, vehicle.moment_ratio_m)))
+    )
+    mixer.set_name("mixer")
+    builder.Connect(mixer.get_output_port(), props.get_command_input_port())
+    return plant, scene_graph, mixer
+
+
+def _register_shape(plant, body, arm):
+    """A quadrotor from primitives: a hub, two crossed arms, four rotor discs, a nose."""
+    grey, dark, red = [0.3, 0.3, 0.35, 1.0], [0.1, 0.1, 0.1, 1.0], [0.9, 0.1, 0.1, 1.0]
+    plant.RegisterVisualGeometry(body, RigidTransform(), Box(0.18, 0.18, 0.08), "hub", grey)
+    plant.RegisterVisualGeometry(body, RigidTransform(), Box(2 * arm, 0.03, 0.02), "arm_x", dark)
+    plant.RegisterVisualGeometry(body, RigidTransform(), Box(0.03, 2 * arm, 0.02), "arm_y", dark)
+    for k, (x, y, _) in enumerate(_rotors(arm)):
+        plant.RegisterVisualGeometry(
+            body,
+            RigidTransform([x, y, 0.03]),
+            Cylinder(0.12, 0.01),
+            f"rotor_{k}",
+            [0.2, 0.4, 0.9, 0.6],
+        )
+    # b2 is the pointing axis: mark it with a red nose.
+    plant.RegisterVisualGeometry(
+        body, RigidTransform(RotationMatrix(), [0.0, 0.12, 0.0]), Sphere(0.04), "nose_b2", red
+    )

@@ -1,0 +1,79 @@
+"""Sensors (paper Sec. 3.4): the IMU's vector measurements and gyro, position/velocity.
+
+`imu_measurement` is the math; `Imu` its Drake wrapper. Noise comes from a Drake
+`RandomSource` (N(0, 1), held for one sample period) scaled here, so a seed fixes the flight.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from pydrake.systems.framework import BasicVector, LeafSystem
+
+
+def imu_measurement(q, omega_world, r1, r2, sigma_vec, sigma_gyro, noise):
+    """b_i = R^T r_i + noise (Eq. 28's b_i, ERRATA 19), Omega = R^T omega_W + noise.
+    q = (w, x, y, z) of R (body to map). Returns 9 numbers: b_1, b_2, Omega (body frame)."""
+    w, x, y, z = q
+    u = (-x, -y, -z)
+    out = []
+    for v in (r1, r2, omega_world):
+        t = (
+            2 * (u[1] * v[2] - u[2] * v[1]),
+            2 * (u[2] * v[0] - u[0] * v[2]),
+            2 * (u[0] * v[1] - u[1] * v[0]),
+        )
+        out += [
+            v[0] + w * t[0] + u[1] * t[2] - u[2] * t[1],
+            v[1] + w * t[1] + u[2] * t[0] - u[0] * t[2],
+            v[2] + w * t[2] + u[0] * t[1] - u[1] * t[0],
+        ]
+    for k in range(6):
+        out[k] += sigma_vec * noise[k]
+    for k in range(6, 9):
+        out[k] += sigma_gyro * noise[k]
+    return out
+
+
+class Imu(LeafSystem):
+    """Noisy IMU vector measurements.
+
+    Input `plant_state` (13): quaternion (w, x, y, z) of body to map, position (m), angular
+    velocity in the map frame (rad/s), velocity (m/s). Input `noise` (9): N(0, 1) samples held
+    per IMU period. Output `measurement` (9): b_1 = R^T r_1 (r_1 "up"), b_2 = R^T r_2 (magnetic
+    direction), both unitless body-frame vectors, and the gyro Omega (rad/s, body frame)."""
+
+    def __init__(self, sensors):
+        super().__init__()
+        self.set_name("imu")
+        self._r1 = tuple(
+            np.array(sensors.gravity_direction) / np.linalg.norm(sensors.gravity_direction)
+        )
+        self._r2 = tuple(
+            np.array(sensors.magnetic_direction) / np.linalg.norm(sensors.magnetic_direction)
+        )
+        self._sv = math.sqrt(sensors.vector_noise_variance)
+        self._sg = math.sqrt(sensors.gyro_noise_variance)
+        self._state = self.DeclareVectorInputPort("plant_state", 13)
+        self._noise = self.DeclareVectorInputPort("noise", 9)
+        self.DeclareVectorOutputPort("measurement", 9, self._calc)
+
+    @property
+    def directions(self):
+        return self._r1, self._r2
+
+    def _calc(self, context, output: BasicVector):
+        s = self._state.Eval(context)
+        n = self._noise.Eval(context)
+        output.SetFromVector(
+            imu_measurement(
+                (s[0], s[1], s[2], s[3]),
+                (s[7], s[8], s[9]),
+                self._r1,
+                self._r2,
+                self._sv,
+                self._sg,
+                n,
+            )
+        )
