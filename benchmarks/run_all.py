@@ -17,6 +17,7 @@ from drake_gnc.riccati import default_weights, solve_min_snap  # noqa: E402
 from drake_gnc.terrain import OccupancyGrid  # noqa: E402
 
 RES = 0.1
+AREAS_HA = (1, 10, 100)
 
 
 def field(area_ha, shape):
@@ -49,13 +50,13 @@ def field(area_ha, shape):
     return OccupancyGrid(free, RES, lo)
 
 
-def bench_coverage():
+def bench_coverage(areas_ha=AREAS_HA):
     print("\nISOA coverage planner (0.1 m cells)")
     print(
         f"{'field':>14} {'cells':>12} {'time s':>8} {'peak MB':>8} {'us/cell':>8} "
         f"{'theta':>7} {'segments':>8} {'coverage':>8}"
     )
-    for ha in (1, 10, 100):
+    for ha in areas_ha:
         for shape in ("square", "hexagon"):
             grid = field(ha, shape)
             tracemalloc.start()
@@ -69,7 +70,8 @@ def bench_coverage():
             print(
                 f"{f'{ha} ha {shape}':>14} {n:>12,d} {dt:>8.2f} {peak:>8.0f} "
                 f"{1e6 * dt / n:>8.3f} {path.theta_deg:>7.2f} {path.n_main_segments:>8d} "
-                f"{path.coverage_fraction:>8.3f}"
+                f"{path.coverage_fraction:>8.3f}",
+                flush=True,
             )
 
 
@@ -97,15 +99,8 @@ def _timed(f):
 
 
 if __name__ == "__main__":
-    which = sys.argv[1:] or ["riccati", "coverage", "flight"]
+    which = sys.argv[1:] or ["riccati", "coverage"]
     if "riccati" in which:
         bench_riccati()
     if "coverage" in which:
         bench_coverage()
-    if "flight" in which:
-        try:
-            from benchmarks_flight import bench_flight
-        except ImportError:
-            bench_flight = None
-        if bench_flight:
-            bench_flight()
