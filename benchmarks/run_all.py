@@ -59,11 +59,12 @@ def bench_coverage(areas_ha=AREAS_HA):
     for ha in areas_ha:
         for shape in ("square", "hexagon"):
             grid = field(ha, shape)
-            tracemalloc.start()
             t0 = time.perf_counter()
-            inflated = grid.inflated(0.3)
-            path = plan_coverage(grid, inflated, 2.5)
+            path = plan_coverage(grid, grid.inflated(0.3), 2.5)
             dt = time.perf_counter() - t0
+            # Memory in a second run: tracemalloc's bookkeeping would distort the time.
+            tracemalloc.start()
+            plan_coverage(grid, grid.inflated(0.3), 2.5)
             peak = tracemalloc.get_traced_memory()[1] / 1e6
             tracemalloc.stop()
             n = grid.free.size

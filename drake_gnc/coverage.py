@@ -3,7 +3,10 @@
 A beam of parallel main lines `swath_width` apart at orientation theta, cut by the inflated
 obstacles into main segments, joined by auxiliary segments into one boustrophedon path.
 Beyond the original (ISOA.md, "weak points"):
-- theta is refined coarse to fine; the objective is the estimated path length *plus* a penalty
+- theta is refined coarse to fine from seeds: a 10-degree grid and the row direction read off
+  the map's 2D spectrum (rows `swath_width` apart make a peak at spatial frequency
+  1/swath_width normal to them), because on a large field the objective's basin around the
+  row direction is narrower than any affordable grid (about swath / field length); the objective is the estimated path length *plus* a penalty
   on free cells the beam leaves uncovered, so lines on the vine rows never win;
 - the beam's offset is searched: it starts at the phase of the free corridors (the first
   Fourier coefficient of the free cells' cross-track position, period `swath_width`) and is
@@ -81,13 +84,9 @@ class _Beam:
         Y = self.s[:, None] * n[1] + self.u[None, :] * d[1]
         self.free = p.inflated.is_free(X, Y)  # (lines, samples)
         self.d, self.n = d, n
-        # Free samples with an inflated obstacle within _SIDE_REACH of the line, either side:
-        # lines off the corridors' centres (or crossing them at an angle) pay for it.
-        m = _SIDE_REACH * w
-        self.near = self.free & ~(
-            p.inflated.is_free(X + m * n[0], Y + m * n[1])
-            & p.inflated.is_free(X - m * n[0], Y - m * n[1])
-        )
+        # Free samples with an inflated obstacle within _SIDE_REACH swaths: lines off the
+        # corridors' centres (or crossing them at an angle) pay for it.
+        self.near = self.free & ~p.deep.is_free(X, Y)
         self.segments = self._cut(p.min_segment)
 
     def _cut(self, min_len):
@@ -141,19 +140,11 @@ class ISOAPlanner:
     def __init__(self, grid: OccupancyGrid, inflated: OccupancyGrid, swath_width_m: float):
         self.grid, self.inflated, self.swath = grid, inflated, float(swath_width_m)
         self.min_segment = max(2 * grid.resolution, 0.2 * self.swath)
-        i, j = np.nonzero(grid.free)
-        x, y = grid.cell_centres(i, j)
-        self.free_xy = np.column_stack([x, y])
-        self.free_area = len(x) * grid.resolution**2
-        rng = np.random.default_rng(0)  # fixed: planning is deterministic
-        pick = rng.choice(len(x), min(len(x), _OBJECTIVE_CELLS), replace=False)
-        self.sample_xy = self.free_xy[np.sort(pick)]
-        fi, fj = np.nonzero(inflated.free)
-        if len(fi) == 0:
+        self.deep = inflated.inflated(_SIDE_REACH * self.swath)
+        self.sample_xy, self.free_area = grid.sample_free(_OBJECTIVE_CELLS, seed=0)
+        self.inflated_xy, inflated_area = inflated.sample_free(_OBJECTIVE_CELLS, seed=1)
+        if inflated_area == 0:
             raise ValueError("no free cell left after inflating the obstacles")
-        fx, fy = inflated.cell_centres(fi, fj)
-        pick = rng.choice(len(fx), min(len(fx), _OBJECTIVE_CELLS), replace=False)
-        self.inflated_xy = np.column_stack([fx[pick], fy[pick]])
         x0, x1, y0, y1 = grid.extent
         self.corners = np.array([[x0, y0], [x1, y0], [x0, y1], [x1, y1]])
 
@@ -185,10 +176,38 @@ class ISOAPlanner:
                 step *= 0.5
         return beam
 
+    def spectral_theta(self):
+        """Row direction from the peak of the occupancy's 2D spectrum near |k| = 1/swath.
+
+        The map is block-averaged to cells of about swath/5 (it keeps the row frequency well
+        below Nyquist and bounds the FFT's size) and zero-padded for a finer angle."""
+        g = self.inflated
+        f = max(1, int(self.swath / 5 / g.resolution))
+        h, w = (np.array(g.shape) // f) * f
+        if min(h, w) < 2 * f:
+            return None
+        occ = (~g.free[:h, :w]).reshape(h // f, f, w // f, f).mean(axis=(1, 3), dtype=np.float32)
+        occ -= occ.mean()
+        n_fft = int(min(4096, max(512, 2 ** np.ceil(np.log2(2 * max(occ.shape))))))
+        spec = np.abs(np.fft.rfft2(occ, s=(n_fft, n_fft)))
+        cell = f * g.resolution
+        ky = np.fft.fftfreq(n_fft, cell)[:, None]
+        kx = np.fft.rfftfreq(n_fft, cell)[None, :]
+        k = np.hypot(kx, ky)
+        ring = np.abs(k * self.swath - 1.0) < 0.25
+        if not ring.any():
+            return None
+        i, j = np.unravel_index(np.argmax(np.where(ring, spec, -1.0)), spec.shape)
+        normal = np.arctan2(ky[i, 0], kx[0, j])
+        return float(normal % np.pi - np.pi / 2)  # the lines run normal to the peak
+
     def search(self):
         """Coarse-to-fine orientation search over [-90, 90) degrees, then the offset."""
-        coarse = np.radians(np.arange(-90.0, 90.0, 10.0))
-        scored = [(self.beam_at(t)[0], t) for t in coarse]
+        seeds = list(np.radians(np.arange(-90.0, 90.0, 10.0)))
+        spectral = self.spectral_theta()
+        if spectral is not None:
+            seeds.append(spectral)
+        scored = [(self.beam_at(t)[0], t) for t in seeds]
         c, theta = min(scored)
         step = np.radians(5.0)
         while step > np.radians(0.05):
@@ -376,13 +395,9 @@ def _shortcut(grid, pts):
 
 def coverage_fraction(grid: OccupancyGrid, path_xy, swath_width_m) -> float:
     """Share of the map's free cells within swath/2 of the polyline (sampled on big maps)."""
-    i, j = np.nonzero(grid.free)
-    if len(i) > _COVERAGE_CELLS:
-        pick = np.random.default_rng(1).choice(len(i), _COVERAGE_CELLS, replace=False)
-        i, j = i[pick], j[pick]
-    x, y = grid.cell_centres(i, j)
+    xy, _ = grid.sample_free(_COVERAGE_CELLS, seed=2)
     pts = _densify(np.asarray(path_xy)[:, :2], grid.resolution)
-    d, _ = cKDTree(pts).query(np.column_stack([x, y]), distance_upper_bound=swath_width_m)
+    d, _ = cKDTree(pts).query(xy, distance_upper_bound=swath_width_m)
     return float(np.mean(d <= 0.5 * swath_width_m + 0.5 * grid.resolution))
 
 

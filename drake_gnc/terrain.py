@@ -9,7 +9,7 @@ column j (x grows with j); cell centres at origin + (j + 1/2, i + 1/2) * resolut
 from __future__ import annotations
 
 import warnings
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -25,6 +25,7 @@ class OccupancyGrid:
     free: np.ndarray  # bool (rows, cols): True where the cell is known free (paper's M_ij = 1)
     resolution: float  # m per cell
     origin: np.ndarray  # (x, y) of the lower-left corner of the lower-left cell, m
+    _padded: np.ndarray | None = field(default=None, init=False, repr=False, compare=False)
 
     @property
     def shape(self):
@@ -51,12 +52,32 @@ class OccupancyGrid:
 
     def is_free(self, x, y):
         """True where (x, y) is inside the map and in a free cell (outside counts occupied)."""
-        i, j = self.to_cell(x, y)
+        # Hot in the planner: index a grid padded with one occupied cell on every side, with
+        # coordinates clipped into the pad (non-negative, so truncation is floor).
+        if self._padded is None:
+            self._padded = np.pad(self.free, 1, constant_values=False)
         h, w = self.free.shape
-        inside = (i >= 0) & (i < h) & (j >= 0) & (j < w)
-        out = np.zeros(np.shape(i), dtype=bool)
-        out[inside] = self.free[i[inside], j[inside]]
-        return out
+        jf = (np.asarray(x, dtype=float) - self.origin[0]) / self.resolution + 1.0
+        i_f = (np.asarray(y, dtype=float) - self.origin[1]) / self.resolution + 1.0
+        j = np.clip(jf, 0.0, w + 1.0).astype(np.intp)
+        i = np.clip(i_f, 0.0, h + 1.0).astype(np.intp)
+        return self._padded[i, j]
+
+    def sample_free(self, n_max: int, seed: int = 0):
+        """(x, y) centres of up to about `n_max` free cells drawn uniformly without listing
+        them all (big maps), and the free area, m^2. Deterministic for a seed."""
+        h, w = self.free.shape
+        n_free = int(np.count_nonzero(self.free))
+        if n_free <= n_max:
+            i, j = np.nonzero(self.free)
+        else:
+            rng = np.random.default_rng(seed)
+            draw = rng.choice(h * w, int(1.2 * n_max * h * w / n_free) + 16, replace=False)
+            i, j = np.divmod(np.sort(draw), w)
+            keep = self.free[i, j]
+            i, j = i[keep][:n_max], j[keep][:n_max]
+        x, y = self.cell_centres(i, j)
+        return np.column_stack([x, y]), n_free * self.resolution**2
 
     def inflated(self, radius_m: float) -> OccupancyGrid:
         """Free space shrunk by `radius_m`: a cell stays free only if every point of it is at

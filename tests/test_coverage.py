@@ -93,3 +93,19 @@ def test_sloped_ground_sets_waypoint_heights():
     vz_expected = 0.1 * w.velocity[inner, 0] + 0.05 * w.velocity[inner, 1]
     np.testing.assert_allclose(w.velocity[inner, 2], vz_expected, atol=1e-6)
     np.testing.assert_allclose(np.diff(w.t), 4.0)
+
+
+def test_large_field_row_direction_between_coarse_angles():
+    """On a 100 m field the objective's basin around the row direction (about swath/length,
+    under 1 deg) falls between the 10 deg seeds: the spectral seed must still find it."""
+    theta = 33.0
+    c, s = np.cos(np.radians(theta)), np.sin(np.radians(theta))
+    R = np.array([[c, -s], [s, c]])
+    box = (np.array([[-2, -2.5], [98, -2.5], [98, 77.5], [-2, 77.5]]) @ R.T).tolist()
+    offsets = [2.5 * k for k in range(31)]
+    grid = vineyard(box, theta, offsets)
+    path = plan_coverage(grid, grid.inflated(0.3), 2.5)
+    err = (path.theta_deg - theta + 90) % 180 - 90
+    assert abs(err) < 0.2
+    assert _corridors_flown(path, theta, offsets)
+    assert path.coverage_fraction > 0.97
