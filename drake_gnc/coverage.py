@@ -6,8 +6,9 @@ Beyond the original (ISOA.md, "weak points"):
 - theta is refined coarse to fine from seeds: a 10-degree grid and the row direction read off
   the map's 2D spectrum (rows `swath_width` apart make a peak at spatial frequency
   1/swath_width normal to them), because on a large field the objective's basin around the
-  row direction is narrower than any affordable grid (about swath / field length); the objective is the estimated path length *plus* a penalty
-  on free cells the beam leaves uncovered, so lines on the vine rows never win;
+  row direction is narrower than any affordable grid (about swath / field length);
+- the objective is the estimated path length *plus* a penalty on free cells the beam leaves
+  uncovered, so lines on the vine rows never win;
 - the beam's offset is searched: it starts at the phase of the free corridors (the first
   Fourier coefficient of the free cells' cross-track position, period `swath_width`) and is
   refined, so main lines run down the corridors' centres;
