@@ -70,14 +70,23 @@ class ControllerConfig:
     k_x: float = _f(70.0, lo=0.0, lo_open=True, doc="position gain, N/m")
     k_v: float = _f(31.0, lo=0.0, lo_open=True, doc="velocity gain, N s/m")
     rho: tuple = field(default=(300.0, 150.0), metadata={"doc": "weights of the vectors, 1/s^2"})
-    k_omega: float = _f(40.0, lo=0.0, lo_open=True, doc="angular-rate gain (ERRATA 16), 1/s")
+    # Per body axis: yaw's stiffness comes from the magnetic vector's horizontal part alone
+    # (rho_2 |r_2 x e_3|^2, about 38 1/s^2), so a yaw rate gain as high as roll's would make
+    # yaw overdamped with a 1 s pole; 12 1/s damps it critically.
+    k_omega: tuple = field(
+        default=(40.0, 40.0, 12.0), metadata={"doc": "angular-rate gains (ERRATA 16), 1/s"}
+    )
     max_position_feedback_n: float = _f(
         20.0, "max_position_feedback", lo=0.0, lo_open=True, doc="saturation (ERRATA 20)"
     )
     attitude_filter: str = field(default="mahony", metadata={"choices": ("none", "mahony")})
     filter_k_p: float = _f(2.0, lo=0.0, lo_open=True, doc="Mahony vector gain, 1/s")
     filter_k_rate: float = _f(40.0, lo=0.0, lo_open=True, doc="rate-observer gain, 1/s")
-    singular_cone: float = _f(0.2, lo=0.0, lo_open=True, hi=0.9, doc="ERRATA 14 blend width")
+    # sin of the angle between s and b3d below which the pointing blends to the fallback
+    # heading: 0.8 (53 deg) spreads the 180 deg yaw turn of a flight straight over S_p at 2 m
+    # and 1 m/s over 5 s (0.2 N m of yaw feed-forward; 0.2 would need over 4 N m); a fast
+    # turn also lets the noisy TRIAD estimate of E leak the yaw rate into roll and pitch.
+    singular_cone: float = _f(0.8, lo=0.0, lo_open=True, hi=0.9, doc="ERRATA 14 blend width")
 
 
 @dataclass(frozen=True)
@@ -267,6 +276,8 @@ def _check_consistency(m: Mission):
         raise InputError(p, "vehicle.inertia", "must be positive")
     if min(m.controller.rho) <= 0:
         raise InputError(p, "controller.rho", "must be positive")
+    if min(m.controller.k_omega) <= 0:
+        raise InputError(p, "controller.k_omega", "must be positive")
     for key, v in (
         ("gravity_direction", m.sensors.gravity_direction),
         ("magnetic_direction", m.sensors.magnetic_direction),

@@ -25,8 +25,6 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-import numpy as np
-
 
 def _dot(a, b):
     return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
@@ -45,43 +43,96 @@ def _scale(a, k):
 
 
 def _unit_derivs(w, w1, w2):
-    """u = w/|w| and its first two time derivatives from w, w', w''."""
-    n = math.sqrt(_dot(w, w))
-    u = _scale(w, 1.0 / n)
-    n1 = _dot(u, w1)
-    u1 = _scale(_add(w1, u, -n1), 1.0 / n)
-    n2 = _dot(u1, w1) + _dot(u, w2)
-    u2 = _scale(_add(_add(w2, u, -n2), u1, -2.0 * n1), 1.0 / n)
-    return u, u1, u2
+    """u = w/|w| and its first two time derivatives from w, w', w'' (written out: hot path)."""
+    wx, wy, wz = w
+    ax, ay, az = w1
+    bx, by, bz = w2
+    k = 1.0 / math.sqrt(wx * wx + wy * wy + wz * wz)
+    ux, uy, uz = wx * k, wy * k, wz * k
+    n1 = ux * ax + uy * ay + uz * az
+    vx, vy, vz = (ax - n1 * ux) * k, (ay - n1 * uy) * k, (az - n1 * uz) * k
+    n2 = vx * ax + vy * ay + vz * az + ux * bx + uy * by + uz * bz
+    return (
+        (ux, uy, uz),
+        (vx, vy, vz),
+        (
+            (bx - n2 * ux - 2.0 * n1 * vx) * k,
+            (by - n2 * uy - 2.0 * n1 * vy) * k,
+            (bz - n2 * uz - 2.0 * n1 * vz) * k,
+        ),
+    )
 
 
 def _project_derivs(s, s1, s2, b, b1, b2):
-    """p = s - (s.b) b and two derivatives (b a unit vector)."""
+    """p = s - (s.b) b and two derivatives (b a unit vector), written out."""
     c = _dot(s, b)
     c1 = _dot(s1, b) + _dot(s, b1)
     c2 = _dot(s2, b) + 2.0 * _dot(s1, b1) + _dot(s, b2)
-    p = _add(s, b, -c)
-    p1 = _add(_add(s1, b, -c1), b1, -c)
-    p2 = _add(_add(_add(s2, b, -c2), b1, -2.0 * c1), b2, -c)
+    p = (s[0] - c * b[0], s[1] - c * b[1], s[2] - c * b[2])
+    p1 = (
+        s1[0] - c1 * b[0] - c * b1[0],
+        s1[1] - c1 * b[1] - c * b1[1],
+        s1[2] - c1 * b[2] - c * b1[2],
+    )
+    p2 = (
+        s2[0] - c2 * b[0] - 2.0 * c1 * b1[0] - c * b2[0],
+        s2[1] - c2 * b[1] - 2.0 * c1 * b1[1] - c * b2[1],
+        s2[2] - c2 * b[2] - 2.0 * c1 * b1[2] - c * b2[2],
+    )
     return p, p1, p2
+
+
+_BLEND_K = 0.5 * math.pi * 15.0 / 8.0  # phi'(0) of the blend angle below
+
+
+def _blend(x):
+    """ERRATA 14 blend weight g(x) (mu = delta g(r / delta)) and its derivatives g', g''.
+
+    With p normal to the fallback q, b2d ~ p + mu q makes the angle phi(x) with q, where we
+    choose phi = (pi/2) (15/8) (x - 2x^3/3 + x^5/5): its rate is nearly uniform across the
+    cone (peak 1.9 times the mean, against 2.4 for a cubic weight) and g, g', g'' vanish at
+    x = 1, so b2d, Omega_d and Omega_d' are continuous where the blend starts."""
+    if x < 1e-3:  # series of x cot(phi) at 0, to O(x^4)
+        c = 2.0 / (3.0 * _BLEND_K) - _BLEND_K / 3.0
+        return 1.0 / _BLEND_K + c * x * x, 2.0 * c * x, 2.0 * c
+    x2 = x * x
+    phi = _BLEND_K * x * (1.0 - 2.0 * x2 / 3.0 + x2 * x2 / 5.0)
+    phi1 = _BLEND_K * (1.0 - x2) ** 2
+    phi2 = -4.0 * _BLEND_K * x * (1.0 - x2)
+    cot = math.cos(phi) / math.sin(phi)
+    csc2 = 1.0 + cot * cot
+    g = x * cot
+    g1 = cot - x * phi1 * csc2
+    g2 = csc2 * (-2.0 * phi1 - x * phi2 + 2.0 * x * phi1 * phi1 * cot)
+    return g, g1, g2
 
 
 def triad(v1, v2):
     """Orthonormal frame (rows t1, t2, t3) from two non-collinear vectors, v1 exact in t1."""
-    n1 = math.sqrt(_dot(v1, v1))
-    t1 = _scale(v1, 1.0 / n1)
+    k = 1.0 / math.sqrt(v1[0] * v1[0] + v1[1] * v1[1] + v1[2] * v1[2])
+    t1 = (v1[0] * k, v1[1] * k, v1[2] * k)
     c = _cross(v1, v2)
-    t2 = _scale(c, 1.0 / math.sqrt(_dot(c, c)))
+    k = 1.0 / math.sqrt(c[0] * c[0] + c[1] * c[1] + c[2] * c[2])
+    t2 = (c[0] * k, c[1] * k, c[2] * k)
     return t1, t2, _cross(t1, t2)
 
 
-def _frame_map(T, U, x):
-    """E x with E = T^T U for frames given as rows: E maps U's frame onto T's."""
-    a = (_dot(U[0], x), _dot(U[1], x), _dot(U[2], x))
+def _frame_product(T, U):
+    """E = T^T U for frames given as rows: E maps U's frame onto T's (written out)."""
+    (a0, a1, a2), (b0, b1, b2), (c0, c1, c2) = T
+    (u0, u1, u2), (v0, v1, v2), (w0, w1, w2) = U
     return (
-        T[0][0] * a[0] + T[1][0] * a[1] + T[2][0] * a[2],
-        T[0][1] * a[0] + T[1][1] * a[1] + T[2][1] * a[2],
-        T[0][2] * a[0] + T[1][2] * a[1] + T[2][2] * a[2],
+        (a0 * u0 + b0 * v0 + c0 * w0, a0 * u1 + b0 * v1 + c0 * w1, a0 * u2 + b0 * v2 + c0 * w2),
+        (a1 * u0 + b1 * v0 + c1 * w0, a1 * u1 + b1 * v1 + c1 * w1, a1 * u2 + b1 * v2 + c1 * w2),
+        (a2 * u0 + b2 * v0 + c2 * w0, a2 * u1 + b2 * v1 + c2 * w1, a2 * u2 + b2 * v2 + c2 * w2),
+    )
+
+
+def _apply(E, x):
+    return (
+        E[0][0] * x[0] + E[0][1] * x[1] + E[0][2] * x[2],
+        E[1][0] * x[0] + E[1][1] * x[1] + E[1][2] * x[2],
+        E[2][0] * x[0] + E[2][1] * x[1] + E[2][2] * x[2],
     )
 
 
@@ -93,7 +144,7 @@ class Gains:
     k_x: float
     k_v: float
     rho: tuple  # (rho_1, rho_2)
-    k_omega: float
+    k_omega: tuple  # (roll, pitch, yaw) rate gains, 1/s
     max_feedback: float  # N, saturation of -k_x e_x - k_v e_v (ERRATA 20)
     r1: tuple  # inertial direction seen by sensor 1 (unit)
     r2: tuple  # inertial direction seen by sensor 2 (unit)
@@ -127,16 +178,15 @@ def desired_attitude(g: Gains, x, v, ref):
     if r < delta:  # ERRATA 14: add mu(r) times the projected fallback heading
         h = g.fallback_heading
         q, q1, q2 = _project_derivs(h, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), b3, b31, b32)
-        a = 1.0 - r / delta
-        mu = delta * a**3
+        g0, g1, g2 = _blend(r / delta)
+        mu = delta * g0
         if r > 1e-12:
             ph = _scale(p, 1.0 / r)
             r1 = _dot(ph, p1)
             ph1 = _scale(_add(p1, ph, -r1), 1.0 / r)
             r2 = _dot(ph1, p1) + _dot(ph, p2)
-            mu_r, mu_rr = -3.0 * a * a, 6.0 * a / delta
-            mu1 = mu_r * r1
-            mu2 = mu_rr * r1 * r1 + mu_r * r2
+            mu1 = g1 * r1
+            mu2 = g2 / delta * r1 * r1 + g1 * r2
         else:
             mu1 = mu2 = 0.0
         p2 = _add(_add(_add(p2, q, mu2), q1, 2.0 * mu1), q2, mu)
@@ -169,16 +219,16 @@ def control_law(g: Gains, bm1, bm2, omega, x, v, ref):
     bd2 = (_dot(b1, r2), _dot(b2, r2), _dot(b3, r2))
     rho1, rho2 = g.rho
     z = _add(_scale(_cross(bd1, bm1), rho1), _scale(_cross(bd2, bm2), rho2))  # Eq. 28
-    T = triad(bm1, bm2)
-    U = triad(bd1, bd2)
-    EWd = _frame_map(T, U, Wd)
-    EdWd = _frame_map(T, U, dWd)
-    e3E = _frame_map(T, U, (0.0, 0.0, 1.0))
-    f = fmag * e3E[2]  # ERRATA 17: F_d . R e3 = |F_d| (E^T e3)_3 = |F_d| (E e3)_3
+    E = _frame_product(triad(bm1, bm2), triad(bd1, bd2))
+    EWd = _apply(E, Wd)
+    EdWd = _apply(E, dWd)
+    f = fmag * E[2][2]  # ERRATA 17: F_d . R e3 = |F_d| (R^T R_d)_33 = |F_d| E_33
     eW = _add(omega, EWd, -1.0)
     Jx, Jy, Jz = g.inertia
     JW = (Jx * omega[0], Jy * omega[1], Jz * omega[2])
-    acc = _add(_add(_add(EdWd, _cross(omega, EWd), -1.0), z), eW, -g.k_omega)
+    kw = g.k_omega
+    acc = _add(_add(EdWd, _cross(omega, EWd), -1.0), z)
+    acc = (acc[0] - kw[0] * eW[0], acc[1] - kw[1] * eW[1], acc[2] - kw[2] * eW[2])
     gyro = _cross(omega, JW)
     tau = (gyro[0] + Jx * acc[0], gyro[1] + Jy * acc[1], gyro[2] + Jz * acc[2])  # Eq. 27
     return f, tau, b2, b3
@@ -245,7 +295,7 @@ def make_gains(mission, pointing_target, fallback_heading) -> Gains:
         k_x=c.k_x,
         k_v=c.k_v,
         rho=tuple(c.rho),
-        k_omega=c.k_omega,
+        k_omega=tuple(c.k_omega),
         max_feedback=c.max_position_feedback_n,
         r1=unit(s.gravity_direction),
         r2=unit(s.magnetic_direction),
@@ -256,7 +306,7 @@ def make_gains(mission, pointing_target, fallback_heading) -> Gains:
 
 
 def _make_system():
-    from pydrake.systems.framework import BasicVector, LeafSystem
+    from pydrake.systems.framework import LeafSystem
 
     class GeometricController(LeafSystem):
         """Discrete-time (zero-order hold) vector-measurement SE(3) controller.
@@ -264,9 +314,11 @@ def _make_system():
         Inputs: `imu` (9): measured b_1, b_2 (body frame, unitless) and gyro (rad/s, body);
         `position_velocity` (6): measured position (m) and velocity (m/s), map frame;
         `reference` (15): position, velocity, acceleration, jerk, snap (m, s), map frame.
-        No input carries the attitude. Outputs: `command` (4): thrust f (N) and torque tau
-        (N m, body frame); `pointing` (6): commanded pointing direction b2d and thrust
-        direction b3d (unit, map frame). Period: 1 / sensors.rate_hz."""
+        No input carries the attitude. Outputs (held between ticks, C++ state ports):
+        `command` (4): thrust f (N) and torque tau (N m, body frame); `pointing` (6):
+        commanded pointing direction b2d and thrust direction b3d (unit, map frame);
+        `filter` (7): the attitude filter's rate estimate (rad/s, body) and quaternion
+        (w, x, y, z), constant when the filter is off. Period: 1 / sensors.rate_hz."""
 
         def __init__(self, gains: Gains, period, use_filter, k_p, k_rate):
             super().__init__()
@@ -276,55 +328,43 @@ def _make_system():
             self._imu = self.DeclareVectorInputPort("imu", 9)
             self._pv = self.DeclareVectorInputPort("position_velocity", 6)
             self._ref = self.DeclareVectorInputPort("reference", 15)
-            x0 = np.zeros(17)
-            x0[0] = gains.mass * gains.gravity
-            x0[13] = 1.0
-            self._xd = self.DeclareDiscreteState(x0)
+            self._cmd = self.DeclareDiscreteState([gains.mass * gains.gravity, 0.0, 0.0, 0.0])
+            self._pnt = self.DeclareDiscreteState([0.0, 1.0, 0.0, 0.0, 0.0, 1.0])
+            self._flt = self.DeclareDiscreteState([0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0])
             self.DeclarePeriodicDiscreteUpdateEvent(period, 0.0, self._update)
-            self.DeclareStateOutputPort("state", self._xd)
-            self.DeclareVectorOutputPort(
-                "command", 4, self._command, {self.discrete_state_ticket(self._xd)}
-            )
-            self.DeclareVectorOutputPort(
-                "pointing", 6, self._pointing, {self.discrete_state_ticket(self._xd)}
-            )
+            # State output ports are evaluated in C++: no Python on the plant's hot path.
+            self.DeclareStateOutputPort("command", self._cmd)
+            self.DeclareStateOutputPort("pointing", self._pnt)
+            self.DeclareStateOutputPort("filter", self._flt)
 
         def _update(self, context, state):
-            old = context.get_discrete_state(self._xd).get_value()
-            m = self._imu.Eval(context)
-            pv = self._pv.Eval(context)
-            ref = self._ref.Eval(context)
+            # Python floats: arithmetic on numpy scalars is several times slower.
+            m = self._imu.Eval(context).tolist()
+            pv = self._pv.Eval(context).tolist()
+            ref = self._ref.Eval(context).tolist()
             bm1, bm2, om = (m[0], m[1], m[2]), (m[3], m[4], m[5]), (m[6], m[7], m[8])
-            new = state.get_mutable_vector(self._xd).get_mutable_value()
             if self.use_filter:
+                old = context.get_discrete_state(self._flt).get_value().tolist()
+                tau = context.get_discrete_state(self._cmd).get_value().tolist()
                 q, W, bm1, bm2 = mahony_step(
                     self.gains,
                     self.k_p,
                     self.k_rate,
                     self.period,
-                    (old[13], old[14], old[15], old[16]),
-                    (old[10], old[11], old[12]),
+                    (old[3], old[4], old[5], old[6]),
+                    (old[0], old[1], old[2]),
                     bm1,
                     bm2,
                     om,
-                    (old[1], old[2], old[3]),
+                    (tau[1], tau[2], tau[3]),
                 )
                 om = W
-                new[10:13] = W
-                new[13:17] = q
+                state.get_mutable_vector(self._flt).SetFromVector((*W, *q))
             f, tau, b2d, b3d = control_law(
                 self.gains, bm1, bm2, om, (pv[0], pv[1], pv[2]), (pv[3], pv[4], pv[5]), ref
             )
-            new[0] = f
-            new[1:4] = tau
-            new[4:7] = b2d
-            new[7:10] = b3d
-
-        def _command(self, context, output: BasicVector):
-            output.SetFromVector(context.get_discrete_state(self._xd).get_value()[:4])
-
-        def _pointing(self, context, output: BasicVector):
-            output.SetFromVector(context.get_discrete_state(self._xd).get_value()[4:10])
+            state.get_mutable_vector(self._cmd).SetFromVector((f, *tau))
+            state.get_mutable_vector(self._pnt).SetFromVector((*b2d, *b3d))
 
     return GeometricController
 

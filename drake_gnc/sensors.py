@@ -9,7 +9,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from pydrake.systems.framework import BasicVector, LeafSystem
+from pydrake.systems.framework import LeafSystem
 
 
 def imu_measurement(q, omega_world, r1, r2, sigma_vec, sigma_gyro, noise):
@@ -37,12 +37,15 @@ def imu_measurement(q, omega_world, r1, r2, sigma_vec, sigma_gyro, noise):
 
 
 class Imu(LeafSystem):
-    """Noisy IMU vector measurements.
+    """Noisy IMU vector measurements, sampled on the IMU's own clock and held (ZOH).
 
     Input `plant_state` (13): quaternion (w, x, y, z) of body to map, position (m), angular
     velocity in the map frame (rad/s), velocity (m/s). Input `noise` (9): N(0, 1) samples held
     per IMU period. Output `measurement` (9): b_1 = R^T r_1 (r_1 "up"), b_2 = R^T r_2 (magnetic
-    direction), both unitless body-frame vectors, and the gyro Omega (rad/s, body frame)."""
+    direction), both unitless body-frame vectors, and the gyro Omega (rad/s, body frame), as
+    sampled at the last tick (at t = 0, at initialisation). The output is the held sample
+    (a C++ state port): a controller ticking at the same instants reads the previous tick's
+    sample, one period of latency as on a flight controller's sensor bus."""
 
     def __init__(self, sensors):
         super().__init__()
@@ -55,18 +58,24 @@ class Imu(LeafSystem):
         )
         self._sv = math.sqrt(sensors.vector_noise_variance)
         self._sg = math.sqrt(sensors.gyro_noise_variance)
+        self.period_s = 1.0 / sensors.rate_hz
         self._state = self.DeclareVectorInputPort("plant_state", 13)
         self._noise = self.DeclareVectorInputPort("noise", 9)
-        self.DeclareVectorOutputPort("measurement", 9, self._calc)
+        x0 = np.zeros(9)
+        x0[0:3], x0[3:6] = self._r1, self._r2  # level, until initialisation samples it
+        self._xd = self.DeclareDiscreteState(x0)
+        self.DeclareInitializationDiscreteUpdateEvent(self._sample)
+        self.DeclarePeriodicDiscreteUpdateEvent(self.period_s, 0.0, self._sample)
+        self.DeclareStateOutputPort("measurement", self._xd)
 
     @property
     def directions(self):
         return self._r1, self._r2
 
-    def _calc(self, context, output: BasicVector):
-        s = self._state.Eval(context)
-        n = self._noise.Eval(context)
-        output.SetFromVector(
+    def _sample(self, context, discrete_state):
+        s = self._state.Eval(context).tolist()  # Python floats: faster than numpy scalars
+        n = self._noise.Eval(context).tolist()
+        discrete_state.get_mutable_vector(self._xd).SetFromVector(
             imu_measurement(
                 (s[0], s[1], s[2], s[3]),
                 (s[7], s[8], s[9]),
