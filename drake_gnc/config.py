@@ -79,6 +79,9 @@ class ControllerConfig:
     max_position_feedback_n: float = _f(
         20.0, "max_position_feedback", lo=0.0, lo_open=True, doc="saturation (ERRATA 20)"
     )
+    max_closing_speed_m_s: float = _f(
+        2.0, "max_closing_speed", lo=0.0, lo_open=True, doc="nested saturation (ERRATA 20), m/s"
+    )
     attitude_filter: str = field(default="mahony", metadata={"choices": ("none", "mahony")})
     filter_k_p: float = _f(2.0, lo=0.0, lo_open=True, doc="Mahony vector gain, 1/s")
     filter_k_rate: float = _f(40.0, lo=0.0, lo_open=True, doc="rate-observer gain, 1/s")

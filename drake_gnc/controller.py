@@ -25,6 +25,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numpy as np
+
 
 def _dot(a, b):
     return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
@@ -146,8 +148,10 @@ class Gains:
     rho: tuple  # (rho_1, rho_2)
     k_omega: tuple  # (roll, pitch, yaw) rate gains, 1/s
     max_feedback: float  # N, saturation of -k_x e_x - k_v e_v (ERRATA 20)
+    max_closing: float  # m/s, saturation of (k_x / k_v) e_x inside it
     r1: tuple  # inertial direction seen by sensor 1 (unit)
     r2: tuple  # inertial direction seen by sensor 2 (unit)
+    heading_scale: float  # 1 / |r1 x r2|^2
     pointing_target: tuple  # S_p, m
     fallback_heading: tuple  # unit horizontal vector used near s || b3d (ERRATA 14)
     singular_cone: float  # blend width on |s - (s.b3d) b3d|
@@ -158,10 +162,18 @@ def desired_attitude(g: Gains, x, v, ref):
     Omega_d, Omega_d' (body frame of R_d). Returns (|F|, (b1d, b2d, b3d), Omega_d, dOmega_d)."""
     xd, vd, ad, jd, sd = ref[0:3], ref[3:6], ref[6:9], ref[9:12], ref[12:15]
     m = g.mass
+    # -k_x e_x - k_v e_v written as -k_v (e_v + (k_x / k_v) e_x), with the position term
+    # (a closing speed) saturated first: a PD saturated only as a whole overshoots metres
+    # after a large upset (it brakes too late); nested, it closes at most at max_closing.
+    kk = g.k_x / g.k_v
+    u = (kk * (x[0] - xd[0]), kk * (x[1] - xd[1]), kk * (x[2] - xd[2]))
+    nu = math.sqrt(_dot(u, u))
+    if nu > g.max_closing:
+        u = _scale(u, g.max_closing / nu)
     fb = (
-        -g.k_x * (x[0] - xd[0]) - g.k_v * (v[0] - vd[0]),
-        -g.k_x * (x[1] - xd[1]) - g.k_v * (v[1] - vd[1]),
-        -g.k_x * (x[2] - xd[2]) - g.k_v * (v[2] - vd[2]),
+        -g.k_v * (v[0] - vd[0] + u[0]),
+        -g.k_v * (v[1] - vd[1] + u[1]),
+        -g.k_v * (v[2] - vd[2] + u[2]),
     )
     nfb = math.sqrt(_dot(fb, fb))
     if nfb > g.max_feedback:
@@ -245,16 +257,19 @@ def _rotate_inv(q, v):
 def mahony_step(g: Gains, k_p, k_rate, dt, q, W, bm1, bm2, omega_m, tau):
     """Our improvement: one step of a complementary attitude filter on the raw vectors.
 
-    R_hat follows the rate estimate corrected by the measured vectors (Mahony et al. 2008):
-    R_hat' = R_hat [Omega_hat + k_p sum_i w_i b_i x b_hat_i]x, b_hat_i = R_hat^T r_i; the rate
-    is a model-based observer driven by the commanded torque,
+    R_hat follows the rate estimate corrected by the measured vectors (Mahony et al. 2008),
+    R_hat' = R_hat [Omega_hat + k_p c]x, b_hat_i = R_hat^T r_i, with the correction split as
+    magnetometer-aided filters do: tilt from the first direction alone, c_1 = b_1 x b_hat_1,
+    heading from the second about the estimated vertical only, scaled by 1/|r_1 x r_2|^2
+    so that tilt and heading errors both decay at the rate k_p (weighted by rho, heading
+    would decay 12 times slower: a 2 deg start-up error would linger for 20 s). The rate is
+    a model-based observer driven by the commanded torque,
     Omega_hat' = J^-1 (tau - Omega_hat x J Omega_hat) + k_rate (Omega_m - Omega_hat).
     Returns the new (q, Omega_hat) and the filtered vectors b_hat_1, b_hat_2, which feed the
     unchanged control law."""
     bh1, bh2 = _rotate_inv(q, g.r1), _rotate_inv(q, g.r2)
-    rho1, rho2 = g.rho
-    s = rho1 + rho2
-    corr = _add(_scale(_cross(bm1, bh1), rho1 / s), _scale(_cross(bm2, bh2), rho2 / s))
+    heading = _dot(_cross(bm2, bh2), bh1) * g.heading_scale
+    corr = _add(_cross(bm1, bh1), bh1, heading)
     Jx, Jy, Jz = g.inertia
     gyro = _cross(W, (Jx * W[0], Jy * W[1], Jz * W[2]))
     W = (
@@ -280,6 +295,16 @@ def mahony_step(g: Gains, k_p, k_rate, dt, q, W, bm1, bm2, omega_m, tau):
     return q, W, _rotate_inv(q, g.r1), _rotate_inv(q, g.r2)
 
 
+def attitude_from_vectors(g: Gains, bm1, bm2):
+    """Quaternion (w, x, y, z) of R from two measured directions alone (TRIAD): with rows
+    t_k^b = R^T t_k^r, R = T_r^T T_b. Starts the filter where the vectors put it."""
+    from pydrake.math import RotationMatrix
+
+    Tb = np.array(triad(bm1, bm2))
+    Tr = np.array(triad(g.r1, g.r2))
+    return tuple(RotationMatrix(Tr.T @ Tb).ToQuaternion().wxyz())
+
+
 def make_gains(mission, pointing_target, fallback_heading) -> Gains:
     v, c, s = mission.vehicle, mission.controller, mission.sensors
 
@@ -288,6 +313,7 @@ def make_gains(mission, pointing_target, fallback_heading) -> Gains:
         n = math.sqrt(_dot(a, a))
         return tuple(x / n for x in a)
 
+    c12 = _cross(unit(s.gravity_direction), unit(s.magnetic_direction))
     return Gains(
         mass=v.mass_kg,
         inertia=tuple(v.inertia_kg_m2),
@@ -297,12 +323,17 @@ def make_gains(mission, pointing_target, fallback_heading) -> Gains:
         rho=tuple(c.rho),
         k_omega=tuple(c.k_omega),
         max_feedback=c.max_position_feedback_n,
+        max_closing=c.max_closing_speed_m_s,
         r1=unit(s.gravity_direction),
         r2=unit(s.magnetic_direction),
+        heading_scale=1.0 / _dot(c12, c12),
         pointing_target=tuple(float(x) for x in pointing_target),
         fallback_heading=unit(fallback_heading),
         singular_cone=c.singular_cone,
     )
+
+
+_STARTUP_S = 0.3  # s, time constant of the filter's start-up gain
 
 
 def _make_system():
@@ -317,8 +348,8 @@ def _make_system():
         No input carries the attitude. Outputs (held between ticks, C++ state ports):
         `command` (4): thrust f (N) and torque tau (N m, body frame); `pointing` (6):
         commanded pointing direction b2d and thrust direction b3d (unit, map frame);
-        `filter` (7): the attitude filter's rate estimate (rad/s, body) and quaternion
-        (w, x, y, z), constant when the filter is off. Period: 1 / sensors.rate_hz."""
+        `filter` (8): the attitude filter's rate estimate (rad/s, body), quaternion
+        (w, x, y, z) and a started flag (TRIAD on the first sample), constant when off. Period: 1 / sensors.rate_hz."""
 
         def __init__(self, gains: Gains, period, use_filter, k_p, k_rate):
             super().__init__()
@@ -330,7 +361,7 @@ def _make_system():
             self._ref = self.DeclareVectorInputPort("reference", 15)
             self._cmd = self.DeclareDiscreteState([gains.mass * gains.gravity, 0.0, 0.0, 0.0])
             self._pnt = self.DeclareDiscreteState([0.0, 1.0, 0.0, 0.0, 0.0, 1.0])
-            self._flt = self.DeclareDiscreteState([0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0])
+            self._flt = self.DeclareDiscreteState([0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0])
             self.DeclarePeriodicDiscreteUpdateEvent(period, 0.0, self._update)
             # State output ports are evaluated in C++: no Python on the plant's hot path.
             self.DeclareStateOutputPort("command", self._cmd)
@@ -346,9 +377,14 @@ def _make_system():
             if self.use_filter:
                 old = context.get_discrete_state(self._flt).get_value().tolist()
                 tau = context.get_discrete_state(self._cmd).get_value().tolist()
+                if old[7] == 0.0:
+                    old[3:7] = attitude_from_vectors(self.gains, bm1, bm2)
                 q, W, bm1, bm2 = mahony_step(
                     self.gains,
-                    self.k_p,
+                    # Start-up: a vector gain decaying from 10 k_p over the first second
+                    # averages out the noise of the TRIAD start (about 2 deg) quickly, then
+                    # hands over to the gain that filters best in flight.
+                    self.k_p * (1.0 + 9.0 * math.exp(-context.get_time() / _STARTUP_S)),
                     self.k_rate,
                     self.period,
                     (old[3], old[4], old[5], old[6]),
@@ -359,7 +395,7 @@ def _make_system():
                     (tau[1], tau[2], tau[3]),
                 )
                 om = W
-                state.get_mutable_vector(self._flt).SetFromVector((*W, *q))
+                state.get_mutable_vector(self._flt).SetFromVector((*W, *q, 1.0))
             f, tau, b2d, b3d = control_law(
                 self.gains, bm1, bm2, om, (pv[0], pv[1], pv[2]), (pv[3], pv[4], pv[5]), ref
             )

@@ -47,6 +47,7 @@ class ClosedLoop:
     period: float
     t_final: float
     x0: np.ndarray  # initial position
+    max_thrust: float  # N
 
 
 def fallback_heading(plan):
@@ -122,6 +123,7 @@ def build_closed_loop(plan, use_filter=None, trajectory=None):
         period,
         traj.t_final,
         traj.state([traj.t0])[0, :3],
+        mission.vehicle.max_thrust_n,
     )
 
 
@@ -133,11 +135,13 @@ def simulate(
     initial_position=None,
     progress=None,
     divergence_m=2.0,
+    field=None,
 ):
-    """Simulate from rest at the first way-point (Eq. 45); returns (log dict, wall time s).
-
-    Stops with FlightError on NaN, divergence (position error over `divergence_m`) or a
-    thrust beyond the airframe's limit."""
+    """Simulate from rest at the first way-point, attitude I (Eq. 45) unless given; returns
+    (log dict, wall time s). The simulation advances in 1 s chunks and stops with FlightError
+    on NaN, divergence (position error over `divergence_m`), a thrust command beyond the
+    airframe's limit, or, when `field` (terrain.Field) is given, a crash: the vehicle over an
+    occupied cell (a vine row or outside the field) or below the ground."""
     diagram = loop.diagram
     sim = Simulator(diagram)
     ctx = sim.get_mutable_context()
@@ -154,23 +158,52 @@ def simulate(
     sim.Initialize()
     t_end = loop.t_final if t_final is None else t_final
     wall0 = time.perf_counter()
-    chunk = 1.0
-    t = 0.0
+    t, k0 = 0.0, 0
     while t < t_end - 1e-12:
-        t = min(t + chunk, t_end)
+        t = min(t + 1.0, t_end)
         sim.AdvanceTo(t)
-        x = loop.plant.GetPositionsAndVelocities(pctx)
-        if not np.all(np.isfinite(x)):
-            raise FlightError(f"NaN in the vehicle state at t = {t:.2f} s")
-        ref = loop.loggers["reference"].FindLog(ctx).data()
-        if ref.shape[1]:
-            err = np.linalg.norm(x[4:7] - ref[:3, -1])
-            if err > divergence_m:
-                raise FlightError(f"diverged: position error {err:.2f} m at t = {t:.2f} s")
+        k0 = _check_flight(loop, ctx, k0, divergence_m, field)
         if progress:
             progress(t, t_end, time.perf_counter() - wall0)
     wall = time.perf_counter() - wall0
     return collect_log(loop, ctx), wall
+
+
+def _check_flight(loop, ctx, k0, divergence_m, field):
+    """Check the samples logged since index k0; returns the next index."""
+    state = loop.loggers["state"].FindLog(ctx)
+    ts = state.sample_times()[k0:]
+    X = state.data()[:, k0:]
+    ref = loop.loggers["reference"].FindLog(ctx).data()[:3, k0 : k0 + len(ts)]
+    thrust = loop.loggers["command"].FindLog(ctx).data()[0, k0 : k0 + len(ts)]
+    bad = ~np.all(np.isfinite(X), axis=0)
+    if bad.any():
+        raise FlightError(f"NaN in the vehicle state at t = {ts[np.argmax(bad)]:.3f} s")
+    p = X[4:7]
+    err = np.linalg.norm(p - ref, axis=0)
+    if (err > divergence_m).any():
+        k = int(np.argmax(err > divergence_m))
+        raise FlightError(f"diverged: position error {err[k]:.2f} m at t = {ts[k]:.3f} s")
+    if (thrust > loop.max_thrust).any():
+        k = int(np.argmax(thrust > loop.max_thrust))
+        raise FlightError(
+            f"thrust saturated: {thrust[k]:.1f} N > {loop.max_thrust:.1f} N at t = {ts[k]:.3f} s"
+        )
+    if field is not None:
+        over = ~field.grid.is_free(p[0], p[1])
+        below = p[2] < field.terrain.height(p[0], p[1])
+        if over.any():
+            k = int(np.argmax(over))
+            raise FlightError(
+                f"crashed: over an occupied cell (a vine row or outside the field) at "
+                f"({p[0, k]:.2f}, {p[1, k]:.2f}) m, t = {ts[k]:.3f} s"
+            )
+        if below.any():
+            k = int(np.argmax(below))
+            raise FlightError(
+                f"crashed into the ground at ({p[0, k]:.2f}, {p[1, k]:.2f}) m, t = {ts[k]:.3f} s"
+            )
+    return k0 + len(ts)
 
 
 def collect_log(loop: ClosedLoop, ctx):

@@ -1,0 +1,93 @@
+"""Theorem 1 (paper Sec. 2.4.3, ERRATA 20) checked by simulation: recovery from large initial
+attitude errors about random axes, for the attitude loop alone and for the full loop at hover.
+
+Both run the real closed-loop Drake diagram at hover. "Attitude loop alone" is the same
+diagram with the position gains at zero: b3d is then m g e3 / |m g e3| whatever the vehicle
+does, so the attitude dynamics are exactly those of Theorem 1 (R_d constant), while the
+translation drifts unobserved. The full loop keeps the (saturated) position feedback.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+import numpy as np
+from pydrake.math import RotationMatrix
+
+from drake_gnc.controller import desired_attitude, make_gains
+from drake_gnc.diagram import build_closed_loop, fallback_heading, simulate
+from drake_gnc.errors import FlightError
+from drake_gnc.riccati import solve_min_snap
+
+ATTITUDE_TOL_DEG = 2.0
+POSITION_TOL_M = 0.05
+
+
+@dataclass
+class SweepCase:
+    axis: np.ndarray
+    angle_deg: float
+    converged: bool
+    final_attitude_error_deg: float
+    final_position_error_m: float
+    note: str = ""
+
+
+def hover_trajectory(plan, duration_s):
+    """A min-snap reference holding the first way-point for `duration_s`."""
+    p0 = plan.waypoints.position[0]
+    Y = np.zeros((3, 9))
+    Y[:, :3] = p0
+    x0 = np.zeros(12)
+    x0[:3] = p0
+    return solve_min_snap([0.0, duration_s / 2, duration_s], Y, x0, *plan.weights)
+
+
+def random_axes(n, seed=0):
+    v = np.random.default_rng(seed).normal(size=(n, 3))
+    return v / np.linalg.norm(v, axis=1, keepdims=True)
+
+
+def attitude_sweep(plan, axes, angle_deg=170.0, attitude_only=True, use_filter=None, t_s=None):
+    """Simulate hover from R0 = R_d Rot(axis, angle) for each axis; one diagram for all runs.
+
+    Converged: attitude error (angle of R^T R_d) under ATTITUDE_TOL_DEG at the end and, for
+    the full loop, position error under POSITION_TOL_M (noise off, so the end state is the
+    equilibrium's, not a noise sample's). Default span: 12 s attitude alone, 45 s full loop
+    (after a 170 deg upset the vehicle is metres away and closes at max_closing_speed)."""
+    if t_s is None:
+        t_s = 12.0 if attitude_only else 45.0
+    m = plan.mission
+    quiet = dataclasses.replace(m.sensors, vector_noise_variance=0.0, gyro_noise_variance=0.0)
+    ctrl = m.controller
+    if attitude_only:
+        ctrl = dataclasses.replace(ctrl, k_x=1e-9, k_v=1e-9)
+    mission = dataclasses.replace(m, sensors=quiet, controller=ctrl)
+    plan_q = dataclasses.replace(plan, mission=mission)
+    ref = hover_trajectory(plan_q, t_s)
+    loop = build_closed_loop(plan_q, use_filter=use_filter, trajectory=ref)
+    y0 = ref.derivatives([0.0])[0]
+    g = make_gains(mission, plan_q.pointing_target(), fallback_heading(plan_q))
+    _, (b1, b2, b3), _, _ = desired_attitude(g, y0[:3], y0[3:6], y0)
+    Rd = np.column_stack([b1, b2, b3])
+    out = []
+    for axis in axes:
+        R0 = Rd @ _rot(axis, angle_deg)
+        try:
+            log, _ = simulate(loop, t_final=t_s, initial_rotation=R0, divergence_m=1e6)
+        except FlightError as e:
+            out.append(SweepCase(axis, angle_deg, False, np.nan, np.nan, str(e)))
+            continue
+        R_end = log["attitude"][-1]
+        err_deg = float(np.degrees(RotationMatrix(R_end.T @ Rd).ToAngleAxis().angle()))
+        pos_err = float(np.linalg.norm(log["position"][-1] - log["reference_position"][-1]))
+        ok = err_deg < ATTITUDE_TOL_DEG and (attitude_only or pos_err < POSITION_TOL_M)
+        out.append(SweepCase(axis, angle_deg, ok, err_deg, pos_err))
+    return out
+
+
+def _rot(axis, angle_deg):
+    from pydrake.common.eigen_geometry import AngleAxis
+
+    return RotationMatrix(AngleAxis(np.radians(angle_deg), np.asarray(axis, float))).matrix()

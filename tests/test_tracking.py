@@ -1,0 +1,159 @@
+"""Issue 4 system tests: full flights against the paper's accuracy bars, Theorem 1 sweeps,
+the IMU's noise statistics, determinism, and the flight straight over S_p."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+from pydrake.systems.analysis import Simulator
+from pydrake.systems.framework import DiagramBuilder
+from pydrake.systems.primitives import ConstantVectorSource, VectorLogSink
+
+from drake_gnc.config import SensorConfig, load_mission
+from drake_gnc.controller import desired_attitude, make_gains
+from drake_gnc.diagram import build_closed_loop, fallback_heading, simulate
+from drake_gnc.metrics import tracking_figures
+from drake_gnc.planning import plan_mission
+from drake_gnc.sensors import Imu
+from drake_gnc.stability import attitude_sweep, random_axes
+
+ROOT = __import__("pathlib").Path(__file__).resolve().parents[1]
+BARS_M = {"flat_rectangle": 2.8e-3, "tilted_hexagon": 4.1e-3}  # paper Sec. 4, after 5 s
+
+
+@pytest.fixture(scope="module")
+def plans():
+    return {s: plan_mission(load_mission(ROOT / "maps" / s / "mission.yaml")) for s in BARS_M}
+
+
+@pytest.mark.parametrize("scenario", sorted(BARS_M))
+@pytest.mark.parametrize("use_filter", [False, True], ids=["raw", "filtered"])
+def test_full_flight_meets_the_papers_bar(plans, scenario, use_filter):
+    """120 s with the paper's noise (seed 0), both designs: max error after 5 s under the
+    paper's figure, torque within what a 4.34 kg airframe gives (10 N m roll/pitch, ~1 yaw)."""
+    plan = plans[scenario]
+    loop = build_closed_loop(plan, use_filter=use_filter)
+    log, _ = simulate(loop, seed=0, field=plan.field)
+    assert log["t"][-1] == pytest.approx(plan.trajectory.t_final, abs=0.01)
+    f = tracking_figures(log)
+    assert f["max_position_error_m"] < BARS_M[scenario]
+    assert f["max_pointing_error_deg"] < 5.0
+    peak = f["peak_torque_n_m"]
+    assert max(peak[0], peak[1]) < 10.0 and peak[2] < 1.5
+
+
+@pytest.mark.parametrize("attitude_only", [True, False], ids=["attitude_loop", "full_loop"])
+@pytest.mark.parametrize("use_filter", [False, True], ids=["raw", "filtered"])
+def test_recovers_from_170_degrees(plans, attitude_only, use_filter):
+    """Theorem 1 / ERRATA 20 on a few random axes (all 50 run in `make bench`)."""
+    cases = attitude_sweep(
+        plans["flat_rectangle"], random_axes(3, seed=7), 170.0, attitude_only, use_filter
+    )
+    assert all(c.converged for c in cases), [(c.final_attitude_error_deg, c.note) for c in cases]
+
+
+def test_straight_line_tracks_with_no_noise(plans):
+    plan = plans["flat_rectangle"]
+    m = plan.mission
+    quiet = dataclasses.replace(m.sensors, vector_noise_variance=0.0, gyro_noise_variance=0.0)
+    plan_q = dataclasses.replace(plan, mission=dataclasses.replace(m, sensors=quiet))
+    loop = build_closed_loop(plan_q, use_filter=False)
+    log, _ = simulate(loop, t_final=20.0)  # the first main segment: a straight line
+    w = log["t"] > 5.0
+    assert np.abs(log["reference_velocity"][w, 0]).max() > 0.9  # really flying
+    err = np.linalg.norm(log["position"][w] - log["reference_position"][w], axis=1)
+    assert err.max() < 2e-4  # 0.1 mm seen: the IMU's one-sample latency
+
+
+def test_flight_over_the_pointing_target_stays_smooth(plans):
+    """Flat field: the corridor y = 3.75 runs straight over S_p (ERRATA 14). Along the
+    reference b2d must turn continuously: no step of more than a smooth rate allows, and
+    Omega_d' stays bounded, so the yaw torque it asks stays within 1 N m."""
+    plan = plans["flat_rectangle"]
+    sp = plan.pointing_target()
+    g = make_gains(plan.mission, sp, fallback_heading(plan))
+    tr = plan.trajectory
+    t = np.arange(0.0, tr.t_final, 0.002)
+    D = tr.derivatives(t)
+    passes = np.linalg.norm(D[:, :2] - sp[:2], axis=1)
+    assert passes.min() < 0.05  # the flight does pass over S_p
+    out = [desired_attitude(g, y[:3], y[3:6], y) for y in D]
+    b2d = np.array([o[1][1] for o in out])
+    W = np.array([o[2] for o in out])
+    dW = np.array([o[3] for o in out])
+    step = np.degrees(np.arccos(np.clip(np.einsum("ij,ij->i", b2d[1:], b2d[:-1]), -1, 1)))
+    assert step.max() < 0.5  # deg per 2 ms, i.e. under 4.4 rad/s
+    assert np.abs(np.diff(W, axis=0)).max() < 0.05  # Omega_d continuous
+    assert 0.1377 * np.abs(dW[:, 2]).max() < 1.0
+    # The turn really happens: b2d reverses across the pass.
+    k = int(np.argmin(passes))
+    assert b2d[k - 2000] @ b2d[k + 2000] < -0.9
+
+
+def test_desired_rates_in_the_singular_cone_match_finite_differences(plans):
+    plan = plans["flat_rectangle"]
+    sp = plan.pointing_target()
+    g = make_gains(plan.mission, sp, fallback_heading(plan))
+    tr = plan.trajectory
+    t = np.arange(0.0, tr.t_final, 0.01)
+    D = tr.derivatives(t)
+    k = int(np.argmin(np.linalg.norm(D[:, :2] - sp[:2], axis=1)))
+
+    def Rd(tt):
+        y = tr.derivatives([tt])[0]
+        _, (b1, b2, b3), W, dW = desired_attitude(g, y[:3], y[3:6], y)
+        return np.column_stack([b1, b2, b3]), np.array(W), np.array(dW)
+
+    h = 1e-4
+    for tt in t[k] + np.linspace(-2.5, 2.5, 11):
+        R0, W, dW = Rd(tt)
+        Rp, Wp, _ = Rd(tt + h)
+        Rm, Wm, _ = Rd(tt - h)
+        S = R0.T @ (Rp - Rm) / (2 * h)
+        np.testing.assert_allclose(W, [S[2, 1], S[0, 2], S[1, 0]], atol=1e-5)
+        np.testing.assert_allclose(dW, (Wp - Wm) / (2 * h), atol=1e-4)
+
+
+def test_imu_noise_mean_and_variance_match_the_setting():
+    from pydrake.common import RandomDistribution, RandomGenerator
+    from pydrake.systems.primitives import RandomSource
+
+    cfg = SensorConfig(vector_noise_variance=4e-4, gyro_noise_variance=9e-4)
+    b = DiagramBuilder()
+    q = np.array([np.cos(0.3), 0.0, np.sin(0.3), 0.0])  # 34 deg about y
+    state = np.concatenate([q, [1, 2, 3], [0.1, -0.2, 0.3], [0, 0, 0]])
+    src = b.AddSystem(ConstantVectorSource(state))
+    imu = b.AddSystem(Imu(cfg))
+    noise = b.AddSystem(RandomSource(RandomDistribution.kGaussian, 9, imu.period_s))
+    b.Connect(src.get_output_port(), imu.GetInputPort("plant_state"))
+    b.Connect(noise.get_output_port(), imu.GetInputPort("noise"))
+    log = b.AddSystem(VectorLogSink(9, imu.period_s))
+    b.Connect(imu.get_output_port(), log.get_input_port())
+    d = b.Build()
+    sim = Simulator(d)
+    d.SetRandomContext(sim.get_mutable_context(), RandomGenerator(3))
+    sim.AdvanceTo(40.0)  # 20 000 samples
+    X = log.FindLog(sim.get_context()).data().T[10:]
+    n = len(X)
+    R = np.array([[np.cos(0.6), 0, np.sin(0.6)], [0, 1, 0], [-np.sin(0.6), 0, np.cos(0.6)]])
+    r1, r2 = np.array(cfg.gravity_direction), np.array(cfg.magnetic_direction)
+    truth = np.concatenate([R.T @ r1, R.T @ (r2 / np.linalg.norm(r2)), R.T @ [0.1, -0.2, 0.3]])
+    var = np.array([4e-4] * 6 + [9e-4] * 3)
+    # Means within 4.5 standard errors; variances within 5% (the chi-square spread at
+    # n = 20 000 is 1%); samples one period apart uncorrelated.
+    assert np.all(np.abs(X.mean(axis=0) - truth) < 4.5 * np.sqrt(var / n))
+    np.testing.assert_allclose(X.var(axis=0), var, rtol=0.05)
+    e = X - truth
+    lag1 = np.mean(e[1:] * e[:-1], axis=0) / var
+    assert np.all(np.abs(lag1) < 0.05)
+
+
+def test_same_seed_same_flight_other_seed_other_noise(plans):
+    loop = build_closed_loop(plans["flat_rectangle"])
+    a, _ = simulate(loop, seed=11, t_final=2.0)
+    b, _ = simulate(loop, seed=11, t_final=2.0)
+    c, _ = simulate(loop, seed=12, t_final=2.0)
+    for k in ("position", "measured_b1", "torque"):
+        np.testing.assert_array_equal(a[k], b[k])
+    assert np.abs(a["measured_b1"] - c["measured_b1"]).max() > 1e-3
+    np.testing.assert_array_equal(a["reference_position"], c["reference_position"])
