@@ -349,7 +349,8 @@ def _make_system():
         `command` (4): thrust f (N) and torque tau (N m, body frame); `pointing` (6):
         commanded pointing direction b2d and thrust direction b3d (unit, map frame);
         `filter` (8): the attitude filter's rate estimate (rad/s, body), quaternion
-        (w, x, y, z) and a started flag (TRIAD on the first sample), constant when off. Period: 1 / sensors.rate_hz."""
+        (w, x, y, z) and a started flag (TRIAD on the first sample), constant when off.
+        Period: 1 / sensors.rate_hz."""
 
         def __init__(self, gains: Gains, period, use_filter, k_p, k_rate):
             super().__init__()
