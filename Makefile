@@ -12,8 +12,9 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install --quiet -e '.[test]'
 	touch $(STAMP)
 
-# For now the main job is the plan; the closed-loop flight and its report come next.
-fly: plan
+# The main job: plan, fly the closed loop, write the report (prints its path).
+fly: $(STAMP)
+	$(PY) -m drake_gnc fly maps/$(SCENARIO)/mission.yaml --out reports/$(SCENARIO)
 
 plan: $(STAMP)
 	$(PY) -m drake_gnc plan maps/$(SCENARIO)/mission.yaml --out reports/$(SCENARIO)

@@ -1,40 +1,19 @@
-"""Command line: `drake-gnc plan MISSION.yaml --out DIR`.
+"""Command line: `drake-gnc plan MISSION.yaml --out DIR`, `drake-gnc fly MISSION.yaml --out DIR
+[--seed N]`.
 
 Bad input exits 2 with one line `error: FILE: KEY: what is wrong`; outputs are built in a
-temporary folder beside DIR and renamed into place, so DIR is never half-written.
+temporary folder beside DIR and renamed into place, so DIR is never half-written. A flight
+that ends early writes its report and exits 1.
 """
 
 from __future__ import annotations
 
 import argparse
-import os
-import shutil
 import sys
-import tempfile
-from contextlib import contextmanager
 from pathlib import Path
 
-from drake_gnc.errors import InputError
-
-
-@contextmanager
-def atomic_folder(target: Path):
-    """Yield a temporary folder; on success it replaces `target`, on any failure it is removed."""
-    target = Path(target).resolve()
-    target.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{target.name}.", dir=target.parent))
-    try:
-        yield tmp
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    old = None
-    if target.exists():
-        old = target.with_name(f".{target.name}.old.{os.getpid()}")
-        target.rename(old)
-    tmp.rename(target)
-    if old is not None:
-        shutil.rmtree(old, ignore_errors=True)
+from drake_gnc.errors import FlightError, InputError
+from drake_gnc.files import atomic_folder
 
 
 def _plan(args):
@@ -49,6 +28,24 @@ def _plan(args):
     return 0
 
 
+def _fly(args):
+    from drake_gnc.flight import ProgressBar, fly
+
+    res = fly(args.mission, args.out, seed=args.seed, progress=ProgressBar())
+    m = res.metrics
+    report = Path(args.out).resolve() / "report.html"
+    if not m["mission_completed"]:
+        print(f"flight: mission not completed: {m['failure']}", file=sys.stderr)
+        print(f"report: {report}")
+        return 1
+    print(
+        f"flight: max error {1e3 * m['max_position_error_m']:.2f} mm, "
+        f"RTF {m['realtime_factor']:.1f}, replay {res.replay_bytes / 1e6:.1f} MB"
+    )
+    print(f"report: {report}")
+    return 0
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(prog="drake-gnc", description=__doc__.splitlines()[0])
     sub = ap.add_subparsers(dest="command", required=True)
@@ -56,12 +53,20 @@ def main(argv=None):
     p.add_argument("mission", type=Path)
     p.add_argument("--out", type=Path, required=True)
     p.set_defaults(run=_plan)
+    f = sub.add_parser("fly", help="plan, simulate the closed loop, write the report")
+    f.add_argument("mission", type=Path)
+    f.add_argument("--out", type=Path, required=True)
+    f.add_argument("--seed", type=int, default=None, help="noise seed (default: the mission's)")
+    f.set_defaults(run=_fly)
     args = ap.parse_args(argv)
     try:
         return args.run(args)
     except InputError as e:
         print(f"error: {e.file}: {e.key}: {e.message}", file=sys.stderr)
         return 2
+    except FlightError as e:
+        print(f"flight: {e}; no output written", file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         print("error: interrupted; no output written", file=sys.stderr)
         return 130

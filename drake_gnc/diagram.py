@@ -159,12 +159,17 @@ def simulate(
     t_end = loop.t_final if t_final is None else t_final
     wall0 = time.perf_counter()
     t, k0 = 0.0, 0
-    while t < t_end - 1e-12:
-        t = min(t + 1.0, t_end)
-        sim.AdvanceTo(t)
-        k0 = _check_flight(loop, ctx, k0, divergence_m, field)
-        if progress:
-            progress(t, t_end, time.perf_counter() - wall0)
+    try:
+        while t < t_end - 1e-12:
+            t = min(t + 1.0, t_end)
+            sim.AdvanceTo(t)
+            k0 = _check_flight(loop, ctx, k0, divergence_m, field)
+            if progress:
+                progress(t, t_end, time.perf_counter() - wall0)
+    except FlightError as e:
+        # The log up to the failure goes with the error, for the report.
+        e.log, e.wall_s = collect_log(loop, ctx), time.perf_counter() - wall0
+        raise
     wall = time.perf_counter() - wall0
     return collect_log(loop, ctx), wall
 

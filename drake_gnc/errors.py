@@ -12,4 +12,8 @@ class InputError(Exception):
 
 
 class FlightError(Exception):
-    """Numerical trouble in flight (NaN, divergence, saturation, collision)."""
+    """Trouble in flight (NaN, divergence, saturation, a crash, a blocked corridor). `log` and
+    `wall_s` hold the flight up to it, when the simulation got that far."""
+
+    log = None
+    wall_s = 0.0

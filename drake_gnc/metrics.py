@@ -7,6 +7,9 @@ internals, so a log written to `log.npz` and read back gives the same figures.
 from __future__ import annotations
 
 import numpy as np
+from scipy import ndimage
+
+from drake_gnc.coverage import coverage_fraction
 
 TRANSIENT_S = 5.0  # the window of the accuracy figures starts after the take-over transient
 
@@ -31,3 +34,73 @@ def tracking_figures(log, t_from=TRANSIENT_S):
         "rms_torque_n_m": np.sqrt(np.mean(tau**2, axis=0)).tolist(),
         "peak_thrust_n": float(log["thrust"].max()),
     }
+
+
+def corridor_excursion_m(field, xy):
+    """How far each point lies past the inflated free space (0 inside it), m: the distance
+    transform of the inflated obstacles, read at the points' cells."""
+    g = field.inflated
+    outside = ~g.free
+    if not outside.any():
+        return np.zeros(len(xy))
+    dist = ndimage.distance_transform_edt(outside) * g.resolution
+    i, j = g.to_cell(xy[:, 0], xy[:, 1])
+    h, w = g.shape
+    inside = (i >= 0) & (i < h) & (j >= 0) & (j < w)
+    out = np.full(len(xy), np.inf)
+    out[inside] = np.maximum(dist[i[inside], j[inside]] - 0.5 * g.resolution, 0.0)
+    return out
+
+
+def obstacle_clearance_m(obstacles, terrain, position):
+    """Distance from each position to the nearest obstacle's surface (vertical cylinders on
+    the ground), m; None without obstacles."""
+    if not obstacles:
+        return None
+    best = np.full(len(position), np.inf)
+    for ob in obstacles:
+        radial = np.hypot(position[:, 0] - ob.x, position[:, 1] - ob.y) - ob.radius
+        top = float(terrain.height(ob.x, ob.y)) + ob.height
+        above = position[:, 2] - top
+        d = np.where(
+            above > 0,
+            np.where(radial > 0, np.hypot(np.maximum(radial, 0), above), above),
+            radial,
+        )
+        best = np.minimum(best, d)
+    return best
+
+
+def flight_metrics(plan, log, wall_s, seed, failure=None):
+    """`metrics.json` (DESIGN.md), every figure from the log."""
+    t = log["t"]
+    last = plan.waypoints.position[-1]
+    final_err = float(np.linalg.norm(log["position"][-1] - last))
+    reached = failure is None and t[-1] >= plan.trajectory.t_final - 0.01 and final_err < 0.1
+    m = {"mission_completed": bool(reached), "failure": failure}
+    track = tracking_figures(log) if t[-1] > TRANSIENT_S else {}
+    clear = obstacle_clearance_m(plan.mission.obstacles, plan.field.terrain, log["position"])
+    exc = corridor_excursion_m(plan.field, log["position"][:, :2])
+    step = max(len(t) // 20000, 1)
+    m.update(
+        {
+            "max_position_error_m": track.get("max_position_error_m"),
+            "rms_position_error_m": track.get("rms_position_error_m"),
+            "max_pointing_error_deg": track.get("max_pointing_error_deg"),
+            "min_obstacle_clearance_m": None if clear is None else float(clear.min()),
+            "max_corridor_excursion_m": float(exc.max()),
+            "coverage_fraction": coverage_fraction(
+                plan.field.grid, log["position"][::step, :2], plan.mission.swath_width_m
+            ),
+            "path_length_m": float(plan.path.length_m),
+            "flight_time_s": float(t[-1] - t[0]),
+            "sim_wall_time_s": float(wall_s),
+            "realtime_factor": float((t[-1] - t[0]) / wall_s) if wall_s > 0 else None,
+            "seed": int(seed),
+            "final_waypoint_error_m": final_err,
+            "peak_torque_n_m": track.get("peak_torque_n_m"),
+            "rms_torque_n_m": track.get("rms_torque_n_m"),
+            "peak_thrust_n": float(log["thrust"].max()),
+        }
+    )
+    return m

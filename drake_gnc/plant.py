@@ -30,8 +30,9 @@ def _rotors(arm):
     return [(arm, 0.0, 1.0), (0.0, arm, -1.0), (-arm, 0.0, 1.0), (0.0, -arm, -1.0)]
 
 
-def add_quadrotor(builder, vehicle):
-    """Add plant, scene graph, propellers and mixer; returns (plant, scene_graph, mixer)."""
+def add_rigid_body(builder, vehicle):
+    """The quadrotor's rigid body with its geometry, registered with a SceneGraph; returns
+    (plant, scene_graph, body). Alone, it is the model a replay visualises."""
     plant, scene_graph = AddMultibodyPlantSceneGraph(builder, 0.0)
     m = vehicle.mass_kg
     J = np.array(vehicle.inertia_kg_m2)
@@ -40,6 +41,12 @@ def add_quadrotor(builder, vehicle):
     plant.mutable_gravity_field().set_gravity_vector([0.0, 0.0, -vehicle.gravity_m_s2])
     plant.Finalize()
     plant.set_name("plant")
+    return plant, scene_graph, body
+
+
+def add_quadrotor(builder, vehicle):
+    """Add plant, scene graph, propellers and mixer; returns (plant, scene_graph, mixer)."""
+    plant, scene_graph, body = add_rigid_body(builder, vehicle)
     props = builder.AddSystem(
         Propeller(
             [
@@ -77,7 +84,14 @@ def _register_shape(plant, body, arm):
             f"rotor_{k}",
             [0.2, 0.4, 0.9, 0.6],
         )
-    # b2 is the pointing axis: mark it with a red nose.
+    # b2 is the pointing axis: mark it with a red nose and a 1 m ray.
     plant.RegisterVisualGeometry(
         body, RigidTransform(RotationMatrix(), [0.0, 0.12, 0.0]), Sphere(0.04), "nose_b2", red
+    )
+    plant.RegisterVisualGeometry(
+        body,
+        RigidTransform(RotationMatrix.MakeXRotation(np.pi / 2), [0.0, 0.6, 0.0]),
+        Cylinder(0.008, 1.0),
+        "ray_b2",
+        red,
     )

@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+import base64
+import html
+import io
+
 import matplotlib
 
 matplotlib.use("Agg")
@@ -66,3 +70,200 @@ def plot_plan(plan, out_png):
     fig.tight_layout()
     fig.savefig(out_png)
     plt.close(fig)
+
+
+def _decimate(log, n=3000):
+    step = max(len(log["t"]) // n, 1)
+    return {
+        k: v[::step]
+        for k, v in log.items()
+        if isinstance(v, np.ndarray) and len(v) == len(log["t"])
+    }
+
+
+def _png(fig):
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png")
+    plt.close(fig)
+    return base64.b64encode(buf.getvalue()).decode("ascii")
+
+
+def flight_figures(plan, log, replans=None):
+    """The paper's figures for one flight: [(title, base64 PNG)], Figs. 9-21."""
+    d = _decimate(log)
+    t = d["t"]
+    figs = []
+
+    fig, ax = plt.subplots(figsize=(8, 6), dpi=90)
+    _map_axes(ax, plan.field)
+    v = plan.path.vertices
+    ax.plot(v[:, 0], v[:, 1], color="black", lw=1.0, label="ISOA path")
+    w = plan.waypoints.position
+    ax.scatter(w[:, 0], w[:, 1], s=10, c="tab:green", zorder=3, label="way-points")
+    ax.plot(d["position"][:, 0], d["position"][:, 1], color="tab:red", lw=0.8, label="flown")
+    for ob in plan.mission.obstacles:
+        ax.add_patch(plt.Circle((ob.x, ob.y), ob.radius, color="tab:orange", zorder=4))
+    ax.legend(loc="upper right", fontsize=7)
+    ax.set_title("Fig. 9: coverage path over the map, and the flown path")
+    figs.append(("Coverage path over the map (Fig. 9)", _png(fig)))
+
+    fig, ax = plt.subplots(figsize=(8, 5), dpi=90)
+    ax.plot(plan.samples_X[:, 0], plan.samples_X[:, 1], color="tab:blue", label="trajectory")
+    ax.scatter(w[:, 0], w[:, 1], s=12, c="tab:green", zorder=3, label="way-points")
+    ax.set_aspect("equal")
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.legend(fontsize=7)
+    ax.set_title("Fig. 10: Riccati minimum-snap trajectory through the way-points")
+    figs.append(("Trajectory in 2D (Fig. 10)", _png(fig)))
+
+    fig = plt.figure(figsize=(8, 6), dpi=90)
+    ax = fig.add_subplot(projection="3d")
+    ax.plot(*plan.samples_X[:, :3].T, color="tab:blue", lw=1, label="trajectory")
+    ax.plot(*d["position"].T, color="tab:red", lw=0.6, label="flown")
+    ax.scatter(*w.T, s=8, c="tab:green")
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.set_zlabel("z (m)")
+    ax.legend(fontsize=7)
+    ax.set_title("Fig. 11: trajectory in 3D")
+    figs.append(("Trajectory in 3D (Fig. 11)", _png(fig)))
+
+    for key, name, num in (("measured_b1", "b_1 (up)", 12), ("measured_b2", "b_2 (magnetic)", 13)):
+        fig, ax = plt.subplots(figsize=(8, 3.5), dpi=90)
+        for k, c in enumerate("xyz"):
+            ax.plot(t, d[key][:, k], lw=0.5, label=f"{name} {c}")
+        ax.set_xlabel("t (s)")
+        ax.legend(fontsize=7, ncol=3)
+        ax.set_title(f"Fig. {num}: measured vector {name}, body frame (noisy IMU)")
+        figs.append((f"Measured vector {name} (Fig. {num})", _png(fig)))
+
+    fig, axs = plt.subplots(3, 1, figsize=(8, 6), dpi=90, sharex=True)
+    for k, c in enumerate("xyz"):
+        axs[k].plot(t, d["reference_position"][:, k], color="tab:blue", label="reference")
+        axs[k].plot(t, d["position"][:, k], color="tab:red", ls="--", lw=0.8, label="flown")
+        axs[k].set_ylabel(f"{c} (m)")
+    axs[0].legend(fontsize=7)
+    axs[-1].set_xlabel("t (s)")
+    axs[0].set_title("Figs. 14-15: tracking of the reference position")
+    figs.append(("Tracking (Figs. 14-15)", _png(fig)))
+
+    fig, axs = plt.subplots(2, 1, figsize=(8, 5), dpi=90, sharex=True)
+    for k, c in enumerate("xyz"):
+        axs[0].plot(t, d["pointing_command"][:, k], lw=1.2, label=f"b2d {c}")
+        axs[0].plot(t, d["b2"][:, k], lw=0.6, ls="--", label=f"b2 {c}")
+        axs[1].plot(t, d["thrust_direction_command"][:, k], lw=1.2, label=f"b3d {c}")
+        axs[1].plot(t, d["b3"][:, k], lw=0.6, ls="--", label=f"b3 {c}")
+    axs[0].legend(fontsize=6, ncol=6)
+    axs[1].legend(fontsize=6, ncol=6)
+    axs[-1].set_xlabel("t (s)")
+    axs[0].set_title("Figs. 16-18: pointing (b2) and thrust (b3) directions, commanded and flown")
+    figs.append(("Pointing and thrust directions (Figs. 16-18)", _png(fig)))
+
+    if replans is not None and replans.get("active") is not None and replans["active"].any():
+        fig, ax = plt.subplots(figsize=(8, 6), dpi=90)
+        _map_axes(ax, plan.field)
+        a = log["replanner_active"].astype(bool)
+        ax.plot(log["position"][:, 0], log["position"][:, 1], color="tab:red", lw=0.6)
+        ax.scatter(
+            log["position"][a, 0], log["position"][a, 1], s=1, c="tab:purple", label="re-planned"
+        )
+        ax.plot(
+            plan.samples_X[:, 0], plan.samples_X[:, 1], color="tab:blue", lw=0.6, label="global"
+        )
+        for ob in plan.mission.obstacles:
+            ax.add_patch(plt.Circle((ob.x, ob.y), ob.radius, color="tab:orange", zorder=4))
+        ax.legend(fontsize=7)
+        ax.set_title("Fig. 19: re-planning around the obstacles (APF)")
+        figs.append(("Re-planning (Fig. 19)", _png(fig)))
+
+    err = np.linalg.norm(log["position"] - log["reference_position"], axis=1)
+    fig, ax = plt.subplots(figsize=(8, 3.5), dpi=90)
+    ax.semilogy(log["t"], np.maximum(err, 1e-7) * 1e3, lw=0.4)
+    ax.axvline(5.0, color="grey", ls=":")
+    ax.set_xlabel("t (s)")
+    ax.set_ylabel("|x - x_ref| (mm)")
+    ax.set_title("Figs. 20-21: position error profile")
+    figs.append(("Position error (Figs. 20-21)", _png(fig)))
+    return figs
+
+
+_ROWS = (
+    ("mission_completed", "mission completed", "{}"),
+    ("failure", "failure", "{}"),
+    ("max_position_error_m", "max position error after 5 s (mm)", "mm"),
+    ("rms_position_error_m", "RMS position error after 5 s (mm)", "mm"),
+    ("max_pointing_error_deg", "max pointing error after 5 s (deg)", "{:.2f}"),
+    ("min_obstacle_clearance_m", "min obstacle clearance (m)", "{:.3f}"),
+    ("max_corridor_excursion_m", "max corridor excursion (m)", "{:.3f}"),
+    ("coverage_fraction", "coverage of the free cells", "{:.3f}"),
+    ("path_length_m", "coverage path length (m)", "{:.1f}"),
+    ("flight_time_s", "flight time (s)", "{:.1f}"),
+    ("sim_wall_time_s", "simulation wall time (s)", "{:.2f}"),
+    ("realtime_factor", "real-time factor", "{:.1f}"),
+    ("peak_torque_n_m", "peak torque x, y, z (N m)", "vec"),
+    ("rms_torque_n_m", "RMS torque x, y, z (N m)", "vec"),
+    ("seed", "noise seed", "{}"),
+)
+
+
+def _fmt(v, f):
+    if v is None:
+        return "n/a"
+    if f == "mm":
+        return f"{1e3 * v:.3f}"
+    if f == "vec":
+        return ", ".join(f"{x:.3f}" for x in v)
+    return f.format(v)
+
+
+def write_report(path, plan, log, metrics, diagram_svg=None, diagram_dot="", replans=None):
+    """One self-contained page: metrics, the paper's figures, the replay link, the diagram."""
+    rows = "\n".join(
+        f"<tr><td>{html.escape(label)}</td><td>{html.escape(_fmt(metrics.get(k), f))}</td></tr>"
+        for k, label, f in _ROWS
+        if k in metrics and not (k == "failure" and metrics[k] is None)
+    )
+    figs = "\n".join(
+        f'<figure><img alt="{html.escape(title)}" src="data:image/png;base64,{b64}">'
+        f"<figcaption>{html.escape(title)}</figcaption></figure>"
+        for title, b64 in flight_figures(plan, log, replans)
+    )
+    if diagram_svg:
+        diagram = f'<div class="diagram">{diagram_svg}</div>'
+    else:
+        diagram = (
+            "<p>Graphviz's <code>dot</code> is not installed: the diagram's Graphviz text is "
+            "in <code>diagram.dot</code>.</p>"
+        )
+    status = "completed" if metrics["mission_completed"] else "NOT completed"
+    why = html.escape(metrics.get("failure") or "")
+    cls = "" if metrics["mission_completed"] else "bad"
+    name = html.escape(plan.mission.path.parent.name)
+    page = f"""<!DOCTYPE html>
+<html lang="en"><head><meta charset="utf-8">
+<title>drake_gnc flight: {name}</title>
+<style>
+body {{ font-family: sans-serif; max-width: 60rem; margin: 1rem auto; color: #222; }}
+table {{ border-collapse: collapse; }} td {{ border: 1px solid #ccc; padding: 0.2rem 0.6rem; }}
+figure {{ margin: 1rem 0; }} img {{ max-width: 100%; }}
+.diagram svg {{ max-width: 100%; height: auto; }}
+.bad {{ color: #b00; font-weight: bold; }}
+</style></head><body>
+<h1>Flight over {name}: mission {status}</h1>
+<p class="{cls}">{why}</p>
+<p>Mokrane et al., Sensors 2022, pipeline: ISOA coverage, way-points, Riccati minimum-snap
+trajectory, APF re-planning, vector-measurement geometric SE(3) control, noisy IMU.
+Mission file: <code>{html.escape(str(plan.mission.path))}</code>.
+<a href="replay.html">Open the 3D replay</a> (Meshcat, plays offline).</p>
+<h2>Metrics</h2>
+<table id="metrics">
+{rows}
+</table>
+<h2>Figures</h2>
+{figs}
+<h2>The Drake diagram</h2>
+{diagram}
+</body></html>
+"""
+    path.write_text(page)

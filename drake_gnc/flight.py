@@ -1,0 +1,109 @@
+"""`drake-gnc fly`: plan, build the whole diagram, simulate, and write the flight's folder.
+
+DIR gets what `plan` writes, plus `log.npz`, `metrics.json`, `replay.html`, `report.html`
+and the diagram's picture (`diagram.dot`, and `diagram.svg` where Graphviz's `dot` is
+installed). Everything is built in a temporary folder and renamed into place: an
+interrupted or failed run leaves no half-written DIR. A flight that ends early (a crash, a
+blocked corridor, numerical trouble) still writes its report, saying why and where.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from drake_gnc.files import atomic_folder
+from drake_gnc.config import load_mission
+from drake_gnc.diagram import build_closed_loop, simulate
+from drake_gnc.errors import FlightError
+from drake_gnc.metrics import flight_metrics
+from drake_gnc.planning import plan_mission, write_plan
+from drake_gnc.replay import write_replay
+from drake_gnc.report import write_report
+
+
+@dataclasses.dataclass
+class FlightResult:
+    out: Path
+    metrics: dict
+    replay_bytes: int
+    report_time_s: float
+
+
+class ProgressBar:
+    """One line on stderr: simulated time, real-time factor, time left."""
+
+    def __init__(self, stream=sys.stderr):
+        self.stream = stream
+        self.tty = stream.isatty()
+        self._last = -1e9
+
+    def __call__(self, t, t_end, wall):
+        if not self.tty and t < t_end and t - self._last < 20.0:
+            return
+        self._last = t
+        rtf = t / wall if wall > 0 else float("inf")
+        left = (t_end - t) / rtf if rtf > 0 else float("inf")
+        frac = t / t_end
+        bar = "#" * int(30 * frac) + "-" * (30 - int(30 * frac))
+        line = f"[{bar}] t {t:6.1f}/{t_end:.1f} s  RTF {rtf:5.1f}  left {left:5.1f} s"
+        self.stream.write(("\r" if self.tty else "") + line + ("" if self.tty else "\n"))
+        if self.tty and t >= t_end:
+            self.stream.write("\n")
+        self.stream.flush()
+
+
+def save_log(path, log):
+    """log.npz: the time series at the controller's sample times (the rotation matrices are
+    left out: `quaternion_wxyz` holds the attitude, `b2`, `b3` its axes of interest)."""
+    np.savez_compressed(path, **{k: np.asarray(v) for k, v in log.items() if k != "attitude"})
+
+
+def diagram_picture(diagram, folder):
+    """diagram.dot always; diagram.svg when Graphviz's dot is on PATH. Returns the SVG."""
+    dot = diagram.GetGraphvizString(max_depth=1)
+    (folder / "diagram.dot").write_text(dot)
+    exe = shutil.which("dot")
+    if exe is None:
+        return None
+    svg = subprocess.run([exe, "-Tsvg"], input=dot, capture_output=True, text=True, check=True)
+    (folder / "diagram.svg").write_text(svg.stdout)
+    return svg.stdout[svg.stdout.find("<svg") :]
+
+
+def fly(mission_path, out, seed=None, progress=None, t_final=None) -> FlightResult:
+    """The project's main job (DESIGN.md): MISSION.yaml -> DIR. Raises InputError on bad
+    input before anything is written."""
+    mission = load_mission(mission_path)
+    if seed is not None:
+        mission = dataclasses.replace(mission, seed=int(seed))
+    plan = plan_mission(mission)
+    loop = build_closed_loop(plan)
+    failure = None
+    try:
+        log, wall = simulate(
+            loop, seed=mission.seed, t_final=t_final, progress=progress, field=plan.field
+        )
+    except FlightError as e:
+        if e.log is None:
+            raise
+        failure, log, wall = str(e), e.log, e.wall_s
+    with atomic_folder(out) as tmp:
+        write_plan(plan, tmp)
+        save_log(tmp / "log.npz", log)
+        metrics = flight_metrics(plan, log, wall, mission.seed, failure)
+        t0 = time.perf_counter()
+        svg = diagram_picture(loop.diagram, tmp)
+        replay_bytes = write_replay(tmp / "replay.html", plan, log)
+        write_report(tmp / "report.html", plan, log, metrics, svg, replans=None)
+        metrics["report_build_time_s"] = time.perf_counter() - t0
+        metrics["replay_bytes"] = replay_bytes
+        (tmp / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
+    return FlightResult(Path(out), metrics, replay_bytes, metrics["report_build_time_s"])

@@ -1,0 +1,156 @@
+"""`replay.html`: the flight as a Meshcat recording, saved with Drake's static HTML export.
+
+The visualiser stays out of the simulation loop: after the flight, a small diagram holding
+only the quadrotor's rigid body (plant + SceneGraph + MeshcatVisualizer) is posed from the
+log at `fps` frames per second while Meshcat records; three.js interpolates in between. The
+static scene (terrain from the DEM, vine rows from the map, obstacles, way-points, planned and
+flown paths, S_p) is set once. The file plays offline: Drake inlines the viewer.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from pydrake.geometry import (
+    Cylinder,
+    Meshcat,
+    MeshcatVisualizer,
+    MeshcatVisualizerParams,
+    Rgba,
+    Role,
+    Sphere,
+)
+from pydrake.math import RigidTransform, RotationMatrix
+from pydrake.systems.framework import DiagramBuilder
+from scipy import ndimage
+
+from drake_gnc.plant import add_rigid_body
+
+VINE_HEIGHT_M = 1.6  # drawn height of the canopy (the map is 2D)
+TERRAIN_RGBA = Rgba(0.45, 0.62, 0.30, 1.0)  # the browser test looks for this green
+VINE_RGBA = Rgba(0.12, 0.38, 0.10, 1.0)
+
+
+def terrain_mesh(field, spacing_m=0.5):
+    """Vertices (3, N) and faces (3, M) of the ground over the map, from the DEM."""
+    x0, x1, y0, y1 = field.grid.extent
+    xs = np.linspace(x0, x1, max(int((x1 - x0) / spacing_m), 1) + 1)
+    ys = np.linspace(y0, y1, max(int((y1 - y0) / spacing_m), 1) + 1)
+    X, Y = np.meshgrid(xs, ys)
+    Z = field.terrain.height(X, Y) - 0.01  # just under the canopy and paths
+    V = np.vstack([X.ravel(), Y.ravel(), Z.ravel()])
+    nx = len(xs)
+    i, j = np.meshgrid(np.arange(len(ys) - 1), np.arange(nx - 1), indexing="ij")
+    a = (i * nx + j).ravel()
+    F = np.hstack([np.vstack([a, a + 1, a + nx + 1]), np.vstack([a, a + nx + 1, a + nx])])
+    return V, F.astype(np.int32)
+
+
+def vine_mesh(field):
+    """Boxes over the occupied cells that are not the outside of the field (the occupied
+    region touching the map's edge): one per run of cells along the grid's rows."""
+    grid = field.grid
+    occ = ~grid.free
+    labels, _ = ndimage.label(occ)
+    edge = np.unique(np.concatenate([labels[0], labels[-1], labels[:, 0], labels[:, -1]]))
+    vines = occ & ~np.isin(labels, edge[edge > 0])
+    verts, faces = [], []
+    f = np.pad(vines, ((0, 0), (1, 1))).astype(np.int8)
+    d = np.diff(f, axis=1)
+    rows, starts = np.nonzero(d == 1)
+    _, ends = np.nonzero(d == -1)
+    unit = np.array(
+        [[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0], [0, 0, 1], [1, 0, 1], [1, 1, 1], [0, 1, 1]],
+        float,
+    )
+    tri = np.array(
+        [
+            [0, 2, 1], [0, 3, 2], [4, 5, 6], [4, 6, 7], [0, 1, 5], [0, 5, 4],
+            [1, 2, 6], [1, 6, 5], [2, 3, 7], [2, 7, 6], [3, 0, 4], [3, 4, 7],
+        ]
+    )  # fmt: skip
+    r = grid.resolution
+    for k, (i, a, b) in enumerate(zip(rows, starts, ends, strict=True)):
+        xa, ya = grid.origin[0] + a * r, grid.origin[1] + i * r
+        size = np.array([(b - a) * r, r, VINE_HEIGHT_M])
+        zg = float(field.terrain.height(xa + size[0] / 2, ya + r / 2))
+        verts.append(unit * size + [xa, ya, zg])
+        faces.append(tri + 8 * k)
+    if not verts:
+        return np.zeros((3, 0)), np.zeros((3, 0), np.int32)
+    return np.vstack(verts).T, np.vstack(faces).T.astype(np.int32)
+
+
+def write_replay(path, plan, log, fps=12.0):
+    """Record the flight in Meshcat and write the self-contained HTML; returns its size."""
+    meshcat = Meshcat()
+    try:
+        _static_scene(meshcat, plan, log)
+        html = _record(meshcat, plan, log, fps)
+    finally:
+        del meshcat
+    path.write_text(html)
+    return path.stat().st_size
+
+
+def _static_scene(meshcat, plan, log):
+    field = plan.field
+    V, F = terrain_mesh(field)
+    meshcat.SetTriangleMesh("/field/terrain", V, F, TERRAIN_RGBA)
+    V, F = vine_mesh(field)
+    if V.shape[1]:
+        meshcat.SetTriangleMesh("/field/vines", V, F, VINE_RGBA)
+    for k, ob in enumerate(plan.mission.obstacles):
+        zg = float(field.terrain.height(ob.x, ob.y))
+        meshcat.SetObject(
+            f"/field/obstacles/{k}", Cylinder(ob.radius, ob.height), Rgba(0.8, 0.4, 0.1, 1)
+        )
+        meshcat.SetTransform(
+            f"/field/obstacles/{k}", RigidTransform([ob.x, ob.y, zg + ob.height / 2])
+        )
+    for k, p in enumerate(plan.waypoints.position):
+        meshcat.SetObject(f"/plan/waypoints/{k}", Sphere(0.06), Rgba(0.95, 0.85, 0.1, 1))
+        meshcat.SetTransform(f"/plan/waypoints/{k}", RigidTransform(p))
+    planned = plan.samples_X[:: max(len(plan.samples_X) // 2000, 1), :3].T
+    meshcat.SetLine("/plan/trajectory", np.ascontiguousarray(planned), 2.0, Rgba(0.1, 0.3, 0.9, 1))
+    flown = log["position"][:: max(len(log["t"]) // 2000, 1)].T
+    meshcat.SetLine("/flight/flown", np.ascontiguousarray(flown), 2.0, Rgba(0.9, 0.1, 0.1, 1))
+    sp = plan.pointing_target()
+    meshcat.SetObject("/plan/pointing_target", Sphere(0.15), Rgba(0.9, 0.1, 0.6, 1))
+    meshcat.SetTransform("/plan/pointing_target", RigidTransform(sp))
+    x0, x1, y0, y1 = field.grid.extent
+    c = np.array([(x0 + x1) / 2, (y0 + y1) / 2, float(sp[2])])
+    span = max(x1 - x0, y1 - y0)
+    meshcat.SetCameraPose(c + [-0.2 * span, -0.9 * span, 0.6 * span], c)
+
+
+def _record(meshcat, plan, log, fps):
+    b = DiagramBuilder()
+    plant, scene_graph, _ = add_rigid_body(b, plan.mission.vehicle)
+    params = MeshcatVisualizerParams(publish_period=1.0 / fps, role=Role.kIllustration)
+    params.prefix = "flight/vehicle"
+    vis = MeshcatVisualizer.AddToBuilder(b, scene_graph, meshcat, params)
+    diagram = b.Build()
+    ctx = diagram.CreateDefaultContext()
+    pctx = plant.GetMyMutableContextFromRoot(ctx)
+    vctx = vis.GetMyContextFromRoot(ctx)
+    meshcat.SetObject("/flight/pointing_command", Cylinder(0.01, 1.5), Rgba(0.9, 0.1, 0.6, 1))
+    t = log["t"]
+    frames = np.arange(t[0], t[-1] + 1e-9, 1.0 / fps)
+    idx = np.minimum(np.searchsorted(t, frames), len(t) - 1)
+    vis.StartRecording(set_transforms_while_recording=False)
+    for k, tk in zip(idx, frames, strict=True):
+        ctx.SetTime(float(tk))
+        q = np.concatenate([log["quaternion_wxyz"][k], log["position"][k]])
+        plant.SetPositions(pctx, q)
+        vis.ForcedPublish(vctx)
+        # The commanded pointing direction b2d as a ray from the vehicle (Figs. 16-17).
+        d = log["pointing_command"][k]
+        R = RotationMatrix.MakeFromOneVector(d, 2)
+        meshcat.SetTransform(
+            "/flight/pointing_command",
+            RigidTransform(R, log["position"][k] + 0.75 * d),
+            float(tk),
+        )
+    vis.StopRecording()
+    vis.PublishRecording()
+    return meshcat.StaticHtml()
