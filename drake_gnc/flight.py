@@ -19,10 +19,10 @@ from pathlib import Path
 
 import numpy as np
 
-from drake_gnc.files import atomic_folder
 from drake_gnc.config import load_mission
 from drake_gnc.diagram import build_closed_loop, simulate
 from drake_gnc.errors import FlightError
+from drake_gnc.files import atomic_folder
 from drake_gnc.metrics import flight_metrics
 from drake_gnc.planning import plan_mission, write_plan
 from drake_gnc.replay import write_replay
