@@ -6,11 +6,12 @@ the reference. 3-vector algebra is written out on tuples: at this size it is ~10
 numpy, and this runs 500 times per simulated second.
 
 Choices where the paper is silent or misprinted (see README):
-- Eq. 23 with a = x_d'' (ERRATA 13) and the position feedback saturated (ERRATA 20).
+- Eq. 23 with a = x_d'' (ERRATA 13).
 - Pointing (Eqs. 21-22): near the singular case s || b3d the projected pointing direction is
   blended with a fixed horizontal fallback heading (ERRATA 14), continuously.
-- Omega_d, Omega_d' analytic from the reference's jerk and snap (ERRATA 18); the feedback's
-  own derivatives are left out (they are of the order of the mm errors).
+- Omega_d, Omega_d' analytic from the reference's jerk and snap (ERRATA 18), plus the
+  derivative of the position feedback's position term (-k_x e_v, from the measured velocity).
+- Eq. 23's feedback saturated in two stages (ERRATA 20): the closing speed, then the force.
 - Eq. 27 with the gain k_Omega (ERRATA 16) and Lee's transported rate error
   e_Omega = Omega - E Omega_d, E = R^T R_d (ERRATA 15), where E comes from the measurements
   alone by TRIAD (b_i = E b_id). Its feed-forward is E Omega_d' - Omega x E Omega_d, which at
@@ -109,6 +110,13 @@ def _blend(x):
     return g, g1, g2
 
 
+def _saturate(y, y1, ny, limit):
+    """y limit/|y| and its time derivative (limit/|y|) (y' - yhat (yhat . y'))."""
+    k = limit / ny
+    yh = _scale(y, 1.0 / ny)
+    return _scale(y, k), _scale(_add(y1, yh, -_dot(yh, y1)), k)
+
+
 def triad(v1, v2):
     """Orthonormal frame (rows t1, t2, t3) from two non-collinear vectors, v1 exact in t1."""
     k = 1.0 / math.sqrt(v1[0] * v1[0] + v1[1] * v1[1] + v1[2] * v1[2])
@@ -166,20 +174,25 @@ def desired_attitude(g: Gains, x, v, ref):
     # (a closing speed) saturated first: a PD saturated only as a whole overshoots metres
     # after a large upset (it brakes too late); nested, it closes at most at max_closing.
     kk = g.k_x / g.k_v
-    u = (kk * (x[0] - xd[0]), kk * (x[1] - xd[1]), kk * (x[2] - xd[2]))
+    ex = (x[0] - xd[0], x[1] - xd[1], x[2] - xd[2])
+    ev = (v[0] - vd[0], v[1] - vd[1], v[2] - vd[2])
+    u = _scale(ex, kk)
+    u1 = _scale(ev, kk)
     nu = math.sqrt(_dot(u, u))
     if nu > g.max_closing:
-        u = _scale(u, g.max_closing / nu)
-    fb = (
-        -g.k_v * (v[0] - vd[0] + u[0]),
-        -g.k_v * (v[1] - vd[1] + u[1]),
-        -g.k_v * (v[2] - vd[2] + u[2]),
-    )
+        u, u1 = _saturate(u, u1, nu, g.max_closing)
+    fb = _scale(_add(ev, u), -g.k_v)
+    # The derivative of the position term, -k_v u' = -k_x e_v (projected where saturated),
+    # from the measured velocity: without it R_d turns faster than Omega_d says whenever the
+    # feedback turns, and after a large upset the attitude's lag sustains a circling. The
+    # velocity term's derivative needs the acceleration; a model of it (e_a = fb / m) made the
+    # loop unstable in the fast yaw over S_p, so it and the second derivative are left out.
+    fb1 = _scale(u1, -g.k_v)
     nfb = math.sqrt(_dot(fb, fb))
     if nfb > g.max_feedback:
-        fb = _scale(fb, g.max_feedback / nfb)
+        fb, fb1 = _saturate(fb, fb1, nfb, g.max_feedback)
     F = (fb[0] + m * ad[0], fb[1] + m * ad[1], fb[2] + m * (ad[2] + g.gravity))  # Eq. 23
-    F1 = _scale(jd, m)
+    F1 = _add(fb1, jd, m)
     F2 = _scale(sd, m)
     b3, b31, b32 = _unit_derivs(F, F1, F2)
     w = (g.pointing_target[0] - xd[0], g.pointing_target[1] - xd[1], g.pointing_target[2] - xd[2])
