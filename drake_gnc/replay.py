@@ -26,7 +26,7 @@ from scipy import ndimage
 from drake_gnc.plant import add_rigid_body
 
 VINE_HEIGHT_M = 1.6  # drawn height of the canopy (the map is 2D)
-TERRAIN_RGBA = Rgba(0.45, 0.62, 0.30, 1.0)  # the browser test looks for this green
+TERRAIN_RGBA = Rgba(0.55, 0.75, 0.35, 1.0)  # the browser test looks for this green
 VINE_RGBA = Rgba(0.12, 0.38, 0.10, 1.0)
 
 
@@ -120,7 +120,9 @@ def _static_scene(meshcat, plan, log):
     x0, x1, y0, y1 = field.grid.extent
     c = np.array([(x0 + x1) / 2, (y0 + y1) / 2, float(sp[2])])
     span = max(x1 - x0, y1 - y0)
-    meshcat.SetCameraPose(c + [-0.2 * span, -0.9 * span, 0.6 * span], c)
+    meshcat.SetCameraPose(c + [-0.1 * span, -0.55 * span, 0.4 * span], c)
+    meshcat.SetProperty("/Grid", "visible", False)
+    meshcat.SetProperty("/Axes", "visible", False)
 
 
 def _record(meshcat, plan, log, fps):

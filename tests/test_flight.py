@@ -1,0 +1,192 @@
+"""Issue 6: `drake-gnc fly` end to end, its files, the browser test, atomic output, --seed."""
+
+import json
+import os
+import re
+import shutil
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from drake_gnc.cli import main
+from drake_gnc.flight import fly
+
+ROOT = __import__("pathlib").Path(__file__).resolve().parents[1]
+BARS_M = {"flat_rectangle": 2.8e-3, "tilted_hexagon": 4.1e-3}
+DESIGN_KEYS = {
+    "mission_completed",
+    "max_position_error_m",
+    "rms_position_error_m",
+    "max_pointing_error_deg",
+    "min_obstacle_clearance_m",
+    "max_corridor_excursion_m",
+    "coverage_fraction",
+    "path_length_m",
+    "flight_time_s",
+    "sim_wall_time_s",
+    "realtime_factor",
+    "seed",
+}
+CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
+
+
+@pytest.fixture(scope="module")
+def flights(tmp_path_factory):
+    base = tmp_path_factory.mktemp("flights")
+    out = {}
+    for s in BARS_M:
+        assert main(["fly", str(ROOT / "maps" / s / "mission.yaml"), "--out", str(base / s)]) == 0
+        out[s] = base / s
+    return out
+
+
+@pytest.mark.parametrize("scenario", sorted(BARS_M))
+def test_full_flight_writes_design_files_and_meets_the_bar(flights, scenario):
+    d = flights[scenario]
+    for name in (
+        "waypoints.csv",
+        "trajectory.npz",
+        "plan.json",
+        "log.npz",
+        "metrics.json",
+        "replay.html",
+        "report.html",
+        "diagram.dot",
+    ):
+        assert (d / name).is_file(), name
+    m = json.loads((d / "metrics.json").read_text())
+    assert DESIGN_KEYS <= set(m)
+    assert m["mission_completed"] is True
+    assert m["max_position_error_m"] < BARS_M[scenario]
+    assert m["max_corridor_excursion_m"] == 0.0
+    assert m["min_obstacle_clearance_m"] is None  # the shipped scenarios have no obstacles
+    assert m["coverage_fraction"] > 0.95
+    assert m["seed"] == 0
+    # Every figure from the log: recompute two of them from log.npz.
+    log = np.load(d / "log.npz")
+    t = log["t"]
+    assert np.all(np.diff(t) > 0) and abs(t[1] - t[0] - 0.002) < 1e-9  # controller samples
+    w = t > 5.0
+    err = np.linalg.norm(log["position"][w] - log["reference_position"][w], axis=1)
+    assert m["max_position_error_m"] == pytest.approx(err.max(), rel=1e-12)
+    assert m["flight_time_s"] == pytest.approx(t[-1] - t[0])
+    assert m["realtime_factor"] == pytest.approx(m["flight_time_s"] / m["sim_wall_time_s"])
+    # The replay is the Meshcat static export, under 5 MB for the ~120 s flight.
+    assert (d / "replay.html").stat().st_size < 5e6
+
+
+def test_report_and_replay_contents(flights):
+    d = flights["flat_rectangle"]
+    report = (d / "report.html").read_text()
+    figs = re.findall(r'<img alt="([^"]+)" src="data:image/png;base64,', report)
+    for fig in ("Fig. 9", "Fig. 10", "Fig. 11", "Fig. 12", "Fig. 13", "Figs. 14-15"):
+        assert any(fig in f for f in figs), fig
+    assert any("16-18" in f for f in figs) and any("20-21" in f for f in figs)
+    assert 'href="replay.html"' in report
+    assert "http://" not in report.replace("http://www.w3.org/", "")
+    assert "https://" not in report
+    if shutil.which("dot"):
+        assert "<svg" in report and (d / "diagram.svg").is_file()
+    dot = (d / "diagram.dot").read_text()
+    for system in ("controller", "imu", "reference", "plant", "propellers", "mixer"):
+        assert system in dot, system
+    replay = (d / "replay.html").read_text()
+    # Self-contained: nothing the page loads comes from the network.
+    assert not re.search(r"<(script|link|img|iframe)[^>]+(src|href)=[\"']?https?:", replay)
+
+
+def _screenshot(page, png, size="1000,800"):
+    cmd = [
+        CHROMIUM,
+        "--headless",
+        "--no-sandbox",
+        "--disable-gpu",
+        "--enable-unsafe-swiftshader",
+        "--use-angle=swiftshader",
+        "--disable-quic",
+        "--no-first-run",
+        "--disable-background-networking",
+        "--disable-component-update",
+        "--disable-sync",
+        "--host-resolver-rules=MAP * ~NOTFOUND",  # offline: any network load would fail
+        f"--user-data-dir={png.parent / 'chromium-profile'}",
+        f"--window-size={size}",
+        "--virtual-time-budget=10000",
+        f"--screenshot={png}",
+        page.as_uri(),
+    ]
+    subprocess.run(cmd, capture_output=True, timeout=180, check=True)
+    return np.asarray(Image.open(png).convert("RGB")).astype(int)
+
+
+@pytest.mark.skipif(
+    CHROMIUM is None and not os.environ.get("CI"),
+    reason="needs Debian's chromium (.ci/run installs it; in CI this test never skips)",
+)
+def test_browser_renders_replay_and_report(flights, tmp_path):
+    d = flights["flat_rectangle"]
+    img = _screenshot(d / "replay.html", tmp_path / "replay.png")
+    r, g, b = img[..., 0], img[..., 1], img[..., 2]
+    terrain = (g > r + 15) & (g > b + 25)  # the terrain's green, lit
+    assert terrain.mean() > 0.05, "the 3D scene did not render"
+    assert img.std() > 10
+    img = _screenshot(d / "report.html", tmp_path / "report.png", "1000,2600")
+    r, g, b = img[..., 0], img[..., 1], img[..., 2]
+    blue = (b > 150) & (r < 80) & (g > 90) & (g < 150)  # matplotlib's tab:blue lines
+    assert blue.sum() > 200, "the report's figures did not show"
+
+
+def test_interrupted_flight_leaves_no_output(tmp_path):
+    out = tmp_path / "run"
+
+    def interrupt(t, t_end, wall):
+        if t >= 2.0:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        fly(ROOT / "maps" / "flat_rectangle" / "mission.yaml", out, progress=interrupt)
+    assert not out.exists()
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_sigint_from_the_shell_leaves_no_output(tmp_path):
+    out = tmp_path / "run"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "drake_gnc", "fly", str(ROOT / "maps/flat_rectangle/mission.yaml")]
+        + ["--out", str(out)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    time.sleep(6.0)  # into the simulation
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130
+    assert "Traceback" not in err and "interrupted" in err
+    assert not out.exists() and list(tmp_path.iterdir()) == []
+
+
+def test_seed_changes_the_noise_and_nothing_else(tmp_path):
+    mission = ROOT / "maps" / "flat_rectangle" / "mission.yaml"
+    a = fly(mission, tmp_path / "a", seed=0, t_final=3.0)
+    b = fly(mission, tmp_path / "b", seed=5, t_final=3.0)
+    assert (a.out / "waypoints.csv").read_bytes() == (b.out / "waypoints.csv").read_bytes()
+
+    def untimed(path):
+        plan = json.loads(path.read_text())
+        del plan["coverage"]["planning_time_s"], plan["trajectory"]["solve_time_s"]
+        return plan
+
+    assert untimed(a.out / "plan.json") == untimed(b.out / "plan.json")
+    ta, tb = np.load(a.out / "trajectory.npz"), np.load(b.out / "trajectory.npz")
+    for k in ta.files:
+        np.testing.assert_array_equal(ta[k], tb[k])
+    la, lb = np.load(a.out / "log.npz"), np.load(b.out / "log.npz")
+    np.testing.assert_array_equal(la["reference_position"], lb["reference_position"])
+    assert np.abs(la["measured_b1"] - lb["measured_b1"]).max() > 1e-3
+    assert a.metrics["seed"] == 0 and b.metrics["seed"] == 5
