@@ -103,7 +103,10 @@ class ReplannerConfig:
     n: float = _f(2.0, lo=0.0, lo_open=True)
     max_speed_m_s: float = _f(1.0, "max_speed", lo=0.0, lo_open=True)
     max_accel_m_s2: float = _f(1.0, "max_accel", lo=0.0, lo_open=True)
-    clearance_m: float = _f(0.6, "clearance", lo=0.0)
+    clearance_m: float = _f(0.4, "clearance", lo=0.0, doc="kept from obstacle surfaces, m")
+    max_climb_m: float = _f(1.5, "max_climb", lo=0.0, doc="above altitude_agl to fly over, m")
+    wall_influence_m: float = _f(0.5, "wall_influence", lo=0.0, lo_open=True)
+    range_rate_hz: float = _f(50.0, "range_rate", lo=1.0, hi=10000.0)
 
 
 @dataclass(frozen=True)

@@ -32,6 +32,7 @@ from pydrake.systems.primitives import (
 from drake_gnc.controller import GeometricController, make_gains
 from drake_gnc.errors import FlightError
 from drake_gnc.plant import add_quadrotor
+from drake_gnc.replanner import BLOCKED, RangeSensor, Replanner, cylinders
 from drake_gnc.riccati import make_reference_source
 from drake_gnc.sensors import Imu
 
@@ -48,6 +49,7 @@ class ClosedLoop:
     t_final: float
     x0: np.ndarray  # initial position
     max_thrust: float  # N
+    replanner: object = None
 
 
 def fallback_heading(plan):
@@ -97,12 +99,30 @@ def build_closed_loop(plan, use_filter=None, trajectory=None):
         pv_out = add.get_output_port()
     b.Connect(pv_out, controller.GetInputPort("position_velocity"))
     b.Connect(imu.get_output_port(), controller.GetInputPort("imu"))
-    b.Connect(ref.get_output_port(), controller.GetInputPort("reference"))
+    tracked = ref.get_output_port()
+    replanner = None
+    if mission.obstacles:
+        # Re-planner: the reference the controller tracks is global + correction (a C++
+        # Adder), the correction zero until an obstacle is sensed.
+        obstacles = cylinders(mission, plan.field.terrain)
+        ranges = b.AddSystem(RangeSensor(obstacles, mission.replanner.range_rate_hz))
+        b.Connect(plant.get_state_output_port(), ranges.GetInputPort("plant_state"))
+        replanner = b.AddSystem(Replanner(plan, obstacles, mission.replanner, period))
+        b.Connect(ref.get_output_port(), replanner.GetInputPort("global_reference"))
+        b.Connect(ranges.GetOutputPort("ranges"), replanner.GetInputPort("ranges"))
+        add = b.AddSystem(Adder(2, 15))
+        add.set_name("replanned_reference")
+        b.Connect(ref.get_output_port(), add.get_input_port(0))
+        b.Connect(replanner.GetOutputPort("correction"), add.get_input_port(1))
+        tracked = add.get_output_port()
+    b.Connect(tracked, controller.GetInputPort("reference"))
     b.Connect(controller.GetOutputPort("command"), mixer.get_input_port())
     loggers = {}
+    extra = [("replanner", replanner.GetOutputPort("status"))] if replanner else []
     for name, port in (
+        *extra,
         ("state", plant.get_state_output_port()),
-        ("reference", ref.get_output_port()),
+        ("reference", tracked),
         ("command", controller.GetOutputPort("command")),
         ("pointing", controller.GetOutputPort("pointing")),
         ("imu", imu.get_output_port()),
@@ -124,6 +144,7 @@ def build_closed_loop(plan, use_filter=None, trajectory=None):
         traj.t_final,
         traj.state([traj.t0])[0, :3],
         mission.vehicle.max_thrust_n,
+        replanner,
     )
 
 
@@ -164,6 +185,14 @@ def simulate(
             t = min(t + 1.0, t_end)
             sim.AdvanceTo(t)
             k0 = _check_flight(loop, ctx, k0, divergence_m, field)
+            if loop.replanner is not None:
+                status = loop.loggers["replanner"].FindLog(ctx).data()[:, -1]
+                if int(status[0]) == BLOCKED:
+                    raise FlightError(f"mission not completed: {loop.replanner.blocked_reason}")
+                if t_final is None:  # the detours' delay lengthens the flight
+                    t_end = loop.t_final + float(status[2])
+                    if int(status[0]) != 0 and int(status[0]) != 2:  # still avoiding
+                        t_end = max(t_end, t + 2.0)
             if progress:
                 progress(t, t_end, time.perf_counter() - wall0)
     except FlightError as e:
@@ -246,4 +275,10 @@ def collect_log(loop: ClosedLoop, ctx):
             "measured_gyro": imu[:, 6:9],
         }
     )
+    if "replanner" in logs:
+        st = logs["replanner"].data().T[:n]
+        out["replanner_active"] = (st[:, 0] == 1) | (st[:, 0] == 4)  # avoiding or merging
+        out["replanner_mode"] = st[:, 0].astype(int)
+        out["replanner_obstacle"] = st[:, 1].astype(int)
+        out["replanner_time_shift_s"] = st[:, 2]
     return out

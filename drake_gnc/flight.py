@@ -102,7 +102,7 @@ def fly(mission_path, out, seed=None, progress=None, t_final=None) -> FlightResu
         t0 = time.perf_counter()
         svg = diagram_picture(loop.diagram, tmp)
         replay_bytes = write_replay(tmp / "replay.html", plan, log)
-        write_report(tmp / "report.html", plan, log, metrics, svg, replans=None)
+        write_report(tmp / "report.html", plan, log, metrics, svg)
         metrics["report_build_time_s"] = time.perf_counter() - t0
         metrics["replay_bytes"] = replay_bytes
         (tmp / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")

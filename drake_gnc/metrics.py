@@ -10,6 +10,7 @@ import numpy as np
 from scipy import ndimage
 
 from drake_gnc.coverage import coverage_fraction
+from drake_gnc.replanner import cylinder_distance, cylinders
 
 TRANSIENT_S = 5.0  # the window of the accuracy figures starts after the take-over transient
 
@@ -52,23 +53,12 @@ def corridor_excursion_m(field, xy):
     return out
 
 
-def obstacle_clearance_m(obstacles, terrain, position):
-    """Distance from each position to the nearest obstacle's surface (vertical cylinders on
-    the ground), m; None without obstacles."""
-    if not obstacles:
+def obstacle_clearance_m(cylinders, position):
+    """Distance from each position to the nearest obstacle's surface (replanner.Cylinder),
+    m; None without obstacles."""
+    if not cylinders:
         return None
-    best = np.full(len(position), np.inf)
-    for ob in obstacles:
-        radial = np.hypot(position[:, 0] - ob.x, position[:, 1] - ob.y) - ob.radius
-        top = float(terrain.height(ob.x, ob.y)) + ob.height
-        above = position[:, 2] - top
-        d = np.where(
-            above > 0,
-            np.where(radial > 0, np.hypot(np.maximum(radial, 0), above), above),
-            radial,
-        )
-        best = np.minimum(best, d)
-    return best
+    return np.array([min(cylinder_distance(p, c)[0] for c in cylinders) for p in position])
 
 
 def flight_metrics(plan, log, wall_s, seed, failure=None):
@@ -79,7 +69,7 @@ def flight_metrics(plan, log, wall_s, seed, failure=None):
     reached = failure is None and t[-1] >= plan.trajectory.t_final - 0.01 and final_err < 0.1
     m = {"mission_completed": bool(reached), "failure": failure}
     track = tracking_figures(log) if t[-1] > TRANSIENT_S else {}
-    clear = obstacle_clearance_m(plan.mission.obstacles, plan.field.terrain, log["position"])
+    clear = obstacle_clearance_m(cylinders(plan.mission, plan.field.terrain), log["position"])
     exc = corridor_excursion_m(plan.field, log["position"][:, :2])
     step = max(len(t) // 20000, 1)
     m.update(

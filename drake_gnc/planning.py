@@ -51,8 +51,22 @@ class Plan:
         return np.array([x, y, float(self.field.terrain.height(x, y))])
 
 
+def check_obstacles(mission: Mission, field):
+    """Obstacles must stand in the field's free space: not off the map, not in a vine row."""
+    x0, x1, y0, y1 = field.grid.extent
+    for i, ob in enumerate(mission.obstacles):
+        key = f"obstacles[{i}]"
+        if not (x0 <= ob.x <= x1 and y0 <= ob.y <= y1):
+            raise InputError(mission.path, key, f"({ob.x}, {ob.y}) is off the map")
+        if not field.grid.is_free(np.array([ob.x]), np.array([ob.y]))[0]:
+            raise InputError(
+                mission.path, key, f"({ob.x}, {ob.y}) is inside a vine row or outside the field"
+            )
+
+
 def plan_mission(mission: Mission) -> Plan:
     field = load_field(mission)
+    check_obstacles(mission, field)
     try:
         path = plan_coverage(field.grid, field.inflated, mission.swath_width_m)
     except ValueError as e:

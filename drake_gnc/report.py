@@ -88,7 +88,7 @@ def _png(fig):
     return base64.b64encode(buf.getvalue()).decode("ascii")
 
 
-def flight_figures(plan, log, replans=None):
+def flight_figures(plan, log):
     """The paper's figures for one flight: [(title, base64 PNG)], Figs. 9-21."""
     d = _decimate(log)
     t = d["t"]
@@ -160,7 +160,7 @@ def flight_figures(plan, log, replans=None):
     axs[0].set_title("Figs. 16-18: pointing (b2) and thrust (b3) directions, commanded and flown")
     figs.append(("Pointing and thrust directions (Figs. 16-18)", _png(fig)))
 
-    if replans is not None and replans.get("active") is not None and replans["active"].any():
+    if "replanner_active" in log and log["replanner_active"].any():
         fig, ax = plt.subplots(figsize=(8, 6), dpi=90)
         _map_axes(ax, plan.field)
         a = log["replanner_active"].astype(bool)
@@ -217,7 +217,7 @@ def _fmt(v, f):
     return f.format(v)
 
 
-def write_report(path, plan, log, metrics, diagram_svg=None, diagram_dot="", replans=None):
+def write_report(path, plan, log, metrics, diagram_svg=None):
     """One self-contained page: metrics, the paper's figures, the replay link, the diagram."""
     rows = "\n".join(
         f"<tr><td>{html.escape(label)}</td><td>{html.escape(_fmt(metrics.get(k), f))}</td></tr>"
@@ -227,7 +227,7 @@ def write_report(path, plan, log, metrics, diagram_svg=None, diagram_dot="", rep
     figs = "\n".join(
         f'<figure><img alt="{html.escape(title)}" src="data:image/png;base64,{b64}">'
         f"<figcaption>{html.escape(title)}</figcaption></figure>"
-        for title, b64 in flight_figures(plan, log, replans)
+        for title, b64 in flight_figures(plan, log)
     )
     if diagram_svg:
         diagram = f'<div class="diagram">{diagram_svg}</div>'

@@ -1,0 +1,479 @@
+"""Online re-planning around unmapped obstacles: the improved APF (paper Sec. 2.3.3, Eqs. 14-19,
+ERRATA 8-12) as a Drake system between the reference source and the controller.
+
+How the particle of the paper becomes a reference the quadrotor can fly:
+- a *carrot* point moves through the improved potential field toward the target (the next
+  corner of the global path), at most at `max_speed` (Eqs. 14-19: attraction k_att (P_g - P),
+  repulsion F_rep1 away from the obstacle's nearest point and F_rep2 toward the target);
+- the reference is the carrot passed through a linear filter (s + w)^-5 realised as the chain
+  position..snap driven by crackle. Its impulse response is positive with unit area, so the
+  reference's speed never exceeds the carrot's, and |a| <= 0.39 w max_speed: w is chosen from
+  `max_accel`, which makes both limits hold by construction; position to snap are continuous;
+- the collinear local minimum (ERRATA 11) is escaped by tilting the repulsion toward an
+  escape axis chosen when the obstacle is sensed: up when the obstacle is low enough to fly
+  over, else sideways toward the side of the corridor with room; the corridor's sides (the
+  inflated vine rows) repel too, so the detour stays between the rows. An obstacle neither
+  low enough nor with room beside it blocks the corridor: the reference stops and the flight
+  ends with a report;
+- at the target the chain merges onto the global trajectory, shifted in time by the detour's
+  delay: its error from it decays by the filter's own dynamics, and once they agree to 1e-7
+  in every derivative the reference hands back to it: no jump.
+
+The math is in plain functions (`cylinder_distance`, `apf_velocity`, `ChainFilter`); the Drake
+system is `Replanner`, with the ideal range sensor `RangeSensor` in front of it.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.linalg import expm
+
+IDLE, AVOIDING, RESUMED, BLOCKED, MERGING = 0, 1, 2, 3, 4
+_TANGENT = 2.0  # weight of the tangent in a "beside" episode's repulsion
+_MAX_EPISODE_S = 60.0  # an avoidance still going after this is reported, not waited for
+_ACCEL_BOUND = 4**4 * math.exp(-4.0) / 12.0  # int |h'| = 2 max h for (s + w)^-5, over w
+
+
+@dataclass(frozen=True)
+class Cylinder:
+    """A vertical cylinder standing on the ground (map frame, m)."""
+
+    x: float
+    y: float
+    radius: float
+    base: float  # ground height at its centre
+    top: float  # base + height
+
+
+@dataclass(frozen=True)
+class Episode:
+    """What the re-planner decided when an obstacle was sensed."""
+
+    mode: str  # "over", "beside" or "blocked"
+    escape: tuple  # unit escape axis (map frame)
+    walls: tuple  # ((point, inward normal), ...) of the corridor's sides, horizontal
+    reason: str = ""
+    sense: float = 1.0  # +1: round the obstacle counter-clockwise seen from above
+
+
+def cylinder_distance(p, c: Cylinder, infinite=False):
+    """Distance from p to the cylinder's surface and the unit direction away from its nearest
+    point (`infinite`: the cylinder taken as infinitely tall, distance horizontal)."""
+    dx, dy = p[0] - c.x, p[1] - c.y
+    rh = math.hypot(dx, dy)
+    ux, uy = (dx / rh, dy / rh) if rh > 1e-12 else (1.0, 0.0)
+    radial = rh - c.radius
+    above = p[2] - c.top
+    if infinite or above <= 0.0:
+        return radial, (ux, uy, 0.0)
+    if radial <= 0.0:
+        return above, (0.0, 0.0, 1.0)
+    d = math.hypot(radial, above)
+    return d, (ux * radial / d, uy * radial / d, above / d)
+
+
+def _improved_repulsion(rho, grad, p, target, d_o, k_rep, n):
+    """Eqs. 18-19 (ERRATA 9-10): F_rep1 along grad (away from the obstacle), F_rep2 toward
+    the target; zero beyond d_o. rho must be > 0.
+
+    The distance correction rho_g^n uses rho_g capped at d_o: near the target it vanishes as
+    the paper's does (the target stays the global minimum), but the target here is the next
+    corner, up to a corridor's length away, and an uncapped (20 m)^2 would make the
+    repulsion a hundred times the attraction and stall the carrot against the corridor."""
+    if rho >= d_o:
+        return (0.0, 0.0, 0.0)
+    g = (target[0] - p[0], target[1] - p[1], target[2] - p[2])
+    rg = math.sqrt(g[0] ** 2 + g[1] ** 2 + g[2] ** 2)
+    rc = min(rg, d_o)
+    a = 1.0 / rho - 1.0 / d_o
+    f1 = k_rep * a * rc**n / (rho * rho)
+    f2 = 0.5 * n * k_rep * a * a * rc ** (n - 1) / rg if rg > 1e-12 else 0.0
+    return (f1 * grad[0] + f2 * g[0], f1 * grad[1] + f2 * g[1], f1 * grad[2] + f2 * g[2])
+
+
+def _wall_repulsion(rho, normal, d_w, k_rep):
+    """The corridor's sides: a conventional repulsion, k_rep (1/rho - 1/d_w) / rho^2."""
+    if rho >= d_w:
+        return (0.0, 0.0, 0.0)
+    f = k_rep * (1.0 / rho - 1.0 / d_w) / (rho * rho)
+    return (f * normal[0], f * normal[1], 0.0)
+
+
+def apf_velocity(p, target, obstacles, episode: Episode, cfg):
+    """The carrot's velocity: the improved APF force (Eqs. 14-19), its repulsion tilted toward
+    the escape axis (ERRATA 11), the corridor's sides repelling, capped at max_speed.
+
+    Distances are measured to a barrier `clearance_m` outside each obstacle's surface, so the
+    field keeps the carrot at least that far from it."""
+    k_att, k_rep, n, d_o = cfg.k_att, cfg.k_rep, cfg.n, cfg.d_o_m
+    F = [k_att * (target[i] - p[i]) for i in range(3)]  # Eq. 15
+    beside = episode.mode == "beside"
+    e = episode.escape
+    for c in obstacles:
+        rho, grad = cylinder_distance(p, c, infinite=beside)
+        rho = max(rho - cfg.clearance_m, 1e-3)
+        if rho >= d_o:
+            continue
+        if beside:
+            # Circulate: tilt the repulsion toward the tangent on the escape side, so an
+            # obstacle dead ahead steers the carrot round it instead of holding it back.
+            # The sense is fixed per episode: where the repulsion points along the escape
+            # axis, the tangent points forward.
+            sense = episode.sense
+            t = (-sense * grad[1], sense * grad[0])
+            tilted = (grad[0] + _TANGENT * t[0], grad[1] + _TANGENT * t[1], 0.0)
+        else:
+            tilted = (grad[0] + e[0], grad[1] + e[1], grad[2] + e[2])
+        k = 1.0 / math.sqrt(tilted[0] ** 2 + tilted[1] ** 2 + tilted[2] ** 2)
+        f = _improved_repulsion(rho, (tilted[0] * k, tilted[1] * k, tilted[2] * k), p, target,
+                                d_o, k_rep, n)  # fmt: skip
+        F = [F[i] + f[i] for i in range(3)]
+    for point, normal in episode.walls:
+        rho = (p[0] - point[0]) * normal[0] + (p[1] - point[1]) * normal[1]
+        rho = max(rho, 1e-3)
+        f = _wall_repulsion(rho, normal, cfg.wall_influence_m, k_rep)
+        F = [F[i] + f[i] for i in range(3)]
+    speed = math.sqrt(F[0] ** 2 + F[1] ** 2 + F[2] ** 2)
+    if speed > cfg.max_speed_m_s:
+        F = [f * cfg.max_speed_m_s / speed for f in F]
+    return F
+
+
+class ChainFilter:
+    """The reference as the carrot filtered by w^5 / (s + w)^5: state (p, v, a, j, s) per axis,
+    stepped exactly over one period with the carrot held (ZOH)."""
+
+    def __init__(self, max_speed, max_accel, dt):
+        self.w = max_accel / (_ACCEL_BOUND * max_speed)
+        w = self.w
+        k = [w**5, 5 * w**4, 10 * w**3, 10 * w**2, 5 * w]  # (s + w)^5
+        A = np.zeros((6, 6))
+        A[:4, 1:5] = np.eye(4)
+        A[4, :5] = [-ki for ki in k]
+        A[4, 5] = k[0]  # the carrot enters as a held input (row 5 stays zero)
+        M = expm(A * dt)
+        self.Phi = M[:5, :5].tolist()
+        self.Gam = M[:5, 5].tolist()
+
+    def carrot_for(self, x):
+        """Where the carrot starts for the chain at state x: p + (5/w) v, the place of a
+        carrot that had moved at the reference's velocity, which the filter lags by 5/w. (A
+        carrot matching x's acceleration too would need a past speed above the limit.)"""
+        k = 5.0 / self.w
+        return [x[ax] + k * x[3 + ax] for ax in range(3)]
+
+    def free_step(self, x):
+        """One period of the chain with the carrot at zero: how an error decays."""
+        return self.step(x, (0.0, 0.0, 0.0))
+
+    def step(self, x, carrot):
+        """x: 15 numbers (p, v, a, j, s) of the three axes, interleaved by derivative."""
+        out = [0.0] * 15
+        P, G = self.Phi, self.Gam
+        for ax in range(3):
+            col = (x[ax], x[3 + ax], x[6 + ax], x[9 + ax], x[12 + ax])
+            for r in range(5):
+                row = P[r]
+                out[3 * r + ax] = (
+                    row[0] * col[0] + row[1] * col[1] + row[2] * col[2] + row[3] * col[3]
+                    + row[4] * col[4] + G[r] * carrot[ax]
+                )  # fmt: skip
+        return out
+
+
+def corridor_walls(field, point, direction, span=3.0, step=0.05):
+    """The corridor's sides around `point` across `direction` (horizontal unit): the inflated
+    free space's extent along the normal each way. Returns (w_minus, w_plus, normal)."""
+    n = (-direction[1], direction[0])
+    s = np.arange(step, span + step, step)
+    out = []
+    for sign in (-1.0, 1.0):
+        x = point[0] + sign * n[0] * s
+        y = point[1] + sign * n[1] * s
+        free = field.inflated.is_free(x, y)
+        k = int(np.argmin(free)) if not free.all() else len(s)
+        out.append(s[k - 1] if k > 0 else 0.0)
+    return out[0], out[1], n
+
+
+def plan_episode(field, obstacle: Cylinder, ref_p, direction, ceiling, cfg) -> Episode:
+    """Choose how to pass the sensed obstacle: over it (when its top plus the clearance is
+    under the ceiling), beside it (when the corridor leaves room), or report it blocking."""
+    c = (obstacle.x, obstacle.y)
+    # The corridor's centre line through the reference, at the obstacle's along-track place.
+    along = (c[0] - ref_p[0]) * direction[0] + (c[1] - ref_p[1]) * direction[1]
+    foot = (ref_p[0] + along * direction[0], ref_p[1] + along * direction[1])
+    w_minus, w_plus, n = corridor_walls(field, foot, direction)
+    walls = (
+        ((foot[0] - w_minus * n[0], foot[1] - w_minus * n[1]), (n[0], n[1])),
+        ((foot[0] + w_plus * n[0], foot[1] + w_plus * n[1]), (-n[0], -n[1])),
+    )
+    if obstacle.top + cfg.clearance_m <= ceiling:
+        return Episode("over", (0.0, 0.0, 1.0), walls)
+    s_c = (c[0] - foot[0]) * n[0] + (c[1] - foot[1]) * n[1]  # obstacle's lateral offset
+    room_plus = w_plus - (s_c + obstacle.radius)
+    room_minus = (s_c - obstacle.radius) + w_minus
+    room, sign = max((room_plus, 1.0), (room_minus, -1.0))
+    if room >= cfg.clearance_m + 0.05:
+        e = (sign * n[0], sign * n[1])
+        sense = 1.0 if (-e[1] * direction[0] + e[0] * direction[1]) >= 0 else -1.0  # (z x e).d
+        return Episode("beside", (e[0], e[1], 0.0), walls, sense=sense)
+    return Episode(
+        "blocked",
+        (0.0, 0.0, 0.0),
+        walls,
+        f"too tall to fly over (top {obstacle.top:.2f} m + clearance {cfg.clearance_m:.2f} m"
+        f" > ceiling {ceiling:.2f} m) and no room beside it ({max(room, 0.0):.2f} m left in"
+        f" the corridor, {cfg.clearance_m + 0.05:.2f} m needed)",
+    )
+
+
+def run_particle(start, target, obstacles, episode, cfg, dt=0.002, t_max=60.0):
+    """The paper's particle test: the carrot alone moved by the field from start to target.
+    Returns the (K, 3) path."""
+    p = list(map(float, start))
+    path = [tuple(p)]
+    for _ in range(int(t_max / dt)):
+        v = apf_velocity(p, target, obstacles, episode, cfg)
+        p = [p[i] + dt * v[i] for i in range(3)]
+        path.append(tuple(p))
+        if math.dist(p, target) < 1e-3:
+            break
+    return np.array(path)
+
+
+def _make_systems():
+    from pydrake.systems.framework import LeafSystem
+
+    from drake_gnc.coverage import segment_is_free
+    from drake_gnc.riccati import to_piecewise_polynomial
+
+    class RangeSensor(LeafSystem):
+        """Ideal ranges to the obstacles (the paper's assumption), sampled and held.
+
+        Input `plant_state` (13, as the plant's). Output `ranges` (N): distance from the
+        vehicle's centre to each obstacle's surface, m. A noisy range sensor can replace it."""
+
+        def __init__(self, obstacles, rate_hz):
+            super().__init__()
+            self.set_name("range_sensor")
+            self.obstacles = list(obstacles)
+            self._state = self.DeclareVectorInputPort("plant_state", 13)
+            x = self.DeclareDiscreteState(np.full(len(self.obstacles), 1e3))
+            self.DeclareInitializationDiscreteUpdateEvent(self._sample)
+            self.DeclarePeriodicDiscreteUpdateEvent(1.0 / rate_hz, 0.0, self._sample)
+            self.DeclareStateOutputPort("ranges", x)
+
+        def _sample(self, context, state):
+            s = self._state.Eval(context).tolist()
+            p = (s[4], s[5], s[6])
+            state.get_mutable_vector(0).SetFromVector(
+                [cylinder_distance(p, c)[0] for c in self.obstacles]
+            )
+
+    class Replanner(LeafSystem):
+        """Improved-APF re-planner (Sec. 2.3.3) in front of the controller.
+
+        Inputs: `global_reference` (15): the global trajectory's position, velocity,
+        acceleration, jerk, snap (m, s, map frame); `ranges` (N): sensed distances to the
+        obstacles' surfaces (m). Outputs (held, C++ state ports): `correction` (15), added to
+        the global reference by an Adder to give the reference the controller tracks (zero
+        while nothing was sensed, so that reference is the global one exactly); `status` (5):
+        mode (0 idle, 1 avoiding, 2 resumed with a time shift, 3 blocked, 4 merging back
+        onto the shifted global trajectory), index of the
+        obstacle of the last episode (-1 none), the time shift (s), the episode count, the
+        episode's start time (s)."""
+
+        def __init__(self, plan, obstacles, cfg, period):
+            super().__init__()
+            self.set_name("replanner")
+            self.cfg, self.dt = cfg, period
+            self.obstacles = list(obstacles)
+            self.field = plan.field
+            self.filter = ChainFilter(cfg.max_speed_m_s, cfg.max_accel_m_s2, period)
+            w = plan.waypoints
+            self.corner_t = w.t[w.corner.astype(bool)]
+            self.corner_p = w.position[w.corner.astype(bool)]
+            pp = to_piecewise_polynomial(plan.trajectory)
+            self._pp = [pp] + [pp.derivative(k) for k in range(1, 5)]
+            self.t_end = float(plan.trajectory.t_final)
+            alt = plan.mission.altitude_agl_m
+            self.ceilings = [c.base + alt + cfg.max_climb_m for c in self.obstacles]
+            self.episode = None
+            self.in_corridor = []  # obstacles the episode's field repels from
+            self.blocked_reason = ""
+            n = len(self.obstacles)
+            self._glob = self.DeclareVectorInputPort("global_reference", 15)
+            self._ranges = self.DeclareVectorInputPort("ranges", n)
+            self._corr = self.DeclareDiscreteState(15)
+            self._status = self.DeclareDiscreteState([IDLE, -1.0, 0.0, 0.0, 0.0])
+            # chain (15), carrot (3), target (3), target's global time (1), armed (n), known (n)
+            self._int = self.DeclareDiscreteState(np.concatenate([np.zeros(22), np.ones(n),
+                                                                  np.zeros(n)]))  # fmt: skip
+            self.DeclarePeriodicDiscreteUpdateEvent(period, 0.0, self._tick)
+            self.DeclareStateOutputPort("correction", self._corr)
+            self.DeclareStateOutputPort("status", self._status)
+
+        def global_at(self, t):
+            """The global trajectory's 15 numbers at time t (clamped to its span)."""
+            t = min(max(t, 0.0), self.t_end)
+            out = []
+            for f in self._pp:
+                out.extend(f.value(t)[:, 0].tolist())
+            return out
+
+        def _tick(self, context, state):
+            st = context.get_discrete_state(self._status).get_value().tolist()
+            mode = int(st[0])
+            r = self._ranges.Eval(context).tolist()
+            cfg = self.cfg
+            n = len(self.obstacles)
+            x = context.get_discrete_state(self._int).get_value().tolist()
+            armed = x[22 : 22 + n]
+            changed = False
+            for i in range(n):
+                if not armed[i] and r[i] > cfg.d_det_m:
+                    armed[i], changed = 1.0, True
+            t = context.get_time()
+            hits = [i for i in range(n) if armed[i] and r[i] <= cfg.d_det_m]
+            if hits:  # one behind a vine row, in the next corridor, is no threat
+                ref = self._glob.Eval(context).tolist()
+                corr = context.get_discrete_state(self._corr).get_value().tolist()
+                here = (ref[0] + corr[0], ref[1] + corr[1])
+                hits = [i for i in hits if self._in_sight(here, i)]
+            if mode == AVOIDING and hits:  # a second obstacle joins the running episode
+                for i in hits:
+                    armed[i] = 0.0
+                    if i not in self.in_corridor:
+                        self.in_corridor.append(i)
+                hits = []
+            if mode in (IDLE, RESUMED, MERGING):
+                if not hits:
+                    if mode == MERGING:
+                        pass
+                    elif mode == RESUMED:
+                        if changed:
+                            x[22 : 22 + n] = armed
+                            state.get_mutable_vector(self._int).SetFromVector(x)
+                        t1 = t + self.dt
+                        g1 = self.global_at(t1)
+                        g0 = self.global_at(t1 - st[2])
+                        state.get_mutable_vector(self._corr).SetFromVector(
+                            [a - b for a, b in zip(g0, g1, strict=True)]
+                        )
+                        return
+                    else:
+                        if changed:
+                            x[22 : 22 + n] = armed
+                            state.get_mutable_vector(self._int).SetFromVector(x)
+                        return
+                else:
+                    i = min(hits, key=lambda k: r[k])
+                    chain = [a + b for a, b in zip(ref, corr, strict=True)]
+                    if mode == MERGING:  # continue from the merging chain's own state
+                        chain = x[0:15]
+                    mode = self._start(x, st, armed, i, chain, t)
+            if mode == IDLE:
+                return
+            carrot, target = x[15:18], x[18:21]
+            known = [self.obstacles[k] for k in self.in_corridor]
+            t1 = t + self.dt
+            if mode == AVOIDING and math.dist(carrot, target) < 1e-3:
+                mode, st[2] = MERGING, t1 - x[21]  # the delay the detour added
+            if mode == AVOIDING:
+                v = apf_velocity(carrot, target, known, self.episode, cfg)
+                # The carrot's speed ramps up over the filter's lag: an episode that starts
+                # while the reference accelerates (out of a corner) would otherwise add the
+                # chain's own acceleration to the carrot's full speed and pass the limit.
+                ramp = min(1.0, (t - st[4]) * self.filter.w / 5.0)
+                carrot = [carrot[k] + self.dt * ramp * v[k] for k in range(3)]
+            if mode in (AVOIDING, MERGING) and t - st[4] > _MAX_EPISODE_S:
+                mode, carrot = BLOCKED, x[0:3]  # a local minimum the escape did not break
+                self.blocked_reason = (
+                    f"the re-planner did not reach the corner at ({target[0]:.2f}, "
+                    f"{target[1]:.2f}) m within {_MAX_EPISODE_S:.0f} s of sensing "
+                    f"obstacle {int(st[1])}: stuck near ({x[0]:.2f}, {x[1]:.2f}) m"
+                )
+            g1 = self.global_at(t1)
+            if mode == MERGING:
+                # Onto the shifted global trajectory: the chain's error from it decays by the
+                # filter's own dynamics, stepped exactly (a carrot leading the trajectory by
+                # the filter's inverse would do the same in continuous time).
+                g0 = self.global_at(t - st[2])
+                shifted = self.global_at(t1 - st[2])
+                e = self.filter.free_step([a - b for a, b in zip(x[0:15], g0, strict=True)])
+                chain = [a + b for a, b in zip(shifted, e, strict=True)]
+                if max(abs(v) for v in e) < 1e-7:
+                    mode, chain = RESUMED, shifted
+            else:
+                chain = self.filter.step(x[0:15], carrot)
+            ref1 = chain
+            x[0:15], x[15:18] = chain, carrot
+            x[22 : 22 + n] = armed
+            st[0] = mode
+            state.get_mutable_vector(self._int).SetFromVector(x)
+            state.get_mutable_vector(self._status).SetFromVector(st)
+            state.get_mutable_vector(self._corr).SetFromVector(
+                [a - b for a, b in zip(ref1, g1, strict=True)]
+            )
+
+        def _in_sight(self, xy, i):
+            c = self.obstacles[i]
+            d = math.hypot(c.x - xy[0], c.y - xy[1])
+            if d <= c.radius:
+                return True
+            k = 1.0 - c.radius / d  # up to the obstacle's surface
+            end = (xy[0] + k * (c.x - xy[0]), xy[1] + k * (c.y - xy[1]))
+            return segment_is_free(self.field.grid, xy, end)
+
+        def _start(self, x, st, armed, i, chain, t):
+            """A new episode for obstacle i sensed with the reference at `chain`."""
+            n = len(self.obstacles)
+            armed[i] = 0.0
+            x[22 + n + i] = 1.0
+            t_glob = t - st[2]
+            k = int(np.searchsorted(self.corner_t, t_glob + 1e-6))
+            k = min(k, len(self.corner_t) - 1)
+            target = self.global_at(float(self.corner_t[k]))[0:3]  # where the trajectory is
+            p = chain[0:3]
+            # The corridor runs toward the target corner (the velocity turns at corners).
+            h = math.hypot(target[0] - p[0], target[1] - p[1])
+            d = ((target[0] - p[0]) / h, (target[1] - p[1]) / h) if h > 1e-6 else (1.0, 0.0)
+            self.in_corridor = [k for k in range(n) if k == i or self._in_sight(p[0:2], k)]
+            c = self.obstacles[i]
+            self.episode = plan_episode(self.field, c, p, d, self.ceilings[i], self.cfg)
+            if self.episode.mode == "blocked":
+                self.blocked_reason = (
+                    f"obstacle {i} at ({c.x:.2f}, {c.y:.2f}) m blocks the corridor: "
+                    f"{self.episode.reason}; sensed at t = {t:.2f} s with the vehicle at "
+                    f"({p[0]:.2f}, {p[1]:.2f}, {p[2]:.2f}) m"
+                )
+                carrot, mode = list(p), BLOCKED  # stop: the chain brakes onto here
+            else:
+                carrot, mode = self.filter.carrot_for(chain), AVOIDING
+            x[0:15], x[15:18], x[18:21], x[21] = chain, carrot, target, self.corner_t[k]
+            st[1], st[3], st[4] = float(i), st[3] + 1.0, t
+            return mode
+
+    return RangeSensor, Replanner
+
+
+def RangeSensor(obstacles, rate_hz):  # noqa: N802
+    """Factory for the Drake system (pydrake imported lazily: the math above needs none)."""
+    return _make_systems()[0](obstacles, rate_hz)
+
+
+def Replanner(plan, obstacles, cfg, period):  # noqa: N802
+    return _make_systems()[1](plan, obstacles, cfg, period)
+
+
+def cylinders(mission, terrain):
+    """The mission's obstacles as cylinders standing on the DEM's ground."""
+    out = []
+    for ob in mission.obstacles:
+        base = float(terrain.height(ob.x, ob.y))
+        out.append(Cylinder(ob.x, ob.y, ob.radius, base, base + ob.height))
+    return out

@@ -1,0 +1,186 @@
+"""Issue 5: the improved APF re-planner, alone (the paper's particle test) and in closed loop."""
+
+import dataclasses
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+from drake_gnc.config import ReplannerConfig, load_mission
+from drake_gnc.diagram import build_closed_loop, simulate
+from drake_gnc.errors import FlightError
+from drake_gnc.flight import fly
+from drake_gnc.metrics import corridor_excursion_m, obstacle_clearance_m
+from drake_gnc.planning import plan_mission
+from drake_gnc.replanner import (
+    Cylinder,
+    apf_velocity,
+    cylinder_distance,
+    cylinders,
+    plan_episode,
+    run_particle,
+)
+from drake_gnc.riccati import to_piecewise_polynomial
+
+ROOT = __import__("pathlib").Path(__file__).resolve().parents[1]
+FLAT = ROOT / "maps" / "flat_rectangle"
+# Flat field: corridors' centre lines at y = 1.25, 3.75, 6.25 between rows at 0, 2.5, 5, 7.5
+# (x in [2, 18]); the inflated free corridor is 0.65 m either side of a centre line.
+THREE = """
+  - {x: 8.0, y: 1.25, radius: 0.2, height: 1.5}    # dead centre, low: flown over
+  - {x: 12.0, y: 4.1, radius: 0.15, height: 4.0}   # off centre, too tall: passed beside
+  - {x: 17.0, y: 6.25, radius: 0.2, height: 1.0}   # near a row's end
+"""
+
+
+def scenario(tmp_path, obstacles, extra=""):
+    d = tmp_path / "sc"
+    shutil.copytree(FLAT, d)
+    text = (FLAT / "mission.yaml").read_text() + extra + "obstacles:" + obstacles
+    (d / "mission.yaml").write_text(text)
+    return d / "mission.yaml"
+
+
+@pytest.fixture(scope="module")
+def flat_plan():
+    return plan_mission(load_mission(FLAT / "mission.yaml"))
+
+
+def test_cylinder_distance_against_brute_force():
+    c = Cylinder(1.0, 2.0, 0.5, 0.0, 3.0)
+    rng = np.random.default_rng(0)
+    # Sample the cylinder's surface densely; the nearest sample approximates the distance.
+    th, z = np.meshgrid(np.linspace(0, 2 * np.pi, 400), np.linspace(0, 3, 120))
+    side = np.column_stack([1 + 0.5 * np.cos(th.ravel()), 2 + 0.5 * np.sin(th.ravel()), z.ravel()])
+    rr, tt = np.meshgrid(np.linspace(0, 0.5, 60), np.linspace(0, 2 * np.pi, 200))
+    top = np.column_stack([1 + rr.ravel() * np.cos(tt.ravel()), 2 + rr.ravel() * np.sin(tt.ravel()),
+                           np.full(rr.size, 3.0)])  # fmt: skip
+    surface = np.vstack([side, top])
+    for _ in range(40):
+        p = rng.uniform([-2, -1, 0.5], [4, 5, 6])
+        if np.hypot(p[0] - 1, p[1] - 2) < 0.5 and p[2] < 3:
+            continue
+        d, grad = cylinder_distance(p, c)
+        brute = np.linalg.norm(surface - p, axis=1).min()
+        assert d == pytest.approx(brute, abs=0.02)
+        # The gradient points away: moving along it increases the distance at unit rate.
+        d2, _ = cylinder_distance(p + 1e-4 * np.array(grad), c)
+        assert (d2 - d) / 1e-4 == pytest.approx(1.0, abs=1e-3)
+
+
+@pytest.mark.parametrize(
+    "obstacle,mode",
+    [
+        (Cylinder(8.0, 1.25, 0.2, 0.0, 1.5), "over"),  # dead centre: the collinear minimum
+        (Cylinder(8.0, 1.25, 0.15, 0.0, 5.0), "beside"),  # dead centre, too tall
+        (Cylinder(8.0, 1.6, 0.15, 0.0, 5.0), "beside"),  # off centre, too tall
+    ],
+)
+def test_particle_passes_cylinders_in_the_flat_field(flat_plan, obstacle, mode):
+    """The paper's test: the re-planner's field alone moves a point around the cylinder."""
+    cfg = ReplannerConfig()
+    start, target = (5.0, 1.25, 2.0), (17.9, 1.25, 2.0)
+    ep = plan_episode(flat_plan.field, obstacle, start, (1.0, 0.0), 3.5, cfg)
+    assert ep.mode == mode
+    path = run_particle(start, target, [obstacle], ep, cfg)
+    assert np.linalg.norm(path[-1] - target) < 1e-3  # reached, no stall
+    clear = obstacle_clearance_m([obstacle], path)
+    assert clear.min() >= cfg.clearance_m - 0.01
+    assert corridor_excursion_m(flat_plan.field, path[:, :2]).max() == 0.0
+    speed = np.linalg.norm(np.diff(path, axis=0), axis=1) / 0.002
+    assert speed.max() <= cfg.max_speed_m_s + 1e-9
+    if mode == "over":
+        assert path[:, 2].max() > obstacle.top + cfg.clearance_m - 0.01
+
+
+def test_blocked_corridor_is_reported_not_crashed(flat_plan):
+    cfg = ReplannerConfig()
+    wide = Cylinder(8.0, 1.25, 0.5, 0.0, 5.0)
+    ep = plan_episode(flat_plan.field, wide, (5.0, 1.25, 2.0), (1.0, 0.0), 3.5, cfg)
+    assert ep.mode == "blocked" and "no room beside it" in ep.reason
+
+
+@pytest.fixture(scope="module")
+def three_cylinders(tmp_path_factory):
+    mission = scenario(tmp_path_factory.mktemp("three"), THREE)
+    res = fly(mission, mission.parent / "out")
+    return res, np.load(res.out / "log.npz"), plan_mission(load_mission(mission))
+
+
+def test_closed_loop_three_cylinders(three_cylinders):
+    res, log, plan = three_cylinders
+    m = res.metrics
+    assert m["mission_completed"], m["failure"]
+    assert m["min_obstacle_clearance_m"] >= 0.3
+    assert m["max_corridor_excursion_m"] == 0.0  # never within 0.3 m of a vine row
+    assert m["final_waypoint_error_m"] < 0.05
+    assert m["coverage_fraction"] > 0.97
+    # Every main segment still flown: most of its centre line within 0.3 m of the flight.
+    xy = log["position"][:, :2]
+    for a, b in plan.path.main_segments:
+        pts = a + (b - a) * np.linspace(0, 1, 60)[:, None]
+        d = np.min(np.linalg.norm(pts[:, None] - xy[None, ::20], axis=2), axis=1)
+        assert np.mean(d < 0.3) > 0.8
+    # All three obstacles were met, each in its own episode, and the flight took longer.
+    assert set(np.unique(log["replanner_obstacle"])) >= {0, 1, 2}
+    assert m["flight_time_s"] > plan.trajectory.t_final
+    # The reference the controller tracked: continuous (a jump would show as a step far
+    # above v dt at 2 ms), and the vehicle tracked it within the paper's bar.
+    steps = np.linalg.norm(np.diff(log["reference_position"], axis=0), axis=1)
+    assert steps.max() < 1.5 * 0.002 * 1.2
+    dv = np.linalg.norm(np.diff(log["reference_velocity"], axis=0), axis=1)
+    assert dv.max() < 0.002 * 2.0
+    assert m["max_position_error_m"] < 0.01
+    active = log["replanner_active"]
+    assert active.any() and not active[-1]
+
+
+def test_report_shows_the_replanning(three_cylinders):
+    res, _, _ = three_cylinders
+    report = (res.out / "report.html").read_text()
+    assert "Re-planning (Fig. 19)" in report
+    assert json.loads((res.out / "metrics.json").read_text())["min_obstacle_clearance_m"] > 0.3
+
+
+def test_nothing_sensed_passes_the_global_reference_exactly(tmp_path):
+    far = "\n  - {x: 1.0, y: 9.8, radius: 0.05, height: 1.0}\n"
+    mission = scenario(tmp_path, far, extra="replanner: {d_det: 0.3}\n")
+    plan = plan_mission(load_mission(mission))
+    loop = build_closed_loop(plan)
+    assert loop.replanner is not None
+    log, _ = simulate(loop, seed=0, t_final=40.0)
+    assert not log["replanner_active"].any()
+    pp = to_piecewise_polynomial(plan.trajectory)
+    expect = np.array([pp.value(t)[:, 0] for t in log["t"]])
+    np.testing.assert_array_equal(log["reference_position"], expect)
+
+
+def test_blocking_obstacle_ends_the_flight_with_a_report(tmp_path):
+    wall = "\n  - {x: 9.0, y: 1.25, radius: 0.5, height: 5.0}\n"
+    mission = scenario(tmp_path, wall)
+    res = fly(mission, tmp_path / "out")
+    m = res.metrics
+    assert m["mission_completed"] is False
+    assert "blocks the corridor" in m["failure"] and "(9.00, 1.25)" in m["failure"]
+    assert m["min_obstacle_clearance_m"] > 0.3  # it stopped short
+    report = (tmp_path / "out" / "report.html").read_text()
+    assert "NOT completed" in report and "blocks the corridor" in report
+
+
+def test_blocking_obstacle_raises_flight_error_in_simulate(tmp_path):
+    wall = "\n  - {x: 9.0, y: 1.25, radius: 0.5, height: 5.0}\n"
+    plan = plan_mission(load_mission(scenario(tmp_path, wall)))
+    with pytest.raises(FlightError, match="blocks the corridor"):
+        simulate(build_closed_loop(plan), seed=0, field=plan.field)
+
+
+def test_apf_target_is_the_minimum(flat_plan):
+    """At the target the field vanishes (the improved repulsion's d^n factor)."""
+    cfg = dataclasses.replace(ReplannerConfig(), d_o_m=3.0)
+    c = Cylinder(8.0, 1.25, 0.2, 0.0, 1.5)
+    ep = plan_episode(flat_plan.field, c, (5.0, 1.25, 2.0), (1.0, 0.0), 3.5, cfg)
+    target = (9.2, 1.25, 2.0)  # inside the obstacle's influence
+    v = apf_velocity(target, target, [c], ep, cfg)
+    assert np.linalg.norm(v) < 1e-12
+    assert cylinders(load_mission(FLAT / "mission.yaml"), flat_plan.field.terrain) == []
