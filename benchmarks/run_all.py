@@ -10,7 +10,8 @@ from pathlib import Path
 import numpy as np
 from matplotlib.path import Path as Polygon
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
 
 from drake_gnc.coverage import plan_coverage  # noqa: E402
 from drake_gnc.riccati import default_weights, solve_min_snap  # noqa: E402
@@ -99,9 +100,141 @@ def _timed(f):
     return time.perf_counter() - t0
 
 
+def bench_flight():
+    """The 120 s flight of flat_rectangle (both designs) beside Drake's C++ quadrotor with its
+    LQR controller over the same span and step; the replay's size and the report's time."""
+    import tempfile
+
+    from pydrake.examples import QuadrotorPlant, StabilizingLQRController
+    from pydrake.systems.analysis import ResetIntegratorFromFlags, Simulator
+    from pydrake.systems.framework import DiagramBuilder
+
+    from drake_gnc.config import load_mission
+    from drake_gnc.diagram import build_closed_loop, simulate
+    from drake_gnc.flight import fly
+    from drake_gnc.planning import plan_mission
+
+    mission = ROOT / "maps" / "flat_rectangle" / "mission.yaml"
+    plan = plan_mission(load_mission(mission))
+    T = plan.trajectory.t_final
+    print(f"\nClosed-loop flight, flat_rectangle, {T:.0f} s simulated, RK2 at 2 ms (best of 2)")
+    print(f"{'system':>44} {'wall s':>8} {'RTF':>8}")
+    for use_filter in (True, False):
+        loop = build_closed_loop(plan, use_filter=use_filter)
+        wall = min(simulate(loop, seed=0)[1] for _ in range(2))
+        name = "drake_gnc, Mahony filter (default)" if use_filter else "drake_gnc, raw vectors"
+        print(f"{name:>44} {wall:>8.2f} {T / wall:>8.1f}", flush=True)
+    b = DiagramBuilder()
+    quad = b.AddSystem(QuadrotorPlant())
+    lqr = b.AddSystem(StabilizingLQRController(quad, [0.0, 0.0, 1.0]))
+    b.Connect(quad.get_output_port(0), lqr.get_input_port(0))
+    b.Connect(lqr.get_output_port(0), quad.get_input_port(0))
+    d = b.Build()
+    best = np.inf
+    for _ in range(3):
+        sim = Simulator(d)
+        ResetIntegratorFromFlags(sim, "runge_kutta2", 0.002)
+        sim.get_mutable_integrator().set_fixed_step_mode(True)
+        ctx = sim.get_mutable_context()
+        ctx.SetContinuousState(np.r_[0.5, -0.5, 1.5, np.zeros(9)])
+        sim.Initialize()
+        t0 = time.perf_counter()
+        sim.AdvanceTo(T)
+        best = min(best, time.perf_counter() - t0)
+    print(f"{'Drake C++ QuadrotorPlant + StabilizingLQR':>44} {best:>8.2f} {T / best:>8.1f}")
+    with tempfile.TemporaryDirectory() as tmp:
+        res = fly(mission, Path(tmp) / "out")
+        m = res.metrics
+        print(
+            f"fly: RTF {m['realtime_factor']:.1f}, replay.html {res.replay_bytes / 1e6:.2f} MB, "
+            f"report + replay + diagram built in {res.report_time_s:.2f} s"
+        )
+
+
+def bench_attitude_sweep(n=50):
+    from drake_gnc.config import load_mission
+    from drake_gnc.planning import plan_mission
+    from drake_gnc.stability import attitude_sweep, random_axes
+
+    plan = plan_mission(load_mission(ROOT / "maps" / "flat_rectangle" / "mission.yaml"))
+    print(f"\nTheorem 1: {n} random axes, 170 deg initial attitude error, hover")
+    print(f"{'loop':>16} {'design':>10} {'converged':>10} {'worst end error deg':>20}")
+    for attitude_only in (True, False):
+        for use_filter in (False, True):
+            cases = attitude_sweep(plan, random_axes(n), 170.0, attitude_only, use_filter)
+            ok = sum(c.converged for c in cases)
+            worst = max(c.final_attitude_error_deg for c in cases)
+            loop = "attitude alone" if attitude_only else "full loop"
+            design = "filtered" if use_filter else "raw"
+            print(f"{loop:>16} {design:>10} {f'{ok}/{n}':>10} {worst:>20.4f}", flush=True)
+
+
+def bench_replanner():
+    """Python time of one re-planner update, per mode, over the three-cylinder flight."""
+    import shutil
+    import tempfile
+
+    from pydrake.common import RandomGenerator
+    from pydrake.systems.analysis import ResetIntegratorFromFlags, Simulator
+
+    from drake_gnc import replanner as rp
+    from drake_gnc.config import load_mission
+    from drake_gnc.diagram import build_closed_loop, simulate
+    from drake_gnc.planning import plan_mission
+
+    with tempfile.TemporaryDirectory() as tmp:
+        d = Path(tmp) / "sc"
+        shutil.copytree(ROOT / "maps" / "flat_rectangle", d)
+        (d / "mission.yaml").write_text(
+            (d / "mission.yaml").read_text()
+            + "obstacles:\n"
+            + "  - {x: 8.0, y: 1.25, radius: 0.2, height: 1.5}\n"
+            + "  - {x: 12.0, y: 4.1, radius: 0.15, height: 4.0}\n"
+            + "  - {x: 17.0, y: 6.25, radius: 0.2, height: 1.0}\n"
+        )
+        plan = plan_mission(load_mission(d / "mission.yaml"))
+    loop = build_closed_loop(plan)
+    log, wall = simulate(loop, seed=0, field=plan.field)
+    T = log["t"][-1]
+    print("\nRe-planner, flat_rectangle with three cylinders")
+    print(f"flight RTF {T / wall:.1f} ({T:.1f} s simulated in {wall:.2f} s)")
+    # One update's Python time in each mode: rerun to a time in that mode, then call the
+    # update on that same state many times (Drake's event dispatch, ~10 us, not included).
+    modes = log["replanner_mode"]
+    names = {rp.IDLE: "idle", rp.AVOIDING: "avoiding", rp.RESUMED: "resumed", rp.MERGING: "merging"}
+    for mode, name in names.items():
+        idx = np.flatnonzero(modes == mode)
+        if not len(idx):
+            continue
+        t_mode = float(log["t"][idx[len(idx) // 2]])
+        sim = Simulator(loop.diagram)
+        ctx = sim.get_mutable_context()
+        loop.diagram.SetRandomContext(ctx, RandomGenerator(0))
+        pctx = loop.plant.GetMyMutableContextFromRoot(ctx)
+        loop.plant.SetPositions(pctx, np.r_[1.0, 0, 0, 0, loop.x0])
+        ResetIntegratorFromFlags(sim, "runge_kutta2", loop.period)
+        sim.get_mutable_integrator().set_fixed_step_mode(True)
+        sim.Initialize()
+        sim.AdvanceTo(t_mode)
+        rctx = loop.replanner.GetMyContextFromRoot(ctx)
+        out = loop.replanner.AllocateDiscreteVariables()
+        n = 2000
+        t0 = time.perf_counter()
+        for _ in range(n):
+            loop.replanner._tick(rctx, out)
+        us = (time.perf_counter() - t0) / n * 1e6
+        print(f"{name:>10} (t = {t_mode:6.1f} s): one update {us:6.1f} us")
+
+
 if __name__ == "__main__":
-    which = sys.argv[1:] or ["riccati", "coverage"]
+    which = sys.argv[1:] or ["riccati", "coverage", "flight", "replanner", "sweep"]
     if "riccati" in which:
         bench_riccati()
     if "coverage" in which:
         bench_coverage()
+    if "flight" in which:
+        bench_flight()
+    if "replanner" in which:
+        bench_replanner()
+    if "sweep" in which:
+        bench_attitude_sweep()
