@@ -33,7 +33,9 @@ from scipy.linalg import expm
 
 IDLE, AVOIDING, RESUMED, BLOCKED, MERGING = 0, 1, 2, 3, 4
 _TANGENT = 2.0  # weight of the tangent in a "beside" episode's repulsion
-_MAX_EPISODE_S = 60.0  # an avoidance still going after this is reported, not waited for
+_MAX_EPISODE_S = 60.0
+_MERGE_TOL = 0.01  # m and m/s from rest at the corner before merging
+# an avoidance still going after this is reported, not waited for
 _ACCEL_BOUND = 4**4 * math.exp(-4.0) / 12.0  # int |h'| = 2 max h for (s + w)^-5, over w
 
 
@@ -381,15 +383,18 @@ def _make_systems():
             carrot, target = x[15:18], x[18:21]
             known = [self.obstacles[k] for k in self.in_corridor]
             t1 = t + self.dt
-            if mode == AVOIDING and math.dist(carrot, target) < 1e-3:
+            if (
+                mode == AVOIDING
+                and math.dist(carrot, target) < 1e-3
+                and math.dist(x[0:3], target) < _MERGE_TOL
+                and math.sqrt(x[3] ** 2 + x[4] ** 2 + x[5] ** 2) < _MERGE_TOL
+            ):
+                # The chain has come (nearly) to rest at the corner, where the global
+                # trajectory stops too: merge from there, so the error to take out is small.
                 mode, st[2] = MERGING, t1 - x[21]  # the delay the detour added
             if mode == AVOIDING:
                 v = apf_velocity(carrot, target, known, self.episode, cfg)
-                # The carrot's speed ramps up over the filter's lag: an episode that starts
-                # while the reference accelerates (out of a corner) would otherwise add the
-                # chain's own acceleration to the carrot's full speed and pass the limit.
-                ramp = min(1.0, (t - st[4]) * self.filter.w / 5.0)
-                carrot = [carrot[k] + self.dt * ramp * v[k] for k in range(3)]
+                carrot = [carrot[i] + self.dt * v[i] for i in range(3)]
             if mode in (AVOIDING, MERGING) and t - st[4] > _MAX_EPISODE_S:
                 mode, carrot = BLOCKED, x[0:3]  # a local minimum the escape did not break
                 self.blocked_reason = (

@@ -134,6 +134,24 @@ def test_closed_loop_three_cylinders(three_cylinders):
     assert m["max_position_error_m"] < 0.01
     active = log["replanner_active"]
     assert active.any() and not active[-1]
+    # Within the re-planner's limits while it drives: its acceleration at most max_accel; its
+    # speed at most max_speed once the motion inherited from the global trajectory (which
+    # leaves corners faster than cruise) has died out, two filter lags after the start, and
+    # never above the global trajectory's own peak.
+    cfg = plan.mission.replanner
+    avoiding = log["replanner_mode"] == 1
+    speed = np.linalg.norm(log["reference_velocity"], axis=1)
+    accel = np.linalg.norm(log["reference_acceleration"], axis=1)
+    assert accel[avoiding].max() <= cfg.max_accel_m_s2
+    starts = np.flatnonzero(np.diff(avoiding.astype(int)) == 1) + 1
+    ends = np.flatnonzero(np.diff(avoiding.astype(int)) == -1) + 1
+    lag = 5.0 * 0.39 * cfg.max_speed_m_s / cfg.max_accel_m_s2  # 5 / w of the chain filter
+    v_global = np.linalg.norm(plan.samples_X[:, 3:6], axis=1).max()
+    t = log["t"]
+    for a, b in zip(starts, ends, strict=True):
+        assert speed[a:b].max() <= v_global
+        late = (t[a:b] - t[a]) > 2 * lag
+        assert speed[a:b][late].max() <= cfg.max_speed_m_s + 1e-3
 
 
 def test_report_shows_the_replanning(three_cylinders):
