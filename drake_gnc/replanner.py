@@ -287,7 +287,11 @@ def _make_systems():
         mode (0 idle, 1 avoiding, 2 resumed with a time shift, 3 blocked, 4 merging back
         onto the shifted global trajectory), index of the
         obstacle of the last episode (-1 none), the time shift (s), the episode count, the
-        episode's start time (s)."""
+        episode's start time (s).
+
+        The running episode's plan (its mode, escape axis, corridor sides, the obstacles it
+        repels from) is kept on the system, set when an episode starts: one simulation at a
+        time per diagram, as `simulate` runs them."""
 
         def __init__(self, plan, obstacles, cfg, period):
             super().__init__()
@@ -312,9 +316,8 @@ def _make_systems():
             self._ranges = self.DeclareVectorInputPort("ranges", n)
             self._corr = self.DeclareDiscreteState(15)
             self._status = self.DeclareDiscreteState([IDLE, -1.0, 0.0, 0.0, 0.0])
-            # chain (15), carrot (3), target (3), target's global time (1), armed (n), known (n)
-            self._int = self.DeclareDiscreteState(np.concatenate([np.zeros(22), np.ones(n),
-                                                                  np.zeros(n)]))  # fmt: skip
+            # chain (15), carrot (3), target (3), target's global time (1), armed (n)
+            self._int = self.DeclareDiscreteState(np.concatenate([np.zeros(22), np.ones(n)]))
             self.DeclarePeriodicDiscreteUpdateEvent(period, 0.0, self._tick)
             self.DeclareStateOutputPort("correction", self._corr)
             self.DeclareStateOutputPort("status", self._status)
@@ -438,7 +441,6 @@ def _make_systems():
             """A new episode for obstacle i sensed with the reference at `chain`."""
             n = len(self.obstacles)
             armed[i] = 0.0
-            x[22 + n + i] = 1.0
             t_glob = t - st[2]
             k = int(np.searchsorted(self.corner_t, t_glob + 1e-6))
             k = min(k, len(self.corner_t) - 1)

@@ -65,17 +65,23 @@ def test_straight_line_tracks_with_no_noise(plans):
     assert err.max() < 2e-4  # 0.1 mm seen: the IMU's one-sample latency
 
 
-def test_flight_over_the_pointing_target_stays_smooth(plans):
-    """Flat field: the corridor y = 3.75 runs straight over S_p (ERRATA 14). Along the
-    reference b2d must turn continuously: no step of more than a smooth rate allows, and
-    Omega_d' stays bounded, so the yaw torque it asks stays within 1 N m."""
+def _flat_overpass(plans, dt):
+    """The flat field's reference sampled every dt, the gains, and the horizontal distance
+    to S_p at each sample."""
     plan = plans["flat_rectangle"]
     sp = plan.pointing_target()
     g = make_gains(plan.mission, sp, fallback_heading(plan))
     tr = plan.trajectory
-    t = np.arange(0.0, tr.t_final, 0.002)
+    t = np.arange(0.0, tr.t_final, dt)
     D = tr.derivatives(t)
-    passes = np.linalg.norm(D[:, :2] - sp[:2], axis=1)
+    return g, tr, t, D, np.linalg.norm(D[:, :2] - sp[:2], axis=1)
+
+
+def test_flight_over_the_pointing_target_stays_smooth(plans):
+    """Flat field: the corridor y = 3.75 runs straight over S_p (ERRATA 14). Along the
+    reference b2d must turn continuously: no step of more than a smooth rate allows, and
+    Omega_d' stays bounded, so the yaw torque it asks stays within 1 N m."""
+    g, tr, t, D, passes = _flat_overpass(plans, 0.002)
     assert passes.min() < 0.05  # the flight does pass over S_p
     out = [desired_attitude(g, y[:3], y[3:6], y) for y in D]
     b2d = np.array([o[1][1] for o in out])
@@ -91,13 +97,8 @@ def test_flight_over_the_pointing_target_stays_smooth(plans):
 
 
 def test_desired_rates_in_the_singular_cone_match_finite_differences(plans):
-    plan = plans["flat_rectangle"]
-    sp = plan.pointing_target()
-    g = make_gains(plan.mission, sp, fallback_heading(plan))
-    tr = plan.trajectory
-    t = np.arange(0.0, tr.t_final, 0.01)
-    D = tr.derivatives(t)
-    k = int(np.argmin(np.linalg.norm(D[:, :2] - sp[:2], axis=1)))
+    g, tr, t, D, passes = _flat_overpass(plans, 0.01)
+    k = int(np.argmin(passes))
 
     def Rd(tt):
         y = tr.derivatives([tt])[0]
