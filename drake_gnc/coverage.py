@@ -157,8 +157,9 @@ class ISOAPlanner:
         z = np.exp(2j * np.pi * s / self.swath).sum()
         return (np.angle(z) / (2 * np.pi)) * self.swath
 
-    def beam_at(self, theta, step_cells=1.0):
-        """The beam at this orientation, its offset at the corridors' phase (cheap scoring)."""
+    def beam_at(self, theta, step_cells=2.0):
+        """The beam at this orientation, its offset at the corridors' phase (cheap scoring:
+        samples two cells apart along the lines; the chosen beam is re-cut at half a cell)."""
         beam = _Beam(self, theta, self.corridor_offset(theta), step_cells)
         return beam.cost(self), beam
 
