@@ -25,6 +25,7 @@ class OccupancyGrid:
     free: np.ndarray  # bool (rows, cols): True where the cell is known free (paper's M_ij = 1)
     resolution: float  # m per cell
     origin: np.ndarray  # (x, y) of the lower-left corner of the lower-left cell, m
+    # is_free's look-up table, built on first use: treat `free` as read-only after that.
     _padded: np.ndarray | None = field(default=None, init=False, repr=False, compare=False)
 
     @property
