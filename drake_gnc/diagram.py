@@ -32,7 +32,16 @@ from pydrake.systems.primitives import (
 from drake_gnc.controller import GeometricController, make_gains
 from drake_gnc.errors import FlightError
 from drake_gnc.plant import add_quadrotor
-from drake_gnc.replanner import BLOCKED, RangeSensor, Replanner, cylinders
+from drake_gnc.replanner import (
+    AVOIDING,
+    BLOCKED,
+    IDLE,
+    MERGING,
+    RESUMED,
+    RangeSensor,
+    Replanner,
+    cylinders,
+)
 from drake_gnc.riccati import make_reference_source
 from drake_gnc.sensors import Imu
 
@@ -191,7 +200,7 @@ def simulate(
                     raise FlightError(f"mission not completed: {loop.replanner.blocked_reason}")
                 if t_final is None:  # the detours' delay lengthens the flight
                     t_end = loop.t_final + float(status[2])
-                    if int(status[0]) != 0 and int(status[0]) != 2:  # still avoiding
+                    if int(status[0]) not in (IDLE, RESUMED):  # still on a detour
                         t_end = max(t_end, t + 2.0)
             if progress:
                 progress(t, t_end, time.perf_counter() - wall0)
@@ -277,7 +286,7 @@ def collect_log(loop: ClosedLoop, ctx):
     )
     if "replanner" in logs:
         st = logs["replanner"].data().T[:n]
-        out["replanner_active"] = (st[:, 0] == 1) | (st[:, 0] == 4)  # avoiding or merging
+        out["replanner_active"] = np.isin(st[:, 0], (AVOIDING, MERGING))
         out["replanner_mode"] = st[:, 0].astype(int)
         out["replanner_obstacle"] = st[:, 1].astype(int)
         out["replanner_time_shift_s"] = st[:, 2]

@@ -302,7 +302,6 @@ def _make_systems():
             self.filter = ChainFilter(cfg.max_speed_m_s, cfg.max_accel_m_s2, period)
             w = plan.waypoints
             self.corner_t = w.t[w.corner.astype(bool)]
-            self.corner_p = w.position[w.corner.astype(bool)]
             pp = to_piecewise_polynomial(plan.trajectory)
             self._pp = [pp] + [pp.derivative(k) for k in range(1, 5)]
             self.t_end = float(plan.trajectory.t_final)
@@ -355,34 +354,24 @@ def _make_systems():
                     if i not in self.in_corridor:
                         self.in_corridor.append(i)
                 hits = []
-            if mode in (IDLE, RESUMED, MERGING):
-                if not hits:
-                    if mode == MERGING:
-                        pass
-                    elif mode == RESUMED:
-                        if changed:
-                            x[22 : 22 + n] = armed
-                            state.get_mutable_vector(self._int).SetFromVector(x)
-                        t1 = t + self.dt
-                        g1 = self.global_at(t1)
-                        g0 = self.global_at(t1 - st[2])
-                        state.get_mutable_vector(self._corr).SetFromVector(
-                            [a - b for a, b in zip(g0, g1, strict=True)]
-                        )
-                        return
-                    else:
-                        if changed:
-                            x[22 : 22 + n] = armed
-                            state.get_mutable_vector(self._int).SetFromVector(x)
-                        return
-                else:
-                    i = min(hits, key=lambda k: r[k])
-                    chain = [a + b for a, b in zip(ref, corr, strict=True)]
-                    if mode == MERGING:  # continue from the merging chain's own state
-                        chain = x[0:15]
-                    mode = self._start(x, st, armed, i, chain, t)
-            if mode == IDLE:
+            if mode in (IDLE, RESUMED) and not hits:
+                if changed:
+                    x[22 : 22 + n] = armed
+                    state.get_mutable_vector(self._int).SetFromVector(x)
+                if mode == RESUMED:  # the global trajectory, shifted by the detours' delay
+                    t1 = t + self.dt
+                    g0, g1 = self.global_at(t1 - st[2]), self.global_at(t1)
+                    state.get_mutable_vector(self._corr).SetFromVector(
+                        [a - b for a, b in zip(g0, g1, strict=True)]
+                    )
                 return
+            if hits and mode in (IDLE, RESUMED, MERGING):
+                i = min(hits, key=lambda k: r[k])
+                # From the reference the controller tracks now (a merging chain's own state).
+                chain = (
+                    x[0:15] if mode == MERGING else [a + b for a, b in zip(ref, corr, strict=True)]
+                )
+                mode = self._start(x, st, armed, i, chain, t)
             carrot, target = x[15:18], x[18:21]
             known = [self.obstacles[k] for k in self.in_corridor]
             t1 = t + self.dt

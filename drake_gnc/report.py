@@ -88,6 +88,21 @@ def _png(fig):
     return base64.b64encode(buf.getvalue()).decode("ascii")
 
 
+def _obstacles(ax, plan):
+    for ob in plan.mission.obstacles:
+        ax.add_patch(plt.Circle((ob.x, ob.y), ob.radius, color="tab:orange", zorder=4))
+
+
+def _finish(ax, title, labels=("x (m)", "y (m)"), **legend):
+    """Axis labels, legend, title: the tail every figure shares."""
+    ax.set_xlabel(labels[0])
+    ax.set_ylabel(labels[1])
+    if len(labels) > 2:
+        ax.set_zlabel(labels[2])
+    ax.legend(**{"fontsize": 7, **legend})
+    ax.set_title(title)
+
+
 def flight_figures(plan, log):
     """The paper's figures for one flight: [(title, base64 PNG)], Figs. 9-21."""
     d = _decimate(log)
@@ -101,20 +116,15 @@ def flight_figures(plan, log):
     w = plan.waypoints.position
     ax.scatter(w[:, 0], w[:, 1], s=10, c="tab:green", zorder=3, label="way-points")
     ax.plot(d["position"][:, 0], d["position"][:, 1], color="tab:red", lw=0.8, label="flown")
-    for ob in plan.mission.obstacles:
-        ax.add_patch(plt.Circle((ob.x, ob.y), ob.radius, color="tab:orange", zorder=4))
-    ax.legend(loc="upper right", fontsize=7)
-    ax.set_title("Fig. 9: coverage path over the map, and the flown path")
+    _obstacles(ax, plan)
+    _finish(ax, "Fig. 9: coverage path over the map, and the flown path", loc="upper right")
     figs.append(("Coverage path over the map (Fig. 9)", _png(fig)))
 
     fig, ax = plt.subplots(figsize=(8, 5), dpi=90)
     ax.plot(plan.samples_X[:, 0], plan.samples_X[:, 1], color="tab:blue", label="trajectory")
     ax.scatter(w[:, 0], w[:, 1], s=12, c="tab:green", zorder=3, label="way-points")
     ax.set_aspect("equal")
-    ax.set_xlabel("x (m)")
-    ax.set_ylabel("y (m)")
-    ax.legend(fontsize=7)
-    ax.set_title("Fig. 10: Riccati minimum-snap trajectory through the way-points")
+    _finish(ax, "Fig. 10: Riccati minimum-snap trajectory through the way-points")
     figs.append(("Trajectory in 2D (Fig. 10)", _png(fig)))
 
     fig = plt.figure(figsize=(8, 6), dpi=90)
@@ -122,11 +132,7 @@ def flight_figures(plan, log):
     ax.plot(*plan.samples_X[:, :3].T, color="tab:blue", lw=1, label="trajectory")
     ax.plot(*d["position"].T, color="tab:red", lw=0.6, label="flown")
     ax.scatter(*w.T, s=8, c="tab:green")
-    ax.set_xlabel("x (m)")
-    ax.set_ylabel("y (m)")
-    ax.set_zlabel("z (m)")
-    ax.legend(fontsize=7)
-    ax.set_title("Fig. 11: trajectory in 3D")
+    _finish(ax, "Fig. 11: trajectory in 3D", ("x (m)", "y (m)", "z (m)"))
     figs.append(("Trajectory in 3D (Fig. 11)", _png(fig)))
 
     for key, name, num in (("measured_b1", "b_1 (up)", 12), ("measured_b2", "b_2 (magnetic)", 13)):
@@ -163,18 +169,16 @@ def flight_figures(plan, log):
     if "replanner_active" in log and log["replanner_active"].any():
         fig, ax = plt.subplots(figsize=(8, 6), dpi=90)
         _map_axes(ax, plan.field)
-        a = log["replanner_active"].astype(bool)
-        ax.plot(log["position"][:, 0], log["position"][:, 1], color="tab:red", lw=0.6)
+        a = d["replanner_active"].astype(bool)
+        ax.plot(d["position"][:, 0], d["position"][:, 1], color="tab:red", lw=0.6)
         ax.scatter(
-            log["position"][a, 0], log["position"][a, 1], s=1, c="tab:purple", label="re-planned"
+            d["position"][a, 0], d["position"][a, 1], s=1, c="tab:purple", label="re-planned"
         )
         ax.plot(
             plan.samples_X[:, 0], plan.samples_X[:, 1], color="tab:blue", lw=0.6, label="global"
         )
-        for ob in plan.mission.obstacles:
-            ax.add_patch(plt.Circle((ob.x, ob.y), ob.radius, color="tab:orange", zorder=4))
-        ax.legend(fontsize=7)
-        ax.set_title("Fig. 19: re-planning around the obstacles (APF)")
+        _obstacles(ax, plan)
+        _finish(ax, "Fig. 19: re-planning around the obstacles (APF)")
         figs.append(("Re-planning (Fig. 19)", _png(fig)))
 
     err = np.linalg.norm(log["position"] - log["reference_position"], axis=1)

@@ -68,10 +68,6 @@ class Imu(LeafSystem):
         self.DeclarePeriodicDiscreteUpdateEvent(self.period_s, 0.0, self._sample)
         self.DeclareStateOutputPort("measurement", self._xd)
 
-    @property
-    def directions(self):
-        return self._r1, self._r2
-
     def _sample(self, context, discrete_state):
         s = self._state.Eval(context).tolist()  # Python floats: faster than numpy scalars
         n = self._noise.Eval(context).tolist()

@@ -54,6 +54,19 @@ def test_controller_inputs_carry_no_attitude(plan):
     }
     assert names == {"imu", "position_velocity", "reference"}
     assert "R" not in inspect.signature(control_law).parameters
+    # What actually feeds them in the diagram: the IMU's measurement, the position/velocity
+    # sensor and the reference; the plant's state (which holds the attitude) reaches the
+    # controller only through those two sensors.
+    feeds = {}
+    for (dst, i), (src, _) in loop.diagram.connection_map().items():
+        if dst.get_name() == "controller":
+            feeds[dst.get_input_port(i).get_name()] = src.get_name()
+    assert feeds == {
+        "imu": "imu",
+        "position_velocity": "position_velocity_sensor",
+        "reference": "reference",
+    }
+    assert loop.imu.get_output_port().size() == 9  # b_1, b_2, gyro: no attitude in it
 
 
 def test_desired_rates_match_finite_differences(plan):

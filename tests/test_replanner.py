@@ -14,6 +14,7 @@ from drake_gnc.flight import fly
 from drake_gnc.metrics import corridor_excursion_m, obstacle_clearance_m
 from drake_gnc.planning import plan_mission
 from drake_gnc.replanner import (
+    AVOIDING,
     Cylinder,
     apf_velocity,
     cylinder_distance,
@@ -139,7 +140,7 @@ def test_closed_loop_three_cylinders(three_cylinders):
     # leaves corners faster than cruise) has died out, two filter lags after the start, and
     # never above the global trajectory's own peak.
     cfg = plan.mission.replanner
-    avoiding = log["replanner_mode"] == 1
+    avoiding = log["replanner_mode"] == AVOIDING
     speed = np.linalg.norm(log["reference_velocity"], axis=1)
     accel = np.linalg.norm(log["reference_acceleration"], axis=1)
     assert accel[avoiding].max() <= cfg.max_accel_m_s2
