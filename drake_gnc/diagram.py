@@ -22,12 +22,7 @@ from pydrake.common import RandomDistribution, RandomGenerator
 from pydrake.common.eigen_geometry import Quaternion
 from pydrake.systems.analysis import ResetIntegratorFromFlags, Simulator
 from pydrake.systems.framework import DiagramBuilder
-from pydrake.systems.primitives import (
-    Adder,
-    MatrixGain,
-    RandomSource,
-    VectorLogSink,
-)
+from pydrake.systems.primitives import Adder, MatrixGain, RandomSource, VectorLogSink
 
 from drake_gnc.controller import GeometricController, make_gains
 from drake_gnc.errors import FlightError
@@ -111,19 +106,16 @@ def build_closed_loop(plan, use_filter=None, trajectory=None):
     tracked = ref.get_output_port()
     replanner = None
     if mission.obstacles:
-        # Re-planner: the reference the controller tracks is global + correction (a C++
-        # Adder), the correction zero until an obstacle is sensed.
+        # Re-planner: it re-plans the source's trajectory while it avoids an obstacle, so
+        # the controller reads the reference from C++ throughout.
         obstacles = cylinders(mission, plan.field.terrain)
-        ranges = b.AddSystem(RangeSensor(obstacles, mission.replanner.range_rate_hz))
+        # Updates a whole number of control ticks apart, on the controller's instants.
+        every = max(1, round(sens.rate_hz / mission.replanner.range_rate_hz)) * period
+        ranges = b.AddSystem(RangeSensor(obstacles))
         b.Connect(plant.get_state_output_port(), ranges.GetInputPort("plant_state"))
-        replanner = b.AddSystem(Replanner(plan, obstacles, mission.replanner, period))
-        b.Connect(ref.get_output_port(), replanner.GetInputPort("global_reference"))
+        replanner = b.AddSystem(Replanner(plan, obstacles, mission.replanner, ref, every, period))
+        b.Connect(ref.get_output_port(), replanner.GetInputPort("reference"))
         b.Connect(ranges.GetOutputPort("ranges"), replanner.GetInputPort("ranges"))
-        add = b.AddSystem(Adder(2, 15))
-        add.set_name("replanned_reference")
-        b.Connect(ref.get_output_port(), add.get_input_port(0))
-        b.Connect(replanner.GetOutputPort("correction"), add.get_input_port(1))
-        tracked = add.get_output_port()
     b.Connect(tracked, controller.GetInputPort("reference"))
     b.Connect(controller.GetOutputPort("command"), mixer.get_input_port())
     loggers = {}

@@ -145,20 +145,39 @@ def apf_velocity(p, target, obstacles, episode: Episode, cfg):
 
 
 class ChainFilter:
-    """The reference as the carrot filtered by w^5 / (s + w)^5: state (p, v, a, j, s) per axis,
-    stepped exactly over one period with the carrot held (ZOH)."""
+    """The reference as the carrot filtered by w^5 / (s + w)^5, one segment of `length` s at a
+    time: per axis the chain z = (p, v, a, j, s) driven by a carrot moving at constant
+    velocity over the segment, exactly, as the polynomial in local time the reference source
+    plays (its Taylor series, summed to round-off).
 
-    def __init__(self, max_speed, max_accel, dt):
-        self.w = max_accel / (_ACCEL_BOUND * max_speed)
-        w = self.w
+    A chain state `x` is 15 numbers, (p, v, a, j, s) of the three axes interleaved by
+    derivative, as the reference's layout."""
+
+    def __init__(self, max_speed, max_accel, length):
+        self.w = w = max_accel / (_ACCEL_BOUND * max_speed)
+        self.length = length
         k = [w**5, 5 * w**4, 10 * w**3, 10 * w**2, 5 * w]  # (s + w)^5
-        A = np.zeros((6, 6))
-        A[:4, 1:5] = np.eye(4)
-        A[4, :5] = [-ki for ki in k]
-        A[4, 5] = k[0]  # the carrot enters as a held input (row 5 stays zero)
-        M = expm(A * dt)
-        self.Phi = M[:5, :5].tolist()
-        self.Gam = M[:5, 5].tolist()
+        # Autonomous per axis: (p, v, a, j, s, carrot, carrot's velocity).
+        M = np.zeros((7, 7))
+        M[:4, 1:5] = np.eye(4)
+        M[4, :5] = [-ki for ki in k]
+        M[4, 5] = k[0]
+        M[5, 6] = 1.0
+        exact = expm(M * length)[:5]
+        for n in range(8, 41):
+            # Position's Taylor coefficients a_m = (M^m z)_0 / m!, and the rows of its first
+            # four derivatives: R[d, m] maps z to the coefficient of tau^m in derivative d.
+            pos = np.array([np.linalg.matrix_power(M, m)[0] / math.factorial(m) for m in range(n)])
+            R = np.zeros((5, n, 7))
+            for d in range(5):
+                for m in range(n - d):
+                    R[d, m] = pos[m + d] * (math.factorial(m + d) / math.factorial(m))
+            end = np.einsum("dmk,m->dk", R, length ** np.arange(n))
+            if np.abs(end - exact).max() <= 1e-13 * max(1.0, np.abs(exact).max()):
+                break
+        else:
+            raise ValueError(f"chain filter: w = {w:.3g} rad/s too fast for {length} s segments")
+        self._R, self._end = R, end
 
     def carrot_for(self, x):
         """Where the carrot starts for the chain at state x: p + (5/w) v, the place of a
@@ -167,23 +186,15 @@ class ChainFilter:
         k = 5.0 / self.w
         return [x[ax] + k * x[3 + ax] for ax in range(3)]
 
-    def free_step(self, x):
-        """One period of the chain with the carrot at zero: how an error decays."""
-        return self.step(x, (0.0, 0.0, 0.0))
-
-    def step(self, x, carrot):
-        """x: 15 numbers (p, v, a, j, s) of the three axes, interleaved by derivative."""
-        out = [0.0] * 15
-        P, G = self.Phi, self.Gam
-        for ax in range(3):
-            col = (x[ax], x[3 + ax], x[6 + ax], x[9 + ax], x[12 + ax])
-            for r in range(5):
-                row = P[r]
-                out[3 * r + ax] = (
-                    row[0] * col[0] + row[1] * col[1] + row[2] * col[2] + row[3] * col[3]
-                    + row[4] * col[4] + G[r] * carrot[ax]
-                )  # fmt: skip
-        return out
+    def segment(self, x, carrot=(0.0, 0.0, 0.0), velocity=(0.0, 0.0, 0.0)):
+        """The chain over one segment from state x, the carrot moving from `carrot` at
+        `velocity` (both zero: the free response, how an error decays). Returns the 15
+        rows' coefficients in local time (15, n) and the state at the segment's end (15)."""
+        Z = np.empty((7, 3))
+        Z[:5] = np.reshape(x, (5, 3))
+        Z[5], Z[6] = carrot, velocity
+        coeffs = np.einsum("dmk,ka->dam", self._R, Z).reshape(15, -1)
+        return coeffs, (self._end @ Z).reshape(15)
 
 
 def corridor_walls(field, point, direction, span=3.0, step=0.05):
@@ -247,134 +258,157 @@ def run_particle(start, target, obstacles, episode, cfg, dt=0.002, t_max=60.0):
     return np.array(path)
 
 
+def _add_padded(a, b):
+    """a + b for coefficient arrays (rows, n) of different widths n."""
+    out = np.zeros((a.shape[0], max(a.shape[1], b.shape[1])))
+    out[:, : a.shape[1]] += a
+    out[:, : b.shape[1]] += b
+    return out
+
+
 def _make_systems():
     from pydrake.systems.framework import LeafSystem
+    from pydrake.trajectories import BezierCurve, CompositeTrajectory
 
     from drake_gnc.coverage import segment_is_free
-    from drake_gnc.riccati import to_piecewise_polynomial
+    from drake_gnc.riccati import PiecewiseReference
 
     class RangeSensor(LeafSystem):
-        """Ideal ranges to the obstacles (the paper's assumption), sampled and held.
+        """Ideal ranges to the obstacles (the paper's assumption).
 
         Input `plant_state` (13, as the plant's). Output `ranges` (N): distance from the
-        vehicle's centre to each obstacle's surface, m. A noisy range sensor can replace it."""
+        vehicle's centre to each obstacle's surface (m), now: the reader samples it (the
+        re-planner, at its rate). A noisy range sensor can replace it."""
 
-        def __init__(self, obstacles, rate_hz):
+        def __init__(self, obstacles):
             super().__init__()
             self.set_name("range_sensor")
             self.obstacles = list(obstacles)
             self._state = self.DeclareVectorInputPort("plant_state", 13)
-            x = self.DeclareDiscreteState(np.full(len(self.obstacles), 1e3))
-            self.DeclareInitializationDiscreteUpdateEvent(self._sample)
-            self.DeclarePeriodicDiscreteUpdateEvent(1.0 / rate_hz, 0.0, self._sample)
-            self.DeclareStateOutputPort("ranges", x)
+            self.DeclareVectorOutputPort("ranges", len(self.obstacles), self._ranges)
 
-        def _sample(self, context, state):
+        def _ranges(self, context, out):
             s = self._state.Eval(context).tolist()
             p = (s[4], s[5], s[6])
-            state.get_mutable_vector(0).SetFromVector(
-                [cylinder_distance(p, c)[0] for c in self.obstacles]
-            )
+            out.SetFromVector([cylinder_distance(p, c)[0] for c in self.obstacles])
 
     class Replanner(LeafSystem):
-        """Improved-APF re-planner (Sec. 2.3.3) in front of the controller.
+        """Improved-APF re-planner (Sec. 2.3.3): it re-plans the reference source's trajectory.
 
-        Inputs: `global_reference` (15): the global trajectory's position, velocity,
-        acceleration, jerk, snap (m, s, map frame); `ranges` (N): sensed distances to the
-        obstacles' surfaces (m). Outputs (held, C++ state ports): `correction` (15), added to
-        the global reference by an Adder to give the reference the controller tracks (zero
-        while nothing was sensed, so that reference is the global one exactly); `status` (5):
-        mode (0 idle, 1 avoiding, 2 resumed with a time shift, 3 blocked, 4 merging back
-        onto the shifted global trajectory), index of the
-        obstacle of the last episode (-1 none), the time shift (s), the episode count, the
-        episode's start time (s).
+        Inputs: `reference` (15): the reference source's output, position, velocity,
+        acceleration, jerk, snap (m, s, map frame), the reference the controller tracks;
+        `ranges` (N): sensed distances to the obstacles' surfaces (m). Output `status` (5,
+        held, a C++ state port): mode (0 idle, 1 avoiding, 2 resumed with a time shift,
+        3 blocked, 4 merging back onto the shifted global trajectory), index of the obstacle
+        of the last episode (-1 none), the time shift (s), the episode count, the episode's
+        start time (s).
+
+        It samples the ranges and updates every `period`, a whole number of control ticks
+        (on their instants: no extra simulator steps). Until an obstacle is sensed the
+        source plays the global trajectory untouched. During an episode each update plans
+        the next segment of the detour (the carrot moved by the field, the chain filter's
+        exact response, as a Bezier curve) and hands the source the segment playing now and
+        that one (`TrajectorySource.UpdateTrajectory`). A segment starts half a tick after
+        its update, so nothing evaluated up to now changes, and the controller reads the
+        reference from C++ throughout. After a merge the source plays the global trajectory
+        delayed by the detours.
 
         The running episode's plan (its mode, escape axis, corridor sides, the obstacles it
-        repels from) is kept on the system, set when an episode starts: one simulation at a
-        time per diagram, as `simulate` runs them."""
+        repels from) and the source's trajectory are kept on the systems, set when an
+        episode starts and reset when a simulation starts: one simulation at a time per
+        diagram, as `simulate` runs them."""
 
-        def __init__(self, plan, obstacles, cfg, period):
+        def __init__(self, plan, obstacles, cfg, source, period, tick):
             super().__init__()
             self.set_name("replanner")
-            self.cfg, self.dt = cfg, period
+            self.cfg, self.source = cfg, source
+            self.period, self.tick = period, tick  # s: between updates; the control tick
             self.obstacles = list(obstacles)
             self.field = plan.field
             self.filter = ChainFilter(cfg.max_speed_m_s, cfg.max_accel_m_s2, period)
             w = plan.waypoints
             self.corner_t = w.t[w.corner.astype(bool)]
-            pp = to_piecewise_polynomial(plan.trajectory)
-            self._pp = [pp] + [pp.derivative(k) for k in range(1, 5)]
-            self.t_end = float(plan.trajectory.t_final)
+            self.global_reference = PiecewiseReference.from_trajectory(plan.trajectory)
+            self._global_pp = self.global_reference.to_drake()
+            self._pieces, self._traj = [self._global_pp], self._global_pp
+            # What the source plays when it is not streaming a detour (else None).
+            self._model = self.global_reference
             alt = plan.mission.altitude_agl_m
             self.ceilings = [c.base + alt + cfg.max_climb_m for c in self.obstacles]
             self.episode = None
             self.in_corridor = []  # obstacles the episode's field repels from
             self.blocked_reason = ""
+            self._bernstein_cache = {}
             n = len(self.obstacles)
-            self._glob = self.DeclareVectorInputPort("global_reference", 15)
+            self._ref = self.DeclareVectorInputPort("reference", 15)
             self._ranges = self.DeclareVectorInputPort("ranges", n)
-            self._corr = self.DeclareDiscreteState(15)
             self._status = self.DeclareDiscreteState([IDLE, -1.0, 0.0, 0.0, 0.0])
-            # chain (15), carrot (3), target (3), target's global time (1), armed (n)
-            self._int = self.DeclareDiscreteState(np.concatenate([np.zeros(22), np.ones(n)]))
-            self.DeclarePeriodicDiscreteUpdateEvent(period, 0.0, self._tick)
-            self.DeclareStateOutputPort("correction", self._corr)
+            # chain state where the next segment starts, or its error from the delayed
+            # global trajectory when merging (15), carrot (3), target (3), target's global
+            # time (1), the next segment's start (1), armed (n)
+            self._int = self.DeclareDiscreteState(np.concatenate([np.zeros(23), np.ones(n)]))
+            self.DeclareInitializationDiscreteUpdateEvent(self._initialise)
+            self.DeclarePeriodicDiscreteUpdateEvent(period, 0.0, self._update)
             self.DeclareStateOutputPort("status", self._status)
 
-        def global_at(self, t):
-            """The global trajectory's 15 numbers at time t (clamped to its span)."""
-            t = min(max(t, 0.0), self.t_end)
-            out = []
-            for f in self._pp:
-                out.extend(f.value(t)[:, 0].tolist())
-            return out
+        def _initialise(self, context, state):
+            if self._traj is not self._global_pp:
+                self._model = self.global_reference
+                self._play([self._global_pp])
+            self.episode, self.in_corridor, self.blocked_reason = None, [], ""
 
-        def _tick(self, context, state):
+        def _play(self, pieces):
+            """Make the source play `pieces` (contiguous trajectories) from now on."""
+            self._pieces = pieces
+            self._traj = pieces[0] if len(pieces) == 1 else CompositeTrajectory(pieces)
+            self.source.UpdateTrajectory(self._traj)
+
+        def _reference_at(self, t):
+            """The source's 15 numbers at t: its own trajectory's, so the same bits."""
+            return self._traj.value(t)[:, 0].tolist()
+
+        def _update(self, context, state):
             st = context.get_discrete_state(self._status).get_value().tolist()
-            mode = int(st[0])
-            r = self._ranges.Eval(context).tolist()
-            cfg = self.cfg
-            n = len(self.obstacles)
             x = context.get_discrete_state(self._int).get_value().tolist()
-            armed = x[22 : 22 + n]
-            changed = False
-            for i in range(n):
-                if not armed[i] and r[i] > cfg.d_det_m:
-                    armed[i], changed = 1.0, True
             t = context.get_time()
-            hits = [i for i in range(n) if armed[i] and r[i] <= cfg.d_det_m]
+            mode = self._watch(context, st, x, int(st[0]), t)
+            if mode in (AVOIDING, BLOCKED, MERGING):
+                mode = self._next_segment(st, x, mode, t)
+            st[0] = mode
+            state.get_mutable_vector(self._int).SetFromVector(x)
+            state.get_mutable_vector(self._status).SetFromVector(st)
+
+        def _watch(self, context, st, x, mode, t):
+            """Re-arm obstacles left behind, and start (or join) an episode for one sensed in
+            sight. Returns the mode."""
+            r = self._ranges.Eval(context).tolist()
+            d_det, n = self.cfg.d_det_m, len(self.obstacles)
+            armed = x[23 : 23 + n]
+            for i in range(n):
+                if not armed[i] and r[i] > d_det:
+                    armed[i] = 1.0
+            hits = [i for i in range(n) if armed[i] and r[i] <= d_det]
             if hits:  # one behind a vine row, in the next corridor, is no threat
-                ref = self._glob.Eval(context).tolist()
-                corr = context.get_discrete_state(self._corr).get_value().tolist()
-                here = (ref[0] + corr[0], ref[1] + corr[1])
-                hits = [i for i in hits if self._in_sight(here, i)]
-            if mode == AVOIDING and hits:  # a second obstacle joins the running episode
+                now = self._ref.Eval(context).tolist()  # what is tracked
+                hits = [i for i in hits if self._in_sight(now[0:2], i)]
+            if mode == AVOIDING:  # a second obstacle joins the running episode
                 for i in hits:
                     armed[i] = 0.0
                     if i not in self.in_corridor:
                         self.in_corridor.append(i)
-                hits = []
-            if mode in (IDLE, RESUMED) and not hits:
-                if changed:
-                    x[22 : 22 + n] = armed
-                    state.get_mutable_vector(self._int).SetFromVector(x)
-                if mode == RESUMED:  # the global trajectory, shifted by the detours' delay
-                    t1 = t + self.dt
-                    g0, g1 = self.global_at(t1 - st[2]), self.global_at(t1)
-                    state.get_mutable_vector(self._corr).SetFromVector(
-                        [a - b for a, b in zip(g0, g1, strict=True)]
-                    )
-                return
-            if hits and mode in (IDLE, RESUMED, MERGING):
+            elif hits and mode != BLOCKED:
                 i = min(hits, key=lambda k: r[k])
-                # From the reference the controller tracks now (a merging chain's own state).
-                chain = (
-                    x[0:15] if mode == MERGING else [a + b for a, b in zip(ref, corr, strict=True)]
-                )
-                mode = self._start(x, st, armed, i, chain, t)
+                if mode != MERGING:  # not streaming yet: the first segment half a tick on
+                    x[22] = t + 0.5 * self.tick
+                # The chain starts from the reference where the next segment starts.
+                mode = self._start(x, st, armed, i, self._reference_at(x[22]), t)
+            x[23 : 23 + n] = armed
+            return mode
+
+        def _next_segment(self, st, x, mode, t):
+            """Hand the source the reference over the next period. Returns the mode."""
+            cfg, L, t0 = self.cfg, self.period, x[22]
             carrot, target = x[15:18], x[18:21]
-            known = [self.obstacles[k] for k in self.in_corridor]
-            t1 = t + self.dt
             if (
                 mode == AVOIDING
                 and math.dist(carrot, target) < 1e-3
@@ -383,39 +417,65 @@ def _make_systems():
             ):
                 # The chain has come (nearly) to rest at the corner, where the global
                 # trajectory stops too: merge from there, so the error to take out is small.
-                mode, st[2] = MERGING, t1 - x[21]  # the delay the detour added
-            if mode == AVOIDING:
-                v = apf_velocity(carrot, target, known, self.episode, cfg)
-                carrot = [carrot[i] + self.dt * v[i] for i in range(3)]
+                # From here the chain is kept as its error from the delayed global trajectory.
+                mode, st[2] = MERGING, t0 - x[21]
+                g = self._global_pp.value(x[21])[:, 0].tolist()
+                x[0:15] = [a - b for a, b in zip(x[0:15], g, strict=True)]
             if mode in (AVOIDING, MERGING) and t - st[4] > _MAX_EPISODE_S:
+                if mode == MERGING:  # back to the chain itself
+                    g = self.global_reference.values(t0 - st[2])
+                    x[0:15] = [a + b for a, b in zip(x[0:15], g, strict=True)]
                 mode, carrot = BLOCKED, x[0:3]  # a local minimum the escape did not break
                 self.blocked_reason = (
                     f"the re-planner did not reach the corner at ({target[0]:.2f}, "
                     f"{target[1]:.2f}) m within {_MAX_EPISODE_S:.0f} s of sensing "
                     f"obstacle {int(st[1])}: stuck near ({x[0]:.2f}, {x[1]:.2f}) m"
                 )
-            g1 = self.global_at(t1)
+            delayed = self.global_reference.shifted(st[2])
+            if mode == MERGING and max(abs(e) for e in x[0:15]) < 1e-9:
+                # Merged: the delayed global trajectory from here on, with no jump.
+                playing = self._playing_until(t, t0)
+                self._model = delayed.from_time(t0)
+                self._play([*playing, self._model.to_drake()])
+                x[0:15] = [0.0] * 15
+                return RESUMED
             if mode == MERGING:
-                # Onto the shifted global trajectory: the chain's error from it decays by the
-                # filter's own dynamics, stepped exactly (a carrot leading the trajectory by
-                # the filter's inverse would do the same in continuous time).
-                g0 = self.global_at(t - st[2])
-                shifted = self.global_at(t1 - st[2])
-                e = self.filter.free_step([a - b for a, b in zip(x[0:15], g0, strict=True)])
-                chain = [a + b for a, b in zip(shifted, e, strict=True)]
-                if max(abs(v) for v in e) < 1e-7:
-                    mode, chain = RESUMED, shifted
+                # Onto the delayed global trajectory: the chain's error from it decays by the
+                # filter's own dynamics (a carrot leading the trajectory by the filter's
+                # inverse would do the same).
+                coeffs, end = self.filter.segment(x[0:15])
+                coeffs = _add_padded(coeffs, delayed.local(t0))
             else:
-                chain = self.filter.step(x[0:15], carrot)
-            ref1 = chain
-            x[0:15], x[15:18] = chain, carrot
-            x[22 : 22 + n] = armed
-            st[0] = mode
-            state.get_mutable_vector(self._int).SetFromVector(x)
-            state.get_mutable_vector(self._status).SetFromVector(st)
-            state.get_mutable_vector(self._corr).SetFromVector(
-                [a - b for a, b in zip(ref1, g1, strict=True)]
-            )
+                v = (0.0, 0.0, 0.0)
+                if mode == AVOIDING:
+                    known = [self.obstacles[k] for k in self.in_corridor]
+                    v = apf_velocity(carrot, target, known, self.episode, cfg)
+                coeffs, end = self.filter.segment(x[0:15], carrot, v)
+                x[15:18] = [carrot[i] + L * v[i] for i in range(3)]
+            x[0:15], x[22] = end.tolist(), t0 + L
+            segment = BezierCurve(t0, t0 + L, coeffs @ self._bernstein(coeffs.shape[1]))
+            self._play([*self._playing_until(t, t0), segment])
+            return mode
+
+        def _playing_until(self, t, t0):
+            """The source's pieces playing from now (t) to t0, unchanged."""
+            if self._model is None:  # streaming: the last segment, which ends at t0
+                return self._pieces[-1:]
+            cut = self._model.window(t, t0).to_drake()
+            self._model = None
+            return [cut]
+
+        def _bernstein(self, n):
+            """W with (power coefficients in local time) @ W = Bezier control points over one
+            period: b_i = sum_{m <= i} binom(i, m) / binom(n - 1, m) L^m a_m."""
+            W = self._bernstein_cache.get(n)
+            if W is None:
+                W = np.zeros((n, n))
+                for m in range(n):
+                    for i in range(m, n):
+                        W[m, i] = math.comb(i, m) / math.comb(n - 1, m) * self.period**m
+                self._bernstein_cache[n] = W
+            return W
 
         def _in_sight(self, xy, i):
             c = self.obstacles[i]
@@ -427,13 +487,14 @@ def _make_systems():
             return segment_is_free(self.field.grid, xy, end)
 
         def _start(self, x, st, armed, i, chain, t):
-            """A new episode for obstacle i sensed with the reference at `chain`."""
+            """A new episode for obstacle i sensed at t, the chain starting at `chain`."""
             n = len(self.obstacles)
             armed[i] = 0.0
             t_glob = t - st[2]
             k = int(np.searchsorted(self.corner_t, t_glob + 1e-6))
             k = min(k, len(self.corner_t) - 1)
-            target = self.global_at(float(self.corner_t[k]))[0:3]  # where the trajectory is
+            # Where the global trajectory is at that corner (at rest: ERRATA 7).
+            target = self._global_pp.value(float(self.corner_t[k]))[0:3, 0].tolist()
             p = chain[0:3]
             # The corridor runs toward the target corner (the velocity turns at corners).
             h = math.hypot(target[0] - p[0], target[1] - p[1])
@@ -457,13 +518,13 @@ def _make_systems():
     return RangeSensor, Replanner
 
 
-def RangeSensor(obstacles, rate_hz):  # noqa: N802
+def RangeSensor(obstacles):  # noqa: N802
     """Factory for the Drake system (pydrake imported lazily: the math above needs none)."""
-    return _make_systems()[0](obstacles, rate_hz)
+    return _make_systems()[0](obstacles)
 
 
-def Replanner(plan, obstacles, cfg, period):  # noqa: N802
-    return _make_systems()[1](plan, obstacles, cfg, period)
+def Replanner(plan, obstacles, cfg, source, period, tick):  # noqa: N802
+    return _make_systems()[1](plan, obstacles, cfg, source, period, tick)
 
 
 def cylinders(mission, terrain):

@@ -24,6 +24,7 @@ lambda = P x + eta at every way-point. The work is linear in the number of way-p
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -258,6 +259,109 @@ def to_piecewise_polynomial(traj: MinSnapTrajectory):
     return PiecewisePolynomial(polys, list(map(float, traj.knots)))
 
 
+_SAME_S = 1e-9  # s: breaks closer than this are one (rounding of tick times)
+
+
+@dataclass(frozen=True)
+class PiecewiseReference:
+    """The reference the controller tracks, 15 rows (position, velocity, acceleration, jerk,
+    snap; m, s, map frame), as one polynomial per interval in local time:
+    coeffs[k, r, m] is the coefficient of (t - breaks[k])^m in row r."""
+
+    breaks: np.ndarray  # (K + 1,) s, increasing
+    coeffs: np.ndarray  # (K, 15, n)
+
+    @classmethod
+    def from_trajectory(cls, traj: MinSnapTrajectory):
+        c = traj.taylor_coefficients()  # (K, n, 3), position
+        K, n, _ = c.shape
+        out = np.zeros((K, 15, n))
+        for d in range(5):
+            for m in range(n - d):
+                f = math.factorial(m + d) / math.factorial(m)
+                out[:, 3 * d : 3 * d + 3, m] = c[:, m + d, :] * f
+        return cls(np.asarray(traj.knots, float).copy(), out)
+
+    def shifted(self, s):
+        """The same reference s seconds later."""
+        return PiecewiseReference(self.breaks + s, self.coeffs)
+
+    def values(self, t):
+        """The 15 values at t, held beyond the ends (as Drake's PiecewisePolynomial does)."""
+        k, tau = self._locate(t)
+        return self.coeffs[k] @ tau ** np.arange(self.coeffs.shape[2])
+
+    def local(self, t):
+        """The interval's polynomials at t re-expanded about t: (15, n) in (time - t)."""
+        k, tau = self._locate(t)
+        return _taylor_shift(self.coeffs[k], tau)
+
+    def _locate(self, t, ahead=0.0):
+        """(interval, local time) at t, the interval chosen at t + ahead."""
+        t = min(max(float(t), self.breaks[0]), self.breaks[-1])
+        k = np.searchsorted(self.breaks, t + ahead, side="right") - 1
+        k = int(np.clip(k, 0, len(self.coeffs) - 1))
+        return k, t - self.breaks[k]
+
+    def from_time(self, t):
+        """This reference from t on: its interval at t re-expanded about t, then the rest
+        (held at its final values if it has ended)."""
+        if t >= self.breaks[-1] - _SAME_S:
+            return PiecewiseReference(np.array([t, t + 1.0]), self._held()[None])
+        # A break within _SAME_S after t counts as t's: no sliver of an interval is left.
+        j, tau0 = self._locate(t, ahead=_SAME_S)
+        coeffs = np.concatenate([_taylor_shift(self.coeffs[j], tau0)[None], self.coeffs[j + 1 :]])
+        return PiecewiseReference(np.concatenate([[t], self.breaks[j + 1 :]]), coeffs)
+
+    def window(self, since, until):
+        """The intervals playing from `since` to `until`, the last cut at `until`: each kept
+        with its start and polynomial, so its values are this one's to the bit."""
+        first, _ = self._locate(since)
+        last = int(np.searchsorted(self.breaks, until - _SAME_S, side="right"))
+        breaks = [*self.breaks[first:last], until]
+        coeffs = [*self.coeffs[first : min(last, len(self.coeffs))]]
+        if last > len(self.coeffs):  # ended before `until`: held up to it
+            coeffs.append(self._held())
+        return PiecewiseReference(np.array(breaks), np.array(coeffs))
+
+    def _held(self):
+        """One interval's coefficients holding the final values."""
+        held = np.zeros_like(self.coeffs[0])
+        held[:, 0] = self.values(self.breaks[-1])
+        return held
+
+    def to_drake(self):
+        """As Drake's PiecewisePolynomial (15x1); each row without its zero top terms."""
+        from pydrake.polynomial import Polynomial
+        from pydrake.trajectories import PiecewisePolynomial
+
+        n = self.coeffs.shape[2]
+        # Each row's length up to its last nonzero coefficient (at least one).
+        lengths = np.maximum(n - np.argmax(self.coeffs[:, :, ::-1] != 0.0, axis=2), 1)
+        lengths[~np.any(self.coeffs != 0.0, axis=2)] = 1
+        polys = [
+            np.array([[Polynomial(c[r, :m])] for r, m in enumerate(ms)], dtype=object)
+            for c, ms in zip(self.coeffs, lengths.tolist(), strict=True)
+        ]
+        return PiecewisePolynomial(polys, list(map(float, self.breaks)))
+
+
+def _taylor_shift(c, tau0):
+    """Coefficients (rows, n) of the same polynomials re-expanded about tau0:
+    c'_m = sum_{j >= m} binom(j, m) tau0^(j - m) c_j."""
+    if tau0 == 0.0:
+        return c
+    n = c.shape[1]
+    j = np.arange(n)
+    T = _binomials(n) * np.where(j[:, None] >= j, float(tau0) ** np.abs(j[:, None] - j), 0.0)
+    return c @ T
+
+
+def _binomials(n):
+    """B[j, m] = binom(j, m)."""
+    return np.array([[math.comb(j, m) for m in range(n)] for j in range(n)], float)
+
+
 def corridor_deviation(positions_xy, path_vertices_xy):
     """Largest horizontal distance of the trajectory samples from the coverage polyline, m."""
     p = np.asarray(positions_xy, float)[:, :2]
@@ -271,18 +375,18 @@ def corridor_deviation(positions_xy, path_vertices_xy):
     return float(best.max()), best
 
 
-def make_reference_source(traj: MinSnapTrajectory):
-    """Drake's C++ TrajectorySource over the exact polynomials.
+def make_reference_source(reference):
+    """Drake's C++ TrajectorySource over the exact polynomials of `reference` (a
+    PiecewiseReference, or a MinSnapTrajectory to take one from).
 
-    Output port `y` (15): reference position (m), velocity (m/s), acceleration (m/s^2),
-    jerk (m/s^3) and snap (m/s^4), map frame, at the context's time. Past the last
-    way-point the last interval's polynomial continues (the flight ends there)."""
+    Output port `y0` (15): reference position (m), velocity (m/s), acceleration (m/s^2),
+    jerk (m/s^3) and snap (m/s^4), map frame, at the context's time; held at its last values
+    past the last way-point (the flight ends there). One 15-row polynomial per interval:
+    cheaper to evaluate than a trajectory and its four derivative trajectories."""
     from pydrake.systems.primitives import TrajectorySource
 
-    src = TrajectorySource(
-        to_piecewise_polynomial(traj),
-        output_derivative_order=4,
-        zero_derivatives_beyond_limits=False,
-    )
+    if isinstance(reference, MinSnapTrajectory):
+        reference = PiecewiseReference.from_trajectory(reference)
+    src = TrajectorySource(reference.to_drake())
     src.set_name("reference")
     return src

@@ -7,7 +7,6 @@ import shutil
 import signal
 import subprocess
 import sys
-import time
 
 import numpy as np
 import pytest
@@ -163,10 +162,15 @@ def test_sigint_from_the_shell_leaves_no_output(tmp_path):
         stderr=subprocess.PIPE,
         text=True,
     )
-    time.sleep(6.0)  # into the simulation
+    seen = ""
+    while "RTF" not in seen:  # into the simulation: its progress bar is showing
+        c = proc.stderr.read(1)
+        assert c, f"the flight ended before it was interrupted: {seen}"
+        seen += c
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=60)
-    assert proc.returncode == 130
+    err = seen + err
+    assert proc.returncode == 130, err
     assert "Traceback" not in err and "interrupted" in err
     assert not out.exists() and list(tmp_path.iterdir()) == []
 
