@@ -170,21 +170,20 @@ def bench_attitude_sweep(n=50):
 
 
 def bench_replanner():
-    """Python time of one re-planner update, per mode, over the three-cylinder flight."""
+    """The three-cylinder flight's real-time factor beside the same field without obstacles,
+    and the Python time of the re-planner's updates (one per range sample, 50 Hz) by kind."""
     import shutil
     import tempfile
-
-    from pydrake.common import RandomGenerator
-    from pydrake.systems.analysis import ResetIntegratorFromFlags, Simulator
 
     from drake_gnc import replanner as rp
     from drake_gnc.config import load_mission
     from drake_gnc.diagram import build_closed_loop, simulate
     from drake_gnc.planning import plan_mission
 
+    mission = ROOT / "maps" / "flat_rectangle" / "mission.yaml"
     with tempfile.TemporaryDirectory() as tmp:
         d = Path(tmp) / "sc"
-        shutil.copytree(ROOT / "maps" / "flat_rectangle", d)
+        shutil.copytree(mission.parent, d)
         (d / "mission.yaml").write_text(
             (d / "mission.yaml").read_text()
             + "obstacles:\n"
@@ -193,37 +192,52 @@ def bench_replanner():
             + "  - {x: 17.0, y: 6.25, radius: 0.2, height: 1.0}\n"
         )
         plan = plan_mission(load_mission(d / "mission.yaml"))
-    loop = build_closed_loop(plan)
-    log, wall = simulate(loop, seed=0, field=plan.field)
-    T = log["t"][-1]
-    print("\nRe-planner, flat_rectangle with three cylinders")
-    print(f"flight RTF {T / wall:.1f} ({T:.1f} s simulated in {wall:.2f} s)")
-    # One update's Python time in each mode: rerun to a time in that mode, then call the
-    # update on that same state many times (Drake's event dispatch, ~10 us, not included).
-    modes = log["replanner_mode"]
-    names = {rp.IDLE: "idle", rp.AVOIDING: "avoiding", rp.RESUMED: "resumed", rp.MERGING: "merging"}
-    for mode, name in names.items():
-        idx = np.flatnonzero(modes == mode)
-        if not len(idx):
-            continue
-        t_mode = float(log["t"][idx[len(idx) // 2]])
-        sim = Simulator(loop.diagram)
-        ctx = sim.get_mutable_context()
-        loop.diagram.SetRandomContext(ctx, RandomGenerator(0))
-        pctx = loop.plant.GetMyMutableContextFromRoot(ctx)
-        loop.plant.SetPositions(pctx, np.r_[1.0, 0, 0, 0, loop.x0])
-        ResetIntegratorFromFlags(sim, "runge_kutta2", loop.period)
-        sim.get_mutable_integrator().set_fixed_step_mode(True)
-        sim.Initialize()
-        sim.AdvanceTo(t_mode)
-        rctx = loop.replanner.GetMyContextFromRoot(ctx)
-        out = loop.replanner.AllocateDiscreteVariables()
-        n = 2000
-        t0 = time.perf_counter()
-        for _ in range(n):
-            loop.replanner._tick(rctx, out)
-        us = (time.perf_counter() - t0) / n * 1e6
-        print(f"{name:>10} (t = {t_mode:6.1f} s): one update {us:6.1f} us")
+    updates = []  # (mode before, mode after, seconds)
+
+    class TimedPlanner(rp._make_planner()):
+        def _update(self, context, state):
+            before = int(context.get_discrete_state(self._status).GetAtIndex(0))
+            t0 = time.perf_counter()
+            super()._update(context, state)
+            dt = time.perf_counter() - t0
+            updates.append((before, int(state.get_vector(self._status).GetAtIndex(0)), dt))
+
+    make_planner = rp._make_planner
+    rp._make_planner = lambda: TimedPlanner
+    try:
+        loop = build_closed_loop(plan)
+    finally:
+        rp._make_planner = make_planner
+    bare = build_closed_loop(plan_mission(load_mission(mission)))
+    print("\nRe-planner, flat_rectangle with three cylinders (best of 2, runs alternated)")
+    print(f"{'flight':>28} {'simulated s':>12} {'wall s':>8} {'RTF':>6}")
+    best = {}
+    for _ in range(2):
+        for name, lp, field in (
+            ("no obstacles", bare, None),
+            ("three cylinders", loop, plan.field),
+        ):
+            updates.clear()
+            log, wall = simulate(lp, seed=0, field=field)
+            if wall < best.get(name, (np.inf,))[0]:
+                best[name] = (wall, log["t"][-1], list(updates))
+    for name, (wall, T, _) in best.items():
+        print(f"{name:>28} {T:>12.1f} {wall:>8.2f} {T / wall:>6.1f}")
+    ups = best["three cylinders"][2]
+    kinds = {
+        "watching (idle, resumed)": lambda b, a: b in (rp.IDLE, rp.RESUMED) and a == b,
+        "episode start": lambda b, a: b != rp.AVOIDING and a == rp.AVOIDING,
+        "avoiding": lambda b, a: b == a == rp.AVOIDING,
+        "merging": lambda b, a: b == rp.MERGING and a == rp.MERGING,
+        "merge starts": lambda b, a: b == rp.AVOIDING and a == rp.MERGING,
+        "hand-back": lambda b, a: b == rp.MERGING and a == rp.RESUMED,
+    }
+    print(f"{'update':>28} {'count':>6} {'median us':>10} {'99 % us':>8} {'max us':>8}")
+    for name, match in kinds.items():
+        us = np.array([dt for b, a, dt in ups if match(b, a)]) * 1e6
+        if len(us):
+            q50, q99 = np.percentile(us, [50, 99])
+            print(f"{name:>28} {len(us):>6} {q50:>10.1f} {q99:>8.1f} {us.max():>8.1f}")
 
 
 if __name__ == "__main__":

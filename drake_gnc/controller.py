@@ -358,29 +358,29 @@ def _make_system():
         Inputs: `imu` (9): measured b_1, b_2 (body frame, unitless) and gyro (rad/s, body);
         `position_velocity` (6): measured position (m) and velocity (m/s), map frame;
         `reference` (15): position, velocity, acceleration, jerk, snap (m, s), map frame.
-        No input carries the attitude. Outputs (held between ticks, C++ state ports):
-        `command` (4): thrust f (N) and torque tau (N m, body frame); `pointing` (6):
-        commanded pointing direction b2d and thrust direction b3d (unit, map frame);
-        `filter` (8): the attitude filter's rate estimate (rad/s, body), quaternion
-        (w, x, y, z) and a started flag (TRIAD on the first sample), constant when off.
+        No input carries the attitude. Output `state` (18, held between ticks, a C++ state
+        port): thrust f (N) and torque tau (N m, body frame); commanded pointing direction
+        b2d and thrust direction b3d (unit, map frame); the attitude filter's rate estimate
+        (rad/s, body), quaternion (w, x, y, z) and a started flag (TRIAD on the first
+        sample), constant when off. One state vector: one read and one write per tick.
         Period: 1 / sensors.rate_hz."""
 
         def __init__(self, gains: Gains, period, use_filter, k_p, k_rate):
             super().__init__()
-            self.set_name("controller")
+            self.set_name("control_law")
             self.gains, self.period = gains, period
             self.use_filter, self.k_p, self.k_rate = use_filter, k_p, k_rate
             self._imu = self.DeclareVectorInputPort("imu", 9)
             self._pv = self.DeclareVectorInputPort("position_velocity", 6)
             self._ref = self.DeclareVectorInputPort("reference", 15)
-            self._cmd = self.DeclareDiscreteState([gains.mass * gains.gravity, 0.0, 0.0, 0.0])
-            self._pnt = self.DeclareDiscreteState([0.0, 1.0, 0.0, 0.0, 0.0, 1.0])
-            self._flt = self.DeclareDiscreteState([0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0])
+            hover = [gains.mass * gains.gravity, 0.0, 0.0, 0.0]
+            level = [0.0, 1.0, 0.0, 0.0, 0.0, 1.0]
+            self._x = self.DeclareDiscreteState(
+                hover + level + [0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0]
+            )
             self.DeclarePeriodicDiscreteUpdateEvent(period, 0.0, self._update)
             # State output ports are evaluated in C++: no Python on the plant's hot path.
-            self.DeclareStateOutputPort("command", self._cmd)
-            self.DeclareStateOutputPort("pointing", self._pnt)
-            self.DeclareStateOutputPort("filter", self._flt)
+            self.DeclareStateOutputPort("state", self._x)
 
         def _update(self, context, state):
             # Python floats: arithmetic on numpy scalars is several times slower.
@@ -388,11 +388,11 @@ def _make_system():
             pv = self._pv.Eval(context).tolist()
             ref = self._ref.Eval(context).tolist()
             bm1, bm2, om = (m[0], m[1], m[2]), (m[3], m[4], m[5]), (m[6], m[7], m[8])
+            x = context.get_discrete_state(self._x).get_value().tolist()
+            flt = x[10:18]
             if self.use_filter:
-                old = context.get_discrete_state(self._flt).get_value().tolist()
-                tau = context.get_discrete_state(self._cmd).get_value().tolist()
-                if old[7] == 0.0:
-                    old[3:7] = attitude_from_vectors(self.gains, bm1, bm2)
+                if flt[7] == 0.0:
+                    flt[3:7] = attitude_from_vectors(self.gains, bm1, bm2)
                 q, W, bm1, bm2 = mahony_step(
                     self.gains,
                     # Start-up: a vector gain decaying from 10 k_p over the first second
@@ -401,24 +401,43 @@ def _make_system():
                     self.k_p * (1.0 + 9.0 * math.exp(-context.get_time() / _STARTUP_S)),
                     self.k_rate,
                     self.period,
-                    (old[3], old[4], old[5], old[6]),
-                    (old[0], old[1], old[2]),
+                    (flt[3], flt[4], flt[5], flt[6]),
+                    (flt[0], flt[1], flt[2]),
                     bm1,
                     bm2,
                     om,
-                    (tau[1], tau[2], tau[3]),
+                    (x[1], x[2], x[3]),
                 )
                 om = W
-                state.get_mutable_vector(self._flt).SetFromVector((*W, *q, 1.0))
+                flt = (*W, *q, 1.0)
             f, tau, b2d, b3d = control_law(
                 self.gains, bm1, bm2, om, (pv[0], pv[1], pv[2]), (pv[3], pv[4], pv[5]), ref
             )
-            state.get_mutable_vector(self._cmd).SetFromVector((f, *tau))
-            state.get_mutable_vector(self._pnt).SetFromVector((*b2d, *b3d))
+            state.get_mutable_vector(self._x).SetFromVector((f, *tau, *b2d, *b3d, *flt))
 
     return GeometricController
 
 
 def GeometricController(gains, period, use_filter, k_p, k_rate):  # noqa: N802
-    """Factory for the Drake system (pydrake imported lazily: the math above needs none)."""
-    return _make_system()(gains, period, use_filter, k_p, k_rate)
+    """The controller as a Drake Diagram (pydrake imported lazily: the math above needs none).
+
+    Inputs as the law's (see `_make_system`): `imu` (9), `position_velocity` (6),
+    `reference` (15). Outputs, C++ slices of the law's held state: `command` (4): thrust f
+    (N) and torque tau (N m, body frame); `pointing` (6): commanded pointing direction b2d
+    and thrust direction b3d (unit, map frame); `filter` (8): the attitude filter's rate
+    estimate (rad/s, body), quaternion (w, x, y, z) and started flag."""
+    from pydrake.systems.framework import DiagramBuilder
+    from pydrake.systems.primitives import Demultiplexer
+
+    b = DiagramBuilder()
+    law = b.AddSystem(_make_system()(gains, period, use_filter, k_p, k_rate))
+    split = b.AddSystem(Demultiplexer([4, 6, 8]))
+    split.set_name("outputs")
+    b.Connect(law.GetOutputPort("state"), split.get_input_port())
+    for name in ("imu", "position_velocity", "reference"):
+        b.ExportInput(law.GetInputPort(name), name)
+    for i, name in enumerate(("command", "pointing", "filter")):
+        b.ExportOutput(split.get_output_port(i), name)
+    diagram = b.Build()
+    diagram.set_name("controller")
+    return diagram

@@ -1,8 +1,11 @@
 """The closed loop as one Drake diagram (stages 4-7), and its simulation.
 
-reference (C++ TrajectorySource) -> [replanner] -> controller (Python, 500 Hz, ZOH)
+reference (C++ TrajectorySource) -> [replanner: global + correction (C++ Adder and
+TrajectorySource), the correction planned at 50 Hz] -> controller (Python, 500 Hz, ZOH)
 -> mixer (C++ MatrixGain) -> propellers (C++) -> plant (C++ MultibodyPlant) -> IMU (Python,
 noise from a C++ RandomSource) and position/velocity sensor (C++ MatrixGain) -> controller.
+Every periodic event falls on the controller's instants, so the simulator takes no extra
+steps.
 
 Integrator: fixed-step second-order Runge-Kutta at the controller's period (2 ms). The input is
 held between controller samples, so the step cannot usefully exceed it; at that step RK2's
@@ -56,6 +59,13 @@ class ClosedLoop:
     replanner: object = None
 
 
+def _logger(b, name, port, period):
+    log = b.AddSystem(VectorLogSink(port.size(), period))
+    log.set_name(f"log_{name}")
+    b.Connect(port, log.get_input_port())
+    return log
+
+
 def fallback_heading(plan):
     """ERRATA 14: the horizontal direction across the main lines (the pointing direction's
     stand-in where it is parallel to b3d)."""
@@ -106,32 +116,30 @@ def build_closed_loop(plan, use_filter=None, trajectory=None):
     tracked = ref.get_output_port()
     replanner = None
     if mission.obstacles:
-        # Re-planner: it re-plans the source's trajectory while it avoids an obstacle, so
-        # the controller reads the reference from C++ throughout.
+        # The re-planner between the reference and the controller: global + its correction.
         obstacles = cylinders(mission, plan.field.terrain)
         # Updates a whole number of control ticks apart, on the controller's instants.
         every = max(1, round(sens.rate_hz / mission.replanner.range_rate_hz)) * period
         ranges = b.AddSystem(RangeSensor(obstacles))
         b.Connect(plant.get_state_output_port(), ranges.GetInputPort("plant_state"))
-        replanner = b.AddSystem(Replanner(plan, obstacles, mission.replanner, ref, every, period))
-        b.Connect(ref.get_output_port(), replanner.GetInputPort("reference"))
-        b.Connect(ranges.GetOutputPort("ranges"), replanner.GetInputPort("ranges"))
+        rp_diagram, replanner = Replanner(plan, obstacles, mission.replanner, every, period)
+        b.AddSystem(rp_diagram)
+        b.Connect(ref.get_output_port(), rp_diagram.GetInputPort("global_reference"))
+        b.Connect(ranges.GetOutputPort("ranges"), rp_diagram.GetInputPort("ranges"))
+        tracked = rp_diagram.GetOutputPort("reference")
     b.Connect(tracked, controller.GetInputPort("reference"))
     b.Connect(controller.GetOutputPort("command"), mixer.get_input_port())
     loggers = {}
-    extra = [("replanner", replanner.GetOutputPort("status"))] if replanner else []
     for name, port in (
-        *extra,
         ("state", plant.get_state_output_port()),
         ("reference", tracked),
         ("command", controller.GetOutputPort("command")),
         ("pointing", controller.GetOutputPort("pointing")),
         ("imu", imu.get_output_port()),
     ):
-        log = b.AddSystem(VectorLogSink(port.size(), period))
-        log.set_name(f"log_{name}")
-        b.Connect(port, log.get_input_port())
-        loggers[name] = log
+        loggers[name] = _logger(b, name, port, period)
+    if replanner is not None:  # its status changes only at its updates: logged at their rate
+        loggers["replanner"] = _logger(b, "replanner", rp_diagram.GetOutputPort("status"), every)
     diagram = b.Build()
     diagram.set_name("vineyard_flight")
     return ClosedLoop(
@@ -158,15 +166,19 @@ def simulate(
     progress=None,
     divergence_m=2.0,
     field=None,
+    caching=True,
 ):
     """Simulate from rest at the first way-point, attitude I (Eq. 45) unless given; returns
     (log dict, wall time s). The simulation advances in 1 s chunks and stops with FlightError
     on NaN, divergence (position error over `divergence_m`), a thrust command beyond the
     airframe's limit, or, when `field` (terrain.Field) is given, a crash: the vehicle over an
-    occupied cell (a vine row or outside the field) or below the ground."""
+    occupied cell (a vine row or outside the field) or below the ground. `caching=False`
+    runs with Drake's cache disabled: slower, and by Drake's rule the same numbers."""
     diagram = loop.diagram
     sim = Simulator(diagram)
     ctx = sim.get_mutable_context()
+    if not caching:
+        ctx.DisableCaching()
     diagram.SetRandomContext(ctx, RandomGenerator(int(seed)))
     pctx = loop.plant.GetMyMutableContextFromRoot(ctx)
     q = np.zeros(7)
@@ -187,7 +199,7 @@ def simulate(
             sim.AdvanceTo(t)
             k0 = _check_flight(loop, ctx, k0, divergence_m, field)
             if loop.replanner is not None:
-                status = loop.loggers["replanner"].FindLog(ctx).data()[:, -1]
+                status = loop.replanner.status(ctx)
                 if int(status[0]) == BLOCKED:
                     raise FlightError(f"mission not completed: {loop.replanner.blocked_reason}")
                 if t_final is None:  # the detours' delay lengthens the flight
@@ -277,7 +289,12 @@ def collect_log(loop: ClosedLoop, ctx):
         }
     )
     if "replanner" in logs:
-        st = logs["replanner"].data().T[:n]
+        # A sample at time t logs the status before that instant's update: the one set at
+        # the last update before t, which the status log holds at its first sample >= t
+        # (and the context, after its last sample).
+        rlog = logs["replanner"]
+        st = np.vstack([rlog.data().T, loop.replanner.status(ctx)])
+        st = st[np.searchsorted(rlog.sample_times(), t - 1e-9)]
         out["replanner_active"] = np.isin(st[:, 0], (AVOIDING, MERGING))
         out["replanner_mode"] = st[:, 0].astype(int)
         out["replanner_obstacle"] = st[:, 1].astype(int)

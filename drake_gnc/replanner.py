@@ -16,20 +16,27 @@ How the particle of the paper becomes a reference the quadrotor can fly:
   low enough nor with room beside it blocks the corridor: the reference stops and the flight
   ends with a report;
 - at the target the chain merges onto the global trajectory, shifted in time by the detour's
-  delay: its error from it decays by the filter's own dynamics, and once they agree to 1e-7
+  delay: its error from it decays by the filter's own dynamics, and once they agree to 1e-9
   in every derivative the reference hands back to it: no jump.
 
-The math is in plain functions (`cylinder_distance`, `apf_velocity`, `ChainFilter`); the Drake
-system is `Replanner`, with the ideal range sensor `RangeSensor` in front of it.
+The reference is planned 20 ms at a time and played by a C++ TrajectorySource, so the
+controller never waits on Python for it (see `Planner`).
+
+The math is in plain functions (`cylinder_distance`, `apf_velocity`, `ChainFilter`,
+`bernstein_matrix`); the Drake system is `Replanner` (a diagram around `Planner`), with the
+ideal range sensor `RangeSensor` in front of it.
 """
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
 import numpy as np
 from scipy.linalg import expm
+
+from drake_gnc.riccati import PiecewiseReference, combine
 
 IDLE, AVOIDING, RESUMED, BLOCKED, MERGING = 0, 1, 2, 3, 4
 _TANGENT = 2.0  # weight of the tangent in a "beside" episode's repulsion
@@ -177,7 +184,7 @@ class ChainFilter:
                 break
         else:
             raise ValueError(f"chain filter: w = {w:.3g} rad/s too fast for {length} s segments")
-        self._R, self._end = R, end
+        self._R, self._end, self._n = R.reshape(5 * n, 7), end, n
 
     def carrot_for(self, x):
         """Where the carrot starts for the chain at state x: p + (5/w) v, the place of a
@@ -190,10 +197,8 @@ class ChainFilter:
         """The chain over one segment from state x, the carrot moving from `carrot` at
         `velocity` (both zero: the free response, how an error decays). Returns the 15
         rows' coefficients in local time (15, n) and the state at the segment's end (15)."""
-        Z = np.empty((7, 3))
-        Z[:5] = np.reshape(x, (5, 3))
-        Z[5], Z[6] = carrot, velocity
-        coeffs = np.einsum("dmk,ka->dam", self._R, Z).reshape(15, -1)
+        Z = np.array([*np.reshape(x, (5, 3)), carrot, velocity])
+        coeffs = (self._R @ Z).reshape(5, self._n, 3).transpose(0, 2, 1).reshape(15, self._n)
         return coeffs, (self._end @ Z).reshape(15)
 
 
@@ -258,70 +263,52 @@ def run_particle(start, target, obstacles, episode, cfg, dt=0.002, t_max=60.0):
     return np.array(path)
 
 
-def _add_padded(a, b):
-    """a + b for coefficient arrays (rows, n) of different widths n."""
-    out = np.zeros((a.shape[0], max(a.shape[1], b.shape[1])))
-    out[:, : a.shape[1]] += a
-    out[:, : b.shape[1]] += b
-    return out
+@functools.lru_cache(maxsize=8)
+def bernstein_matrix(n, length):
+    """W such that (coefficients of a degree n - 1 polynomial in local time, over `length`)
+    @ W = its Bezier control points: b_i = sum_{m <= i} binom(i, m) / binom(n - 1, m) L^m a_m."""
+    W = np.zeros((n, n))
+    for m in range(n):
+        for i in range(m, n):
+            W[m, i] = math.comb(i, m) / math.comb(n - 1, m) * length**m
+    return W
 
 
-def _make_systems():
+def _make_planner():
     from pydrake.systems.framework import LeafSystem
     from pydrake.trajectories import BezierCurve, CompositeTrajectory
 
     from drake_gnc.coverage import segment_is_free
-    from drake_gnc.riccati import PiecewiseReference
 
-    class RangeSensor(LeafSystem):
-        """Ideal ranges to the obstacles (the paper's assumption).
+    class Planner(LeafSystem):
+        """The re-planner's Python half (Sec. 2.3.3): it plans the correction that the
+        re-planner's own C++ TrajectorySource plays (see `Replanner`).
 
-        Input `plant_state` (13, as the plant's). Output `ranges` (N): distance from the
-        vehicle's centre to each obstacle's surface (m), now: the reader samples it (the
-        re-planner, at its rate). A noisy range sensor can replace it."""
-
-        def __init__(self, obstacles):
-            super().__init__()
-            self.set_name("range_sensor")
-            self.obstacles = list(obstacles)
-            self._state = self.DeclareVectorInputPort("plant_state", 13)
-            self.DeclareVectorOutputPort("ranges", len(self.obstacles), self._ranges)
-
-        def _ranges(self, context, out):
-            s = self._state.Eval(context).tolist()
-            p = (s[4], s[5], s[6])
-            out.SetFromVector([cylinder_distance(p, c)[0] for c in self.obstacles])
-
-    class Replanner(LeafSystem):
-        """Improved-APF re-planner (Sec. 2.3.3): it re-plans the reference source's trajectory.
-
-        Inputs: `reference` (15): the reference source's output, position, velocity,
-        acceleration, jerk, snap (m, s, map frame), the reference the controller tracks;
-        `ranges` (N): sensed distances to the obstacles' surfaces (m). Output `status` (5,
-        held, a C++ state port): mode (0 idle, 1 avoiding, 2 resumed with a time shift,
+        Inputs: `ranges` (N): sensed distances to the obstacles' surfaces (m); `reference`
+        (15): the reference the controller tracks (the re-planner's output). Output `status`
+        (5, held, a C++ state port): mode (0 idle, 1 avoiding, 2 resumed with a time shift,
         3 blocked, 4 merging back onto the shifted global trajectory), index of the obstacle
         of the last episode (-1 none), the time shift (s), the episode count, the episode's
         start time (s).
 
         It samples the ranges and updates every `period`, a whole number of control ticks
         (on their instants: no extra simulator steps). Until an obstacle is sensed the
-        source plays the global trajectory untouched. During an episode each update plans
-        the next segment of the detour (the carrot moved by the field, the chain filter's
-        exact response, as a Bezier curve) and hands the source the segment playing now and
-        that one (`TrajectorySource.UpdateTrajectory`). A segment starts half a tick after
-        its update, so nothing evaluated up to now changes, and the controller reads the
-        reference from C++ throughout. After a merge the source plays the global trajectory
-        delayed by the detours.
+        correction is zero. During an episode each update plans the next segment of the
+        detour (the carrot moved by the field, the chain filter's exact response), and the
+        correction source gets the segment playing now and the new one, as Bezier curves
+        (`TrajectorySource.UpdateTrajectory`). A segment starts half a tick after its update,
+        so nothing evaluated up to now changes. After a merge the correction is the global
+        trajectory delayed by the detours minus the global trajectory.
 
         The running episode's plan (its mode, escape axis, corridor sides, the obstacles it
-        repels from) and the source's trajectory are kept on the systems, set when an
+        repels from) and the correction's trajectory are kept on the systems, set when an
         episode starts and reset when a simulation starts: one simulation at a time per
         diagram, as `simulate` runs them."""
 
-        def __init__(self, plan, obstacles, cfg, source, period, tick):
+        def __init__(self, plan, obstacles, cfg, correction, period, tick):
             super().__init__()
-            self.set_name("replanner")
-            self.cfg, self.source = cfg, source
+            self.set_name("planner")
+            self.cfg, self.correction = cfg, correction
             self.period, self.tick = period, tick  # s: between updates; the control tick
             self.obstacles = list(obstacles)
             self.field = plan.field
@@ -330,18 +317,20 @@ def _make_systems():
             self.corner_t = w.t[w.corner.astype(bool)]
             self.global_reference = PiecewiseReference.from_trajectory(plan.trajectory)
             self._global_pp = self.global_reference.to_drake()
-            self._pieces, self._traj = [self._global_pp], self._global_pp
-            # What the source plays when it is not streaming a detour (else None).
-            self._model = self.global_reference
+            self._zero = zero_correction(self.global_reference.breaks[-1])
+            self._zero_pp = self._zero.to_drake()
+            self._pieces, self._traj = [self._zero_pp], self._zero_pp
+            # The correction when it is not streaming a detour (else None).
+            self._model = self._zero
+            self._delayed_by = (0.0, self.global_reference)
             alt = plan.mission.altitude_agl_m
             self.ceilings = [c.base + alt + cfg.max_climb_m for c in self.obstacles]
             self.episode = None
             self.in_corridor = []  # obstacles the episode's field repels from
             self.blocked_reason = ""
-            self._bernstein_cache = {}
             n = len(self.obstacles)
-            self._ref = self.DeclareVectorInputPort("reference", 15)
             self._ranges = self.DeclareVectorInputPort("ranges", n)
+            self._ref = self.DeclareVectorInputPort("reference", 15)
             self._status = self.DeclareDiscreteState([IDLE, -1.0, 0.0, 0.0, 0.0])
             # chain state where the next segment starts, or its error from the delayed
             # global trajectory when merging (15), carrot (3), target (3), target's global
@@ -351,21 +340,34 @@ def _make_systems():
             self.DeclarePeriodicDiscreteUpdateEvent(period, 0.0, self._update)
             self.DeclareStateOutputPort("status", self._status)
 
+        def status(self, root_context):
+            """The status (see above) in a simulation's root context."""
+            ctx = self.GetMyContextFromRoot(root_context)
+            return ctx.get_discrete_state(self._status).get_value().copy()
+
         def _initialise(self, context, state):
-            if self._traj is not self._global_pp:
-                self._model = self.global_reference
-                self._play([self._global_pp])
+            if self._traj is not self._zero_pp:
+                self._model = self._zero
+                self._play([self._zero_pp])
             self.episode, self.in_corridor, self.blocked_reason = None, [], ""
 
         def _play(self, pieces):
-            """Make the source play `pieces` (contiguous trajectories) from now on."""
+            """Make the correction source play `pieces` (contiguous trajectories)."""
             self._pieces = pieces
             self._traj = pieces[0] if len(pieces) == 1 else CompositeTrajectory(pieces)
-            self.source.UpdateTrajectory(self._traj)
+            self.correction.UpdateTrajectory(self._traj)
+
+        def _delayed(self, shift):
+            """The global trajectory delayed by `shift` (kept while the shift holds)."""
+            if self._delayed_by[0] != shift:
+                self._delayed_by = (shift, self.global_reference.shifted(shift))
+            return self._delayed_by[1]
 
         def _reference_at(self, t):
-            """The source's 15 numbers at t: its own trajectory's, so the same bits."""
-            return self._traj.value(t)[:, 0].tolist()
+            """The tracked reference's 15 numbers at t: global + correction, as the Adder."""
+            g = self._global_pp.value(t)[:, 0].tolist()
+            c = self._traj.value(t)[:, 0].tolist()
+            return [a + b for a, b in zip(g, c, strict=True)]
 
         def _update(self, context, state):
             st = context.get_discrete_state(self._status).get_value().tolist()
@@ -389,7 +391,7 @@ def _make_systems():
                     armed[i] = 1.0
             hits = [i for i in range(n) if armed[i] and r[i] <= d_det]
             if hits:  # one behind a vine row, in the next corridor, is no threat
-                now = self._ref.Eval(context).tolist()  # what is tracked
+                now = self._ref.Eval(context).tolist()
                 hits = [i for i in hits if self._in_sight(now[0:2], i)]
             if mode == AVOIDING:  # a second obstacle joins the running episode
                 for i in hits:
@@ -406,7 +408,7 @@ def _make_systems():
             return mode
 
         def _next_segment(self, st, x, mode, t):
-            """Hand the source the reference over the next period. Returns the mode."""
+            """Give the correction source the next period. Returns the mode."""
             cfg, L, t0 = self.cfg, self.period, x[22]
             carrot, target = x[15:18], x[18:21]
             if (
@@ -423,7 +425,7 @@ def _make_systems():
                 x[0:15] = [a - b for a, b in zip(x[0:15], g, strict=True)]
             if mode in (AVOIDING, MERGING) and t - st[4] > _MAX_EPISODE_S:
                 if mode == MERGING:  # back to the chain itself
-                    g = self.global_reference.values(t0 - st[2])
+                    g = self._delayed(st[2]).values(t0)
                     x[0:15] = [a + b for a, b in zip(x[0:15], g, strict=True)]
                 mode, carrot = BLOCKED, x[0:3]  # a local minimum the escape did not break
                 self.blocked_reason = (
@@ -431,11 +433,12 @@ def _make_systems():
                     f"{target[1]:.2f}) m within {_MAX_EPISODE_S:.0f} s of sensing "
                     f"obstacle {int(st[1])}: stuck near ({x[0]:.2f}, {x[1]:.2f}) m"
                 )
-            delayed = self.global_reference.shifted(st[2])
+            glob = (-1.0, self.global_reference)
             if mode == MERGING and max(abs(e) for e in x[0:15]) < 1e-9:
-                # Merged: the delayed global trajectory from here on, with no jump.
+                # Merged, with no jump: from here on the delayed global trajectory.
                 playing = self._playing_until(t, t0)
-                self._model = delayed.from_time(t0)
+                end = self._delayed(st[2]).breaks[-1] + 1.0
+                self._model = combine(((1.0, self._delayed(st[2])), glob), t0, end)
                 self._play([*playing, self._model.to_drake()])
                 x[0:15] = [0.0] * 15
                 return RESUMED
@@ -444,7 +447,7 @@ def _make_systems():
                 # filter's own dynamics (a carrot leading the trajectory by the filter's
                 # inverse would do the same).
                 coeffs, end = self.filter.segment(x[0:15])
-                coeffs = _add_padded(coeffs, delayed.local(t0))
+                terms = ((1.0, self._delayed(st[2])), glob)
             else:
                 v = (0.0, 0.0, 0.0)
                 if mode == AVOIDING:
@@ -452,30 +455,26 @@ def _make_systems():
                     v = apf_velocity(carrot, target, known, self.episode, cfg)
                 coeffs, end = self.filter.segment(x[0:15], carrot, v)
                 x[15:18] = [carrot[i] + L * v[i] for i in range(3)]
+                terms = (glob,)
             x[0:15], x[22] = end.tolist(), t0 + L
-            segment = BezierCurve(t0, t0 + L, coeffs @ self._bernstein(coeffs.shape[1]))
-            self._play([*self._playing_until(t, t0), segment])
+            chain = PiecewiseReference(np.array([t0, t0 + L]), coeffs[None])
+            segment = combine(((1.0, chain), *terms), t0, t0 + L)
+            curves = [
+                BezierCurve(a, b, c @ bernstein_matrix(c.shape[1], b - a))
+                for a, b, c in zip(
+                    segment.breaks[:-1], segment.breaks[1:], segment.coeffs, strict=True
+                )
+            ]
+            self._play([*self._playing_until(t, t0), *curves])
             return mode
 
         def _playing_until(self, t, t0):
-            """The source's pieces playing from now (t) to t0, unchanged."""
-            if self._model is None:  # streaming: the last segment, which ends at t0
-                return self._pieces[-1:]
+            """The correction's pieces playing from now (t) to t0, unchanged."""
+            if self._model is None:  # streaming: the last segment's pieces, which end at t0
+                return [c for c in self._pieces if c.end_time() > t]
             cut = self._model.window(t, t0).to_drake()
             self._model = None
             return [cut]
-
-        def _bernstein(self, n):
-            """W with (power coefficients in local time) @ W = Bezier control points over one
-            period: b_i = sum_{m <= i} binom(i, m) / binom(n - 1, m) L^m a_m."""
-            W = self._bernstein_cache.get(n)
-            if W is None:
-                W = np.zeros((n, n))
-                for m in range(n):
-                    for i in range(m, n):
-                        W[m, i] = math.comb(i, m) / math.comb(n - 1, m) * self.period**m
-                self._bernstein_cache[n] = W
-            return W
 
         def _in_sight(self, xy, i):
             c = self.obstacles[i]
@@ -515,16 +514,65 @@ def _make_systems():
             st[1], st[3], st[4] = float(i), st[3] + 1.0, t
             return mode
 
-    return RangeSensor, Replanner
+    return Planner
 
 
 def RangeSensor(obstacles):  # noqa: N802
-    """Factory for the Drake system (pydrake imported lazily: the math above needs none)."""
-    return _make_systems()[0](obstacles)
+    """Ideal ranges to the obstacles (the paper's assumption), computed when read: the
+    re-planner samples them (pydrake imported lazily: the math above needs none).
+
+    Input `plant_state` (13, as the plant's). Output `ranges` (N): distance from the
+    vehicle's centre to each obstacle's surface (m). A noisy range sensor can replace it."""
+    from pydrake.systems.framework import LeafSystem
+
+    class _RangeSensor(LeafSystem):
+        def __init__(self):
+            super().__init__()
+            self.set_name("range_sensor")
+            self._state = self.DeclareVectorInputPort("plant_state", 13)
+            self.DeclareVectorOutputPort("ranges", len(obstacles), self._ranges)
+
+        def _ranges(self, context, out):
+            s = self._state.Eval(context).tolist()
+            p = (s[4], s[5], s[6])
+            out.SetFromVector([cylinder_distance(p, c)[0] for c in obstacles])
+
+    return _RangeSensor()
 
 
-def Replanner(plan, obstacles, cfg, source, period, tick):  # noqa: N802
-    return _make_systems()[1](plan, obstacles, cfg, source, period, tick)
+def Replanner(plan, obstacles, cfg, period, tick):  # noqa: N802
+    """The re-planner, a Drake Diagram between the reference source and the controller.
+
+    Inputs `global_reference` (15): the global trajectory's position, velocity, acceleration,
+    jerk, snap (m, s, map frame); `ranges` (N): distances to the obstacles' surfaces (m).
+    Outputs `reference` (15, same units): the reference the controller tracks, the global
+    one plus a correction (a C++ Adder; the correction a C++ TrajectorySource the planner
+    re-plans, zero while nothing is sensed, so the global reference passes bit for bit);
+    `status` (5): the planner's (see `Planner`). Returns (diagram, planner)."""
+    from pydrake.systems.framework import DiagramBuilder
+    from pydrake.systems.primitives import Adder, TrajectorySource
+
+    b = DiagramBuilder()
+    zero = zero_correction(1.0).to_drake()
+    correction = b.AddSystem(TrajectorySource(zero))
+    correction.set_name("correction")
+    planner = b.AddSystem(_make_planner()(plan, obstacles, cfg, correction, period, tick))
+    add = b.AddSystem(Adder(2, 15))
+    add.set_name("global_plus_correction")
+    b.ExportInput(add.get_input_port(0), "global_reference")
+    b.Connect(correction.get_output_port(), add.get_input_port(1))
+    b.ExportInput(planner.GetInputPort("ranges"), "ranges")
+    b.Connect(add.get_output_port(), planner.GetInputPort("reference"))
+    b.ExportOutput(add.get_output_port(), "reference")
+    b.ExportOutput(planner.GetOutputPort("status"), "status")
+    diagram = b.Build()
+    diagram.set_name("replanner")
+    return diagram, planner
+
+
+def zero_correction(t_end):
+    """No correction, from 0 to t_end s (held at zero after)."""
+    return PiecewiseReference(np.array([0.0, float(t_end)]), np.zeros((1, 15, 1)))
 
 
 def cylinders(mission, terrain):

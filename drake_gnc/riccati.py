@@ -24,6 +24,7 @@ lambda = P x + eta at every way-point. The work is linear in the number of way-p
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -292,16 +293,19 @@ class PiecewiseReference:
         return self.coeffs[k] @ tau ** np.arange(self.coeffs.shape[2])
 
     def local(self, t):
-        """The interval's polynomials at t re-expanded about t: (15, n) in (time - t)."""
-        k, tau = self._locate(t)
+        """The polynomials playing from t on, re-expanded about t: (15, n) in (time - t); at a
+        break, the interval it starts; past the end, the final values held."""
+        if t >= self.breaks[-1] - _SAME_S:
+            return self._held()
+        k, tau = self._locate(t, ahead=_SAME_S)
         return _taylor_shift(self.coeffs[k], tau)
 
     def _locate(self, t, ahead=0.0):
         """(interval, local time) at t, the interval chosen at t + ahead."""
-        t = min(max(float(t), self.breaks[0]), self.breaks[-1])
-        k = np.searchsorted(self.breaks, t + ahead, side="right") - 1
-        k = int(np.clip(k, 0, len(self.coeffs) - 1))
-        return k, t - self.breaks[k]
+        t = min(max(float(t), float(self.breaks[0])), float(self.breaks[-1]))
+        k = int(np.searchsorted(self.breaks, t + ahead, side="right")) - 1
+        k = min(max(k, 0), len(self.coeffs) - 1)
+        return k, t - float(self.breaks[k])
 
     def from_time(self, t):
         """This reference from t on: its interval at t re-expanded about t, then the rest
@@ -346,20 +350,35 @@ class PiecewiseReference:
         return PiecewisePolynomial(polys, list(map(float, self.breaks)))
 
 
+def combine(terms, t_from, t_to):
+    """sum(sign * reference) over [t_from, t_to] for terms ((sign, PiecewiseReference), ...):
+    one interval wherever every term is a single polynomial (each held past its end)."""
+    inner = (t_from + _SAME_S, t_to - _SAME_S)
+    cuts = {float(b) for _, r in terms for b in r.breaks if inner[0] < b < inner[1]}
+    starts = [t_from, *sorted(cuts)]
+    local = [[(sign, r.local(t)) for sign, r in terms] for t in starts]
+    coeffs = np.zeros((len(starts), 15, max(c.shape[1] for lt in local for _, c in lt)))
+    for k, lt in enumerate(local):
+        for sign, c in lt:
+            coeffs[k, :, : c.shape[1]] += sign * c
+    return PiecewiseReference(np.array([*starts, t_to]), coeffs)
+
+
 def _taylor_shift(c, tau0):
     """Coefficients (rows, n) of the same polynomials re-expanded about tau0:
     c'_m = sum_{j >= m} binom(j, m) tau0^(j - m) c_j."""
     if tau0 == 0.0:
         return c
-    n = c.shape[1]
-    j = np.arange(n)
-    T = _binomials(n) * np.where(j[:, None] >= j, float(tau0) ** np.abs(j[:, None] - j), 0.0)
-    return c @ T
+    B, E = _binomials(c.shape[1])
+    return c @ (B * float(tau0) ** E)
 
 
+@functools.lru_cache(maxsize=8)
 def _binomials(n):
-    """B[j, m] = binom(j, m)."""
-    return np.array([[math.comb(j, m) for m in range(n)] for j in range(n)], float)
+    """B[j, m] = binom(j, m) and the exponents E[j, m] = j - m where j >= m (B = 0 below)."""
+    j = np.arange(n)
+    B = np.array([[math.comb(a, b) for b in range(n)] for a in range(n)], float)
+    return B, np.maximum(j[:, None] - j, 0)
 
 
 def corridor_deviation(positions_xy, path_vertices_xy):

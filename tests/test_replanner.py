@@ -2,10 +2,12 @@
 
 import dataclasses
 import json
+import math
 import shutil
 
 import numpy as np
 import pytest
+from scipy.linalg import expm
 
 from drake_gnc.config import ReplannerConfig, load_mission
 from drake_gnc.diagram import build_closed_loop, simulate
@@ -15,8 +17,13 @@ from drake_gnc.metrics import corridor_excursion_m, obstacle_clearance_m
 from drake_gnc.planning import plan_mission
 from drake_gnc.replanner import (
     AVOIDING,
+    MERGING,
+    RESUMED,
+    ChainFilter,
     Cylinder,
+    RangeSensor,
     apf_velocity,
+    bernstein_matrix,
     cylinder_distance,
     cylinders,
     plan_episode,
@@ -68,6 +75,21 @@ def test_cylinder_distance_against_brute_force():
         # The gradient points away: moving along it increases the distance at unit rate.
         d2, _ = cylinder_distance(p + 1e-4 * np.array(grad), c)
         assert (d2 - d) / 1e-4 == pytest.approx(1.0, abs=1e-3)
+
+
+def test_range_sensor_is_the_distance_to_each_surface():
+    """The range sensor system reports cylinder_distance for each obstacle."""
+    cs = [Cylinder(8.0, 1.25, 0.2, 0.0, 1.5), Cylinder(12.0, 4.1, 0.15, 0.3, 4.0)]
+    sensor = RangeSensor(cs)
+    ctx = sensor.CreateDefaultContext()
+    rng = np.random.default_rng(4)
+    pts = np.c_[rng.uniform(6, 14, 40), rng.uniform(0, 6, 40), rng.uniform(0, 5, 40)]
+    for p in pts:
+        x = np.zeros(13)
+        x[4:7] = p
+        sensor.GetInputPort("plant_state").FixValue(ctx, x)
+        got = sensor.GetOutputPort("ranges").Eval(ctx)
+        np.testing.assert_array_equal(got, [cylinder_distance(p, c)[0] for c in cs])
 
 
 @pytest.mark.parametrize(
@@ -203,3 +225,72 @@ def test_apf_target_is_the_minimum(flat_plan):
     v = apf_velocity(target, target, [c], ep, cfg)
     assert np.linalg.norm(v) < 1e-12
     assert cylinders(load_mission(FLAT / "mission.yaml"), flat_plan.field.terrain) == []
+
+
+def test_chain_segment_is_the_filters_exact_response():
+    """A segment against the matrix exponential of w^5 / (s + w)^5 (its companion form, built
+    here from the binomial expansion) driven by a carrot moving at constant velocity."""
+    cfg = ReplannerConfig()
+    L = 0.02
+    f = ChainFilter(cfg.max_speed_m_s, cfg.max_accel_m_s2, L)
+    w = f.w
+    A = np.zeros((7, 7))
+    A[:4, 1:5] = np.eye(4)
+    A[4, :5] = [-math.comb(5, k) * w ** (5 - k) for k in range(5)]
+    A[4, 5], A[5, 6] = w**5, 1.0
+    rng = np.random.default_rng(0)
+    for _ in range(5):
+        x, c, v = rng.normal(size=15), rng.normal(size=3), rng.normal(size=3)
+        coeffs, end = f.segment(x, c, v)
+        m = np.arange(coeffs.shape[1])
+        for tau in (0.0, 0.0071, L):
+            got = coeffs @ tau**m
+            for ax in range(3):
+                z = expm(A * tau) @ np.r_[x[ax::3], c[ax], v[ax]]
+                np.testing.assert_allclose(got[ax::3], z[:5], rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(end, coeffs @ L**m, rtol=1e-14, atol=1e-14)
+    # Each row is the derivative of the one three above it (position ... snap).
+    d = coeffs[:, 1:] * np.arange(1, coeffs.shape[1])
+    np.testing.assert_allclose(d[:12, : coeffs.shape[1] - 2], coeffs[3:, : coeffs.shape[1] - 2])
+
+
+def test_bezier_control_points_give_the_polynomial():
+    from pydrake.trajectories import BezierCurve
+
+    rng = np.random.default_rng(1)
+    n, L, t0 = 14, 0.02, 3.1
+    coeffs = rng.normal(size=(15, n))
+    curve = BezierCurve(t0, t0 + L, coeffs @ bernstein_matrix(n, L))
+    for tau in np.linspace(0.0, L, 7):
+        np.testing.assert_allclose(
+            curve.value(t0 + tau)[:, 0], coeffs @ tau ** np.arange(n), rtol=1e-12, atol=1e-12
+        )
+
+
+def test_replanning_does_not_depend_on_drakes_cache(tmp_path):
+    """The re-planner hands the reference source new trajectories during the simulation, each
+    changing only what comes after the current tick: the flight (through an episode's start,
+    merge and hand-back) is the same, to the bit, with Drake's caching disabled."""
+    plan = plan_mission(load_mission(scenario(tmp_path, THREE)))
+    logs = [
+        simulate(build_closed_loop(plan), seed=0, t_final=66.0, caching=c)[0] for c in (True, False)
+    ]
+    modes = logs[0]["replanner_mode"]
+    assert {AVOIDING, MERGING, RESUMED} <= set(modes.tolist())
+    for key in ("position", "reference_position", "reference_acceleration", "thrust"):
+        np.testing.assert_array_equal(logs[0][key], logs[1][key])
+
+
+def test_status_logged_at_the_planners_rate_reads_as_every_sample(tmp_path, monkeypatch):
+    """The re-planner's status is logged at its own 50 Hz and read out at the controller's
+    samples: the same as a status log taken at every sample (ending between two updates)."""
+    from drake_gnc import diagram
+
+    plan = plan_mission(load_mission(scenario(tmp_path, THREE)))
+    log, _ = simulate(build_closed_loop(plan), seed=0, t_final=36.01)
+    logger = diagram._logger
+    monkeypatch.setattr(diagram, "_logger", lambda b, n, port, _: logger(b, n, port, 0.002))
+    every, _ = simulate(build_closed_loop(plan), seed=0, t_final=36.01)
+    assert {0, 1} <= set(log["replanner_mode"].tolist())  # an episode started
+    for key in ("replanner_mode", "replanner_obstacle", "replanner_time_shift_s"):
+        np.testing.assert_array_equal(log[key], every[key])

@@ -6,7 +6,12 @@ from reference_minsnap import kkt_min_snap, sweep_ode, zoh_min_snap
 
 from drake_gnc.config import load_mission
 from drake_gnc.planning import plan_mission
-from drake_gnc.riccati import default_weights, make_reference_source, solve_min_snap
+from drake_gnc.riccati import (
+    PiecewiseReference,
+    default_weights,
+    make_reference_source,
+    solve_min_snap,
+)
 
 ROOT = __import__("pathlib").Path(__file__).resolve().parents[1]
 DEFAULT_W = (1e4, 1e3, 10.0)
@@ -173,3 +178,49 @@ def test_bad_input(mutate, msg):
     t, Y, x0, S, R = mutate(t, Y, x0, S, R)
     with pytest.raises(ValueError, match=msg):
         solve_min_snap(t, Y, x0, S, Q, R)
+
+
+def _reference(seed):
+    t_wp, Y, x0 = random_case(seed)
+    tr = solve_min_snap(t_wp, Y, x0, *default_weights(*DEFAULT_W, 0.0, 1.0))
+    return tr, PiecewiseReference.from_trajectory(tr)
+
+
+def test_piecewise_reference_plays_the_trajectory():
+    """Its 15 rows, in numpy and as Drake's polynomials, against the library's state and snap
+    (computed by matrix exponentials of the Hamiltonian)."""
+    tr, ref = _reference(4)
+    pp = ref.to_drake()
+    ts = np.sort(np.random.default_rng(2).uniform(0, tr.t_final, 40))
+    expect = tr.derivatives(ts)
+    np.testing.assert_allclose([ref.values(t) for t in ts], expect, rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose([pp.value(t)[:, 0] for t in ts], expect, rtol=1e-9, atol=1e-9)
+
+
+def test_reference_window_keeps_the_bits_and_from_time_the_values():
+    tr, ref = _reference(5)
+    pp = ref.to_drake()
+    rng = np.random.default_rng(3)
+    for _ in range(6):
+        a, b = np.sort(rng.uniform(0, tr.t_final, 2))
+        win = ref.window(a, b).to_drake()
+        for t in np.linspace(a, b, 17)[:-1]:
+            assert (win.value(t) == pp.value(t)).all()  # what the source played is unchanged
+        assert win.end_time() == b
+        tail = ref.from_time(a)
+        assert tail.breaks[0] == a
+        ts = np.linspace(a, tr.t_final, 23)
+        np.testing.assert_allclose(
+            [tail.values(t) for t in ts], [ref.values(t) for t in ts], rtol=1e-11, atol=1e-9
+        )
+    s = 3.7
+    ts = np.linspace(0.0, tr.t_final, 11)
+    np.testing.assert_allclose(
+        [ref.shifted(s).values(t + s) for t in ts], [ref.values(t) for t in ts], atol=1e-9
+    )
+    # Past the end: the final values, held (as Drake's PiecewisePolynomial holds them).
+    held = ref.from_time(tr.t_final + 2.0)
+    np.testing.assert_array_equal(held.values(tr.t_final + 2.5), ref.values(tr.t_final))
+    np.testing.assert_allclose(
+        held.values(tr.t_final + 2.5), pp.value(tr.t_final + 9)[:, 0], atol=1e-12
+    )
