@@ -367,7 +367,7 @@ def _make_system():
 
         def __init__(self, gains: Gains, period, use_filter, k_p, k_rate):
             super().__init__()
-            self.set_name("control_law")
+            self.set_name("controller")
             self.gains, self.period = gains, period
             self.use_filter, self.k_p, self.k_rate = use_filter, k_p, k_rate
             self._imu = self.DeclareVectorInputPort("imu", 9)
@@ -418,26 +418,19 @@ def _make_system():
     return GeometricController
 
 
-def GeometricController(gains, period, use_filter, k_p, k_rate):  # noqa: N802
-    """The controller as a Drake Diagram (pydrake imported lazily: the math above needs none).
-
-    Inputs as the law's (see `_make_system`): `imu` (9), `position_velocity` (6),
-    `reference` (15). Outputs, C++ slices of the law's held state: `command` (4): thrust f
+def add_controller(builder, gains, period, use_filter, k_p, k_rate):
+    """Add the controller to a DiagramBuilder (pydrake imported lazily: the math above needs
+    none). Returns (controller, ports): the LeafSystem `controller`, inputs as its own (see
+    `_make_system`), and its held state split in C++ (a Demultiplexer, in the same diagram:
+    cheaper than an exported port of a sub-diagram) into output ports `command` (4): thrust f
     (N) and torque tau (N m, body frame); `pointing` (6): commanded pointing direction b2d
     and thrust direction b3d (unit, map frame); `filter` (8): the attitude filter's rate
     estimate (rad/s, body), quaternion (w, x, y, z) and started flag."""
-    from pydrake.systems.framework import DiagramBuilder
     from pydrake.systems.primitives import Demultiplexer
 
-    b = DiagramBuilder()
-    law = b.AddSystem(_make_system()(gains, period, use_filter, k_p, k_rate))
-    split = b.AddSystem(Demultiplexer([4, 6, 8]))
-    split.set_name("outputs")
-    b.Connect(law.GetOutputPort("state"), split.get_input_port())
-    for name in ("imu", "position_velocity", "reference"):
-        b.ExportInput(law.GetInputPort(name), name)
-    for i, name in enumerate(("command", "pointing", "filter")):
-        b.ExportOutput(split.get_output_port(i), name)
-    diagram = b.Build()
-    diagram.set_name("controller")
-    return diagram
+    law = builder.AddSystem(_make_system()(gains, period, use_filter, k_p, k_rate))
+    split = builder.AddSystem(Demultiplexer([4, 6, 8]))
+    split.set_name("controller_outputs")
+    builder.Connect(law.GetOutputPort("state"), split.get_input_port())
+    names = ("command", "pointing", "filter")
+    return law, {name: split.get_output_port(i) for i, name in enumerate(names)}

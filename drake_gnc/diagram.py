@@ -25,9 +25,15 @@ from pydrake.common import RandomDistribution, RandomGenerator
 from pydrake.common.eigen_geometry import Quaternion
 from pydrake.systems.analysis import ResetIntegratorFromFlags, Simulator
 from pydrake.systems.framework import DiagramBuilder
-from pydrake.systems.primitives import Adder, MatrixGain, RandomSource, VectorLogSink
+from pydrake.systems.primitives import (
+    Adder,
+    MatrixGain,
+    Multiplexer,
+    RandomSource,
+    VectorLogSink,
+)
 
-from drake_gnc.controller import GeometricController, make_gains
+from drake_gnc.controller import add_controller, make_gains
 from drake_gnc.errors import FlightError
 from drake_gnc.plant import add_quadrotor
 from drake_gnc.replanner import (
@@ -37,7 +43,7 @@ from drake_gnc.replanner import (
     MERGING,
     RESUMED,
     RangeSensor,
-    Replanner,
+    add_replanner,
     cylinders,
 )
 from drake_gnc.riccati import make_reference_source
@@ -52,6 +58,7 @@ class ClosedLoop:
     controller: object
     imu: object
     loggers: dict
+    rows: dict  # name -> rows of the "flight" log
     period: float
     t_final: float
     x0: np.ndarray  # initial position
@@ -84,8 +91,8 @@ def build_closed_loop(plan, use_filter=None, trajectory=None):
     plant, scene_graph, mixer = add_quadrotor(b, mission.vehicle)
     ref = b.AddSystem(make_reference_source(traj))
     gains = make_gains(mission, plan.pointing_target(), fallback_heading(plan))
-    controller = b.AddSystem(
-        GeometricController(gains, period, use_filter, ctrl.filter_k_p, ctrl.filter_k_rate)
+    controller, ctrl_out = add_controller(
+        b, gains, period, use_filter, ctrl.filter_k_p, ctrl.filter_k_rate
     )
     imu = b.AddSystem(Imu(sens))
     noise = b.AddSystem(RandomSource(RandomDistribution.kGaussian, 9, period))
@@ -122,24 +129,31 @@ def build_closed_loop(plan, use_filter=None, trajectory=None):
         every = max(1, round(sens.rate_hz / mission.replanner.range_rate_hz)) * period
         ranges = b.AddSystem(RangeSensor(obstacles))
         b.Connect(plant.get_state_output_port(), ranges.GetInputPort("plant_state"))
-        rp_diagram, replanner = Replanner(plan, obstacles, mission.replanner, every, period)
-        b.AddSystem(rp_diagram)
-        b.Connect(ref.get_output_port(), rp_diagram.GetInputPort("global_reference"))
-        b.Connect(ranges.GetOutputPort("ranges"), rp_diagram.GetInputPort("ranges"))
-        tracked = rp_diagram.GetOutputPort("reference")
+        replanner, global_in, tracked = add_replanner(
+            b, plan, obstacles, mission.replanner, every, period
+        )
+        b.Connect(ref.get_output_port(), global_in)
+        b.Connect(ranges.GetOutputPort("ranges"), replanner.GetInputPort("ranges"))
     b.Connect(tracked, controller.GetInputPort("reference"))
-    b.Connect(controller.GetOutputPort("command"), mixer.get_input_port())
-    loggers = {}
-    for name, port in (
-        ("state", plant.get_state_output_port()),
-        ("reference", tracked),
-        ("command", controller.GetOutputPort("command")),
-        ("pointing", controller.GetOutputPort("pointing")),
-        ("imu", imu.get_output_port()),
-    ):
-        loggers[name] = _logger(b, name, port, period)
+    b.Connect(ctrl_out["command"], mixer.get_input_port())
+    # One logger at the controller's samples for everything that changes at its rate (one
+    # system publishing per tick, not five), split into named rows when read.
+    logged = {
+        "state": plant.get_state_output_port(),
+        "reference": tracked,
+        "command": ctrl_out["command"],
+        "pointing": ctrl_out["pointing"],
+        "imu": imu.get_output_port(),
+    }
+    mux = b.AddSystem(Multiplexer([port.size() for port in logged.values()]))
+    mux.set_name("logged_signals")
+    rows, k = {}, 0
+    for i, (name, port) in enumerate(logged.items()):
+        b.Connect(port, mux.get_input_port(i))
+        rows[name], k = slice(k, k + port.size()), k + port.size()
+    loggers = {"flight": _logger(b, "flight", mux.get_output_port(), period)}
     if replanner is not None:  # its status changes only at its updates: logged at their rate
-        loggers["replanner"] = _logger(b, "replanner", rp_diagram.GetOutputPort("status"), every)
+        loggers["replanner"] = _logger(b, "replanner", replanner.GetOutputPort("status"), every)
     diagram = b.Build()
     diagram.set_name("vineyard_flight")
     return ClosedLoop(
@@ -149,6 +163,7 @@ def build_closed_loop(plan, use_filter=None, trajectory=None):
         controller,
         imu,
         loggers,
+        rows,
         period,
         traj.t_final,
         traj.state([traj.t0])[0, :3],
@@ -218,11 +233,12 @@ def simulate(
 
 def _check_flight(loop, ctx, k0, divergence_m, field):
     """Check the samples logged since index k0; returns the next index."""
-    state = loop.loggers["state"].FindLog(ctx)
-    ts = state.sample_times()[k0:]
-    X = state.data()[:, k0:]
-    ref = loop.loggers["reference"].FindLog(ctx).data()[:3, k0 : k0 + len(ts)]
-    thrust = loop.loggers["command"].FindLog(ctx).data()[0, k0 : k0 + len(ts)]
+    log = loop.loggers["flight"].FindLog(ctx)
+    ts = log.sample_times()[k0:]
+    D = log.data()[:, k0:]
+    X = D[loop.rows["state"]]
+    ref = D[loop.rows["reference"]][:3]
+    thrust = D[loop.rows["command"]][0]
     bad = ~np.all(np.isfinite(X), axis=0)
     if bad.any():
         raise FlightError(f"NaN in the vehicle state at t = {ts[np.argmax(bad)]:.3f} s")
@@ -255,9 +271,11 @@ def _check_flight(loop, ctx, k0, divergence_m, field):
 
 def collect_log(loop: ClosedLoop, ctx):
     logs = {k: v.FindLog(ctx) for k, v in loop.loggers.items()}
-    t = logs["state"].sample_times()
-    X = logs["state"].data().T
-    n = len(t)
+    t = logs["flight"].sample_times()
+    D = logs["flight"].data().T
+    X, ref, cmd, pnt, imu = (
+        D[:, loop.rows[k]] for k in ("state", "reference", "command", "pointing", "imu")
+    )
     quat = X[:, :4] / np.linalg.norm(X[:, :4], axis=1, keepdims=True)
     R = np.array([Quaternion(qq).rotation() for qq in quat])
     out = {
@@ -270,10 +288,6 @@ def collect_log(loop: ClosedLoop, ctx):
         "b2": R[:, :, 1],
         "b3": R[:, :, 2],
     }
-    ref = logs["reference"].data().T[:n]
-    cmd = logs["command"].data().T[:n]
-    pnt = logs["pointing"].data().T[:n]
-    imu = logs["imu"].data().T[:n]
     out.update(
         {
             "reference_position": ref[:, :3],

@@ -23,8 +23,8 @@ The reference is planned 20 ms at a time and played by a C++ TrajectorySource, s
 controller never waits on Python for it (see `Planner`).
 
 The math is in plain functions (`cylinder_distance`, `apf_velocity`, `ChainFilter`,
-`bernstein_matrix`); the Drake system is `Replanner` (a diagram around `Planner`), with the
-ideal range sensor `RangeSensor` in front of it.
+`bernstein_matrix`); the Drake systems are `Planner` with its C++ correction source and
+Adder (`add_replanner`), and the ideal range sensor `RangeSensor` in front of them.
 """
 
 from __future__ import annotations
@@ -36,7 +36,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.linalg import expm
 
-from drake_gnc.riccati import PiecewiseReference, combine
+from drake_gnc.riccati import SAME_TIME_S, PiecewiseReference, combine
 
 IDLE, AVOIDING, RESUMED, BLOCKED, MERGING = 0, 1, 2, 3, 4
 _TANGENT = 2.0  # weight of the tangent in a "beside" episode's repulsion
@@ -197,7 +197,7 @@ class ChainFilter:
         """The chain over one segment from state x, the carrot moving from `carrot` at
         `velocity` (both zero: the free response, how an error decays). Returns the 15
         rows' coefficients in local time (15, n) and the state at the segment's end (15)."""
-        Z = np.array([*np.reshape(x, (5, 3)), carrot, velocity])
+        Z = np.array([*x, *carrot, *velocity]).reshape(7, 3)
         coeffs = (self._R @ Z).reshape(5, self._n, 3).transpose(0, 2, 1).reshape(15, self._n)
         return coeffs, (self._end @ Z).reshape(15)
 
@@ -282,10 +282,9 @@ def _make_planner():
 
     class Planner(LeafSystem):
         """The re-planner's Python half (Sec. 2.3.3): it plans the correction that the
-        re-planner's own C++ TrajectorySource plays (see `Replanner`).
+        re-planner's own C++ TrajectorySource plays (see `add_replanner`).
 
-        Inputs: `ranges` (N): sensed distances to the obstacles' surfaces (m); `reference`
-        (15): the reference the controller tracks (the re-planner's output). Output `status`
+        Input: `ranges` (N): sensed distances to the obstacles' surfaces (m). Output `status`
         (5, held, a C++ state port): mode (0 idle, 1 avoiding, 2 resumed with a time shift,
         3 blocked, 4 merging back onto the shifted global trajectory), index of the obstacle
         of the last episode (-1 none), the time shift (s), the episode count, the episode's
@@ -307,7 +306,7 @@ def _make_planner():
 
         def __init__(self, plan, obstacles, cfg, correction, period, tick):
             super().__init__()
-            self.set_name("planner")
+            self.set_name("replanner")
             self.cfg, self.correction = cfg, correction
             self.period, self.tick = period, tick  # s: between updates; the control tick
             self.obstacles = list(obstacles)
@@ -317,11 +316,11 @@ def _make_planner():
             self.corner_t = w.t[w.corner.astype(bool)]
             self.global_reference = PiecewiseReference.from_trajectory(plan.trajectory)
             self._global_pp = self.global_reference.to_drake()
-            self._zero = zero_correction(self.global_reference.breaks[-1])
-            self._zero_pp = self._zero.to_drake()
-            self._pieces, self._traj = [self._zero_pp], self._zero_pp
-            # The correction when it is not streaming a detour (else None).
-            self._model = self._zero
+            zero = zero_correction(self.global_reference.breaks[-1])
+            self._zero = (zero, zero.to_drake())
+            # What the correction source plays: contiguous (PiecewiseReference, Drake
+            # trajectory) pieces, and their composite.
+            self._pieces, self._traj = [self._zero], self._zero[1]
             self._delayed_by = (0.0, self.global_reference)
             alt = plan.mission.altitude_agl_m
             self.ceilings = [c.base + alt + cfg.max_climb_m for c in self.obstacles]
@@ -330,7 +329,6 @@ def _make_planner():
             self.blocked_reason = ""
             n = len(self.obstacles)
             self._ranges = self.DeclareVectorInputPort("ranges", n)
-            self._ref = self.DeclareVectorInputPort("reference", 15)
             self._status = self.DeclareDiscreteState([IDLE, -1.0, 0.0, 0.0, 0.0])
             # chain state where the next segment starts, or its error from the delayed
             # global trajectory when merging (15), carrot (3), target (3), target's global
@@ -346,15 +344,16 @@ def _make_planner():
             return ctx.get_discrete_state(self._status).get_value().copy()
 
         def _initialise(self, context, state):
-            if self._traj is not self._zero_pp:
-                self._model = self._zero
-                self._play([self._zero_pp])
+            if len(self._pieces) != 1 or self._pieces[0] is not self._zero:
+                self._play([self._zero])
             self.episode, self.in_corridor, self.blocked_reason = None, [], ""
 
         def _play(self, pieces):
-            """Make the correction source play `pieces` (contiguous trajectories)."""
+            """Make the correction source play `pieces`: (PiecewiseReference, its Drake
+            trajectory) pairs, contiguous in time."""
             self._pieces = pieces
-            self._traj = pieces[0] if len(pieces) == 1 else CompositeTrajectory(pieces)
+            trajs = [traj for _, traj in pieces]
+            self._traj = trajs[0] if len(trajs) == 1 else CompositeTrajectory(trajs)
             self.correction.UpdateTrajectory(self._traj)
 
         def _delayed(self, shift):
@@ -376,6 +375,10 @@ def _make_planner():
             mode = self._watch(context, st, x, int(st[0]), t)
             if mode in (AVOIDING, BLOCKED, MERGING):
                 mode = self._next_segment(st, x, mode, t)
+            elif mode == RESUMED and self._traj.end_time() < t + 2.0 * self.period:
+                self._play(
+                    [*self._playing_until(t), self._resumed_piece(st[2], self._traj.end_time())]
+                )
             st[0] = mode
             state.get_mutable_vector(self._int).SetFromVector(x)
             state.get_mutable_vector(self._status).SetFromVector(st)
@@ -391,7 +394,7 @@ def _make_planner():
                     armed[i] = 1.0
             hits = [i for i in range(n) if armed[i] and r[i] <= d_det]
             if hits:  # one behind a vine row, in the next corridor, is no threat
-                now = self._ref.Eval(context).tolist()
+                now = self._reference_at(t)
                 hits = [i for i in hits if self._in_sight(now[0:2], i)]
             if mode == AVOIDING:  # a second obstacle joins the running episode
                 for i in hits:
@@ -435,11 +438,9 @@ def _make_planner():
                 )
             glob = (-1.0, self.global_reference)
             if mode == MERGING and max(abs(e) for e in x[0:15]) < 1e-9:
-                # Merged, with no jump: from here on the delayed global trajectory.
-                playing = self._playing_until(t, t0)
-                end = self._delayed(st[2]).breaks[-1] + 1.0
-                self._model = combine(((1.0, self._delayed(st[2])), glob), t0, end)
-                self._play([*playing, self._model.to_drake()])
+                # Merged, with no jump: from here on the delayed global trajectory, handed
+                # to the source an interval at a time.
+                self._play([*self._playing_until(t, t0), self._resumed_piece(st[2], t0)])
                 x[0:15] = [0.0] * 15
                 return RESUMED
             if mode == MERGING:
@@ -459,22 +460,37 @@ def _make_planner():
             x[0:15], x[22] = end.tolist(), t0 + L
             chain = PiecewiseReference(np.array([t0, t0 + L]), coeffs[None])
             segment = combine(((1.0, chain), *terms), t0, t0 + L)
-            curves = [
-                BezierCurve(a, b, c @ bernstein_matrix(c.shape[1], b - a))
-                for a, b, c in zip(
-                    segment.breaks[:-1], segment.breaks[1:], segment.coeffs, strict=True
-                )
-            ]
+            curves = []
+            for k, (a, b) in enumerate(zip(segment.breaks[:-1], segment.breaks[1:], strict=True)):
+                c = segment.coeffs[k]
+                piece = PiecewiseReference(segment.breaks[k : k + 2], segment.coeffs[k : k + 1])
+                curves.append((piece, BezierCurve(a, b, c @ bernstein_matrix(c.shape[1], b - a))))
             self._play([*self._playing_until(t, t0), *curves])
             return mode
 
-        def _playing_until(self, t, t0):
-            """The correction's pieces playing from now (t) to t0, unchanged."""
-            if self._model is None:  # streaming: the last segment's pieces, which end at t0
-                return [c for c in self._pieces if c.end_time() > t]
-            cut = self._model.window(t, t0).to_drake()
-            self._model = None
-            return [cut]
+        def _playing_until(self, t, t0=None):
+            """The correction's pieces playing from now (t) on, cut at t0 if given: each kept
+            with its start and polynomials, so nothing evaluated up to now changes."""
+            out = []
+            for ref, traj in self._pieces:
+                if traj.end_time() <= t:
+                    continue
+                if t0 is not None and traj.start_time() >= t0 - SAME_TIME_S:
+                    break
+                if t0 is not None and traj.end_time() > t0 + SAME_TIME_S:
+                    ref = ref.window(t, t0)
+                    traj = ref.to_drake()
+                out.append((ref, traj))
+            return out
+
+        def _resumed_piece(self, shift, start):
+            """The correction from `start` to the next break of the delayed or the global
+            trajectory: the delayed global trajectory minus the global one (zero, held, once
+            both have ended)."""
+            delayed, glob = self._delayed(shift), self.global_reference
+            later = [b for r in (delayed, glob) for b in r.breaks if b > start + SAME_TIME_S]
+            ref = combine(((1.0, delayed), (-1.0, glob)), start, min(later, default=start + 1e6))
+            return ref, ref.to_drake()
 
         def _in_sight(self, xy, i):
             c = self.obstacles[i]
@@ -530,7 +546,13 @@ def RangeSensor(obstacles):  # noqa: N802
             super().__init__()
             self.set_name("range_sensor")
             self._state = self.DeclareVectorInputPort("plant_state", 13)
-            self.DeclareVectorOutputPort("ranges", len(obstacles), self._ranges)
+            # Only the plant's state: no other change has to reach it.
+            self.DeclareVectorOutputPort(
+                "ranges",
+                len(obstacles),
+                self._ranges,
+                prerequisites_of_calc={self.input_port_ticket(self._state.get_index())},
+            )
 
         def _ranges(self, context, out):
             s = self._state.Eval(context).tolist()
@@ -540,34 +562,26 @@ def RangeSensor(obstacles):  # noqa: N802
     return _RangeSensor()
 
 
-def Replanner(plan, obstacles, cfg, period, tick):  # noqa: N802
-    """The re-planner, a Drake Diagram between the reference source and the controller.
+def add_replanner(builder, plan, obstacles, cfg, period, tick):
+    """Add the re-planner between the reference source and the controller to a DiagramBuilder:
+    the planner (LeafSystem `replanner`), the correction it plans (a C++ TrajectorySource,
+    zero while nothing is sensed) and a C++ Adder of the global reference and the correction
+    (so the global reference passes bit for bit until an obstacle is sensed). All in the same
+    diagram: an exported port of a sub-diagram costs more on every tick.
 
-    Inputs `global_reference` (15): the global trajectory's position, velocity, acceleration,
-    jerk, snap (m, s, map frame); `ranges` (N): distances to the obstacles' surfaces (m).
-    Outputs `reference` (15, same units): the reference the controller tracks, the global
-    one plus a correction (a C++ Adder; the correction a C++ TrajectorySource the planner
-    re-plans, zero while nothing is sensed, so the global reference passes bit for bit);
-    `status` (5): the planner's (see `Planner`). Returns (diagram, planner)."""
-    from pydrake.systems.framework import DiagramBuilder
+    Returns (planner, global_reference, reference): the planner (its input `ranges` and
+    output `status`, see `Planner`), the input port for the global trajectory's position,
+    velocity, acceleration, jerk, snap (15: m, s, map frame) and the output port of the
+    reference the controller tracks (15, same units)."""
     from pydrake.systems.primitives import Adder, TrajectorySource
 
-    b = DiagramBuilder()
-    zero = zero_correction(1.0).to_drake()
-    correction = b.AddSystem(TrajectorySource(zero))
-    correction.set_name("correction")
-    planner = b.AddSystem(_make_planner()(plan, obstacles, cfg, correction, period, tick))
-    add = b.AddSystem(Adder(2, 15))
-    add.set_name("global_plus_correction")
-    b.ExportInput(add.get_input_port(0), "global_reference")
-    b.Connect(correction.get_output_port(), add.get_input_port(1))
-    b.ExportInput(planner.GetInputPort("ranges"), "ranges")
-    b.Connect(add.get_output_port(), planner.GetInputPort("reference"))
-    b.ExportOutput(add.get_output_port(), "reference")
-    b.ExportOutput(planner.GetOutputPort("status"), "status")
-    diagram = b.Build()
-    diagram.set_name("replanner")
-    return diagram, planner
+    correction = builder.AddSystem(TrajectorySource(zero_correction(1.0).to_drake()))
+    correction.set_name("replanner_correction")
+    planner = builder.AddSystem(_make_planner()(plan, obstacles, cfg, correction, period, tick))
+    add = builder.AddSystem(Adder(2, 15))
+    add.set_name("replanned_reference")
+    builder.Connect(correction.get_output_port(), add.get_input_port(1))
+    return planner, add.get_input_port(0), add.get_output_port()
 
 
 def zero_correction(t_end):

@@ -260,7 +260,7 @@ def to_piecewise_polynomial(traj: MinSnapTrajectory):
     return PiecewisePolynomial(polys, list(map(float, traj.knots)))
 
 
-_SAME_S = 1e-9  # s: breaks closer than this are one (rounding of tick times)
+SAME_TIME_S = 1e-9  # s: breaks closer than this are one (rounding of tick times)
 
 
 @dataclass(frozen=True)
@@ -295,9 +295,9 @@ class PiecewiseReference:
     def local(self, t):
         """The polynomials playing from t on, re-expanded about t: (15, n) in (time - t); at a
         break, the interval it starts; past the end, the final values held."""
-        if t >= self.breaks[-1] - _SAME_S:
+        if t >= self.breaks[-1] - SAME_TIME_S:
             return self._held()
-        k, tau = self._locate(t, ahead=_SAME_S)
+        k, tau = self._locate(t, ahead=SAME_TIME_S)
         return _taylor_shift(self.coeffs[k], tau)
 
     def _locate(self, t, ahead=0.0):
@@ -310,10 +310,10 @@ class PiecewiseReference:
     def from_time(self, t):
         """This reference from t on: its interval at t re-expanded about t, then the rest
         (held at its final values if it has ended)."""
-        if t >= self.breaks[-1] - _SAME_S:
+        if t >= self.breaks[-1] - SAME_TIME_S:
             return PiecewiseReference(np.array([t, t + 1.0]), self._held()[None])
-        # A break within _SAME_S after t counts as t's: no sliver of an interval is left.
-        j, tau0 = self._locate(t, ahead=_SAME_S)
+        # A break within SAME_TIME_S after t counts as t's: no sliver of an interval is left.
+        j, tau0 = self._locate(t, ahead=SAME_TIME_S)
         coeffs = np.concatenate([_taylor_shift(self.coeffs[j], tau0)[None], self.coeffs[j + 1 :]])
         return PiecewiseReference(np.concatenate([[t], self.breaks[j + 1 :]]), coeffs)
 
@@ -321,7 +321,7 @@ class PiecewiseReference:
         """The intervals playing from `since` to `until`, the last cut at `until`: each kept
         with its start and polynomial, so its values are this one's to the bit."""
         first, _ = self._locate(since)
-        last = int(np.searchsorted(self.breaks, until - _SAME_S, side="right"))
+        last = int(np.searchsorted(self.breaks, until - SAME_TIME_S, side="right"))
         breaks = [*self.breaks[first:last], until]
         coeffs = [*self.coeffs[first : min(last, len(self.coeffs))]]
         if last > len(self.coeffs):  # ended before `until`: held up to it
@@ -353,9 +353,12 @@ class PiecewiseReference:
 def combine(terms, t_from, t_to):
     """sum(sign * reference) over [t_from, t_to] for terms ((sign, PiecewiseReference), ...):
     one interval wherever every term is a single polynomial (each held past its end)."""
-    inner = (t_from + _SAME_S, t_to - _SAME_S)
-    cuts = {float(b) for _, r in terms for b in r.breaks if inner[0] < b < inner[1]}
-    starts = [t_from, *sorted(cuts)]
+    cuts = []
+    for _, r in terms:  # the breaks strictly inside
+        lo = np.searchsorted(r.breaks, t_from + SAME_TIME_S, side="right")
+        hi = np.searchsorted(r.breaks, t_to - SAME_TIME_S, side="left")
+        cuts.extend(r.breaks[lo:hi].tolist())
+    starts = [t_from, *sorted(set(cuts))] if cuts else [t_from]
     local = [[(sign, r.local(t)) for sign, r in terms] for t in starts]
     coeffs = np.zeros((len(starts), 15, max(c.shape[1] for lt in local for _, c in lt)))
     for k, lt in enumerate(local):

@@ -268,13 +268,13 @@ def test_bezier_control_points_give_the_polynomial():
 
 
 def test_replanning_does_not_depend_on_drakes_cache(tmp_path):
-    """The re-planner hands the reference source new trajectories during the simulation, each
+    """The re-planner hands its correction source new trajectories during the simulation, each
     changing only what comes after the current tick: the flight (through an episode's start,
-    merge and hand-back) is the same, to the bit, with Drake's caching disabled."""
+    merge and hand-back) is the same, to the bit, with Drake's caching disabled; and the same
+    diagram simulated again starts from the global trajectory again."""
     plan = plan_mission(load_mission(scenario(tmp_path, THREE)))
-    logs = [
-        simulate(build_closed_loop(plan), seed=0, t_final=66.0, caching=c)[0] for c in (True, False)
-    ]
+    loop = build_closed_loop(plan)
+    logs = [simulate(loop, seed=0, t_final=66.0, caching=c)[0] for c in (True, False)]
     modes = logs[0]["replanner_mode"]
     assert {AVOIDING, MERGING, RESUMED} <= set(modes.tolist())
     for key in ("position", "reference_position", "reference_acceleration", "thrust"):
