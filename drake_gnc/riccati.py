@@ -247,19 +247,6 @@ def sample_times(traj: MinSnapTrajectory, rate_hz=100.0):
     return np.unique(np.round(np.concatenate([t, traj.t_wp, [traj.t_final]]), 12))
 
 
-def to_piecewise_polynomial(traj: MinSnapTrajectory):
-    """The exact position trajectory as Drake's PiecewisePolynomial (3x1)."""
-    from pydrake.polynomial import Polynomial
-    from pydrake.trajectories import PiecewisePolynomial
-
-    coeffs = traj.taylor_coefficients()
-    polys = [
-        np.array([[Polynomial(coeffs[k, :, a])] for a in range(3)], dtype=object)
-        for k in range(len(coeffs))
-    ]
-    return PiecewisePolynomial(polys, list(map(float, traj.knots)))
-
-
 SAME_TIME_S = 1e-9  # s: breaks closer than this are one (rounding of tick times)
 
 
@@ -294,9 +281,11 @@ class PiecewiseReference:
 
     def local(self, t):
         """The polynomials playing from t on, re-expanded about t: (15, n) in (time - t); at a
-        break, the interval it starts; past the end, the final values held."""
+        break, the interval it starts; outside the span, the end's values held."""
         if t >= self.breaks[-1] - SAME_TIME_S:
-            return self._held()
+            return self._held(self.breaks[-1])
+        if t < self.breaks[0] - SAME_TIME_S:
+            return self._held(self.breaks[0])
         k, tau = self._locate(t, ahead=SAME_TIME_S)
         return _taylor_shift(self.coeffs[k], tau)
 
@@ -307,16 +296,6 @@ class PiecewiseReference:
         k = min(max(k, 0), len(self.coeffs) - 1)
         return k, t - float(self.breaks[k])
 
-    def from_time(self, t):
-        """This reference from t on: its interval at t re-expanded about t, then the rest
-        (held at its final values if it has ended)."""
-        if t >= self.breaks[-1] - SAME_TIME_S:
-            return PiecewiseReference(np.array([t, t + 1.0]), self._held()[None])
-        # A break within SAME_TIME_S after t counts as t's: no sliver of an interval is left.
-        j, tau0 = self._locate(t, ahead=SAME_TIME_S)
-        coeffs = np.concatenate([_taylor_shift(self.coeffs[j], tau0)[None], self.coeffs[j + 1 :]])
-        return PiecewiseReference(np.concatenate([[t], self.breaks[j + 1 :]]), coeffs)
-
     def window(self, since, until):
         """The intervals playing from `since` to `until`, the last cut at `until`: each kept
         with its start and polynomial, so its values are this one's to the bit."""
@@ -325,13 +304,13 @@ class PiecewiseReference:
         breaks = [*self.breaks[first:last], until]
         coeffs = [*self.coeffs[first : min(last, len(self.coeffs))]]
         if last > len(self.coeffs):  # ended before `until`: held up to it
-            coeffs.append(self._held())
+            coeffs.append(self._held(self.breaks[-1]))
         return PiecewiseReference(np.array(breaks), np.array(coeffs))
 
-    def _held(self):
-        """One interval's coefficients holding the final values."""
+    def _held(self, t):
+        """One interval's coefficients holding the values at t."""
         held = np.zeros_like(self.coeffs[0])
-        held[:, 0] = self.values(self.breaks[-1])
+        held[:, 0] = self.values(t)
         return held
 
     def to_drake(self):
@@ -352,7 +331,7 @@ class PiecewiseReference:
 
 def combine(terms, t_from, t_to):
     """sum(sign * reference) over [t_from, t_to] for terms ((sign, PiecewiseReference), ...):
-    one interval wherever every term is a single polynomial (each held past its end)."""
+    one interval wherever every term is a single polynomial (each held outside its span)."""
     cuts = []
     for _, r in terms:  # the breaks strictly inside
         lo = np.searchsorted(r.breaks, t_from + SAME_TIME_S, side="right")

@@ -29,7 +29,6 @@ from drake_gnc.replanner import (
     plan_episode,
     run_particle,
 )
-from drake_gnc.riccati import to_piecewise_polynomial
 
 ROOT = __import__("pathlib").Path(__file__).resolve().parents[1]
 FLAT = ROOT / "maps" / "flat_rectangle"
@@ -192,7 +191,14 @@ def test_nothing_sensed_passes_the_global_reference_exactly(tmp_path):
     assert loop.replanner is not None
     log, _ = simulate(loop, seed=0, t_final=40.0)
     assert not log["replanner_active"].any()
-    pp = to_piecewise_polynomial(plan.trajectory)
+    # The global trajectory's position polynomials, as Drake evaluates them, built here from
+    # the generator's own Taylor coefficients.
+    from pydrake.polynomial import Polynomial
+    from pydrake.trajectories import PiecewisePolynomial
+
+    c = plan.trajectory.taylor_coefficients()
+    polys = [np.array([[Polynomial(c[k, :, a])] for a in range(3)]) for k in range(len(c))]
+    pp = PiecewisePolynomial(polys, list(map(float, plan.trajectory.knots)))
     expect = np.array([pp.value(t)[:, 0] for t in log["t"]])
     np.testing.assert_array_equal(log["reference_position"], expect)
 

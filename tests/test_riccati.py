@@ -8,6 +8,7 @@ from drake_gnc.config import load_mission
 from drake_gnc.planning import plan_mission
 from drake_gnc.riccati import (
     PiecewiseReference,
+    combine,
     default_weights,
     make_reference_source,
     solve_min_snap,
@@ -197,30 +198,33 @@ def test_piecewise_reference_plays_the_trajectory():
     np.testing.assert_allclose([pp.value(t)[:, 0] for t in ts], expect, rtol=1e-9, atol=1e-9)
 
 
-def test_reference_window_keeps_the_bits_and_from_time_the_values():
+def test_reference_window_keeps_the_bits_and_combine_the_values():
     tr, ref = _reference(5)
     pp = ref.to_drake()
     rng = np.random.default_rng(3)
+    s = 3.7
+    delayed = ref.shifted(s)
     for _ in range(6):
         a, b = np.sort(rng.uniform(0, tr.t_final, 2))
         win = ref.window(a, b).to_drake()
         for t in np.linspace(a, b, 17)[:-1]:
             assert (win.value(t) == pp.value(t)).all()  # what the source played is unchanged
         assert win.end_time() == b
-        tail = ref.from_time(a)
-        assert tail.breaks[0] == a
-        ts = np.linspace(a, tr.t_final, 23)
+        # The delayed reference minus the reference, over a stretch that holds breaks of
+        # both and runs past their ends, against the two evaluated apart.
+        diff = combine(((1.0, delayed), (-1.0, ref)), a, tr.t_final + s + 2.0)
+        assert diff.breaks[0] == a
+        ts = np.linspace(a, tr.t_final + s + 2.0, 29)
         np.testing.assert_allclose(
-            [tail.values(t) for t in ts], [ref.values(t) for t in ts], rtol=1e-11, atol=1e-9
+            [diff.values(t) for t in ts],
+            [delayed.values(t) - ref.values(t) for t in ts],
+            rtol=1e-11,
+            atol=1e-9,
         )
-    s = 3.7
     ts = np.linspace(0.0, tr.t_final, 11)
-    np.testing.assert_allclose(
-        [ref.shifted(s).values(t + s) for t in ts], [ref.values(t) for t in ts], atol=1e-9
-    )
+    np.testing.assert_allclose([delayed.values(t + s) for t in ts], [ref.values(t) for t in ts])
     # Past the end: the final values, held (as Drake's PiecewisePolynomial holds them).
-    held = ref.from_time(tr.t_final + 2.0)
-    np.testing.assert_array_equal(held.values(tr.t_final + 2.5), ref.values(tr.t_final))
     np.testing.assert_allclose(
-        held.values(tr.t_final + 2.5), pp.value(tr.t_final + 9)[:, 0], atol=1e-12
+        ref.values(tr.t_final + 2.5), pp.value(tr.t_final + 9)[:, 0], atol=1e-12
     )
+    np.testing.assert_array_equal(ref.local(tr.t_final + 1.0)[:, 1:], 0.0)
