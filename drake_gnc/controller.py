@@ -28,6 +28,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from drake_gnc.sensors import rotate_to_body
+
 
 def _dot(a, b):
     return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
@@ -259,14 +261,6 @@ def control_law(g: Gains, bm1, bm2, omega, x, v, ref):
     return f, tau, b2, b3
 
 
-def _rotate_inv(q, v):
-    """R(q)^T v for a unit quaternion q = (w, x, y, z)."""
-    w = q[0]
-    u = (-q[1], -q[2], -q[3])
-    t = _scale(_cross(u, v), 2.0)
-    return _add(_add(v, t, w), _cross(u, t))
-
-
 def mahony_step(g: Gains, k_p, k_rate, dt, q, W, bm1, bm2, omega_m, tau):
     """Our improvement: one step of a complementary attitude filter on the raw vectors.
 
@@ -280,7 +274,7 @@ def mahony_step(g: Gains, k_p, k_rate, dt, q, W, bm1, bm2, omega_m, tau):
     Omega_hat' = J^-1 (tau - Omega_hat x J Omega_hat) + k_rate (Omega_m - Omega_hat).
     Returns the new (q, Omega_hat) and the filtered vectors b_hat_1, b_hat_2, which feed the
     unchanged control law."""
-    bh1, bh2 = _rotate_inv(q, g.r1), _rotate_inv(q, g.r2)
+    bh1, bh2 = rotate_to_body(q, g.r1), rotate_to_body(q, g.r2)
     heading = _dot(_cross(bm2, bh2), bh1) * g.heading_scale
     corr = _add(_cross(bm1, bh1), bh1, heading)
     Jx, Jy, Jz = g.inertia
@@ -305,7 +299,7 @@ def mahony_step(g: Gains, k_p, k_rate, dt, q, W, bm1, bm2, omega_m, tau):
         )
         n = math.sqrt(w * w + x * x + y * y + z * z)
         q = (w / n, x / n, y / n, z / n)
-    return q, W, _rotate_inv(q, g.r1), _rotate_inv(q, g.r2)
+    return q, W, rotate_to_body(q, g.r1), rotate_to_body(q, g.r2)
 
 
 def attitude_from_vectors(g: Gains, bm1, bm2):

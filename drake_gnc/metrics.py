@@ -22,7 +22,8 @@ def angle_deg(a, b):
 
 
 def tracking_figures(log, t_from=TRANSIENT_S):
-    """Max/RMS position error, max pointing error, peak/RMS torque per axis, for t > t_from."""
+    """Max/RMS position error, max pointing error, peak/RMS torque per axis, for t > t_from
+    (the thrust's peak, over the whole flight, is in `flight_metrics`)."""
     t = log["t"]
     w = t > t_from
     err = np.linalg.norm(log["position"][w] - log["reference_position"][w], axis=1)
@@ -33,7 +34,6 @@ def tracking_figures(log, t_from=TRANSIENT_S):
         "max_pointing_error_deg": float(angle_deg(log["b2"][w], log["pointing_command"][w]).max()),
         "peak_torque_n_m": np.abs(tau).max(axis=0).tolist(),
         "rms_torque_n_m": np.sqrt(np.mean(tau**2, axis=0)).tolist(),
-        "peak_thrust_n": float(log["thrust"].max()),
     }
 
 

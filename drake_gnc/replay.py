@@ -24,6 +24,7 @@ from pydrake.systems.framework import DiagramBuilder
 from scipy import ndimage
 
 from drake_gnc.plant import add_rigid_body
+from drake_gnc.replanner import cylinders
 
 VINE_HEIGHT_M = 1.6  # drawn height of the canopy (the map is 2D)
 TERRAIN_RGBA = Rgba(0.55, 0.75, 0.35, 1.0)  # the browser test looks for this green
@@ -99,13 +100,12 @@ def _static_scene(meshcat, plan, log):
     V, F = vine_mesh(field)
     if V.shape[1]:
         meshcat.SetTriangleMesh("/field/vines", V, F, VINE_RGBA)
-    for k, ob in enumerate(plan.mission.obstacles):
-        zg = float(field.terrain.height(ob.x, ob.y))
+    for k, c in enumerate(cylinders(plan.mission, field.terrain)):
         meshcat.SetObject(
-            f"/field/obstacles/{k}", Cylinder(ob.radius, ob.height), Rgba(0.8, 0.4, 0.1, 1)
+            f"/field/obstacles/{k}", Cylinder(c.radius, c.top - c.base), Rgba(0.8, 0.4, 0.1, 1)
         )
         meshcat.SetTransform(
-            f"/field/obstacles/{k}", RigidTransform([ob.x, ob.y, zg + ob.height / 2])
+            f"/field/obstacles/{k}", RigidTransform([c.x, c.y, 0.5 * (c.base + c.top)])
         )
     for k, p in enumerate(plan.waypoints.position):
         meshcat.SetObject(f"/plan/waypoints/{k}", Sphere(0.06), Rgba(0.95, 0.85, 0.1, 1))

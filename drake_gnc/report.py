@@ -12,6 +12,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from drake_gnc.metrics import TRANSIENT_S  # noqa: E402
+
 
 def _map_axes(ax, field):
     g = field.grid
@@ -184,7 +186,7 @@ def flight_figures(plan, log):
     err = np.linalg.norm(log["position"] - log["reference_position"], axis=1)
     fig, ax = plt.subplots(figsize=(8, 3.5), dpi=90)
     ax.semilogy(log["t"], np.maximum(err, 1e-7) * 1e3, lw=0.4)
-    ax.axvline(5.0, color="grey", ls=":")
+    ax.axvline(TRANSIENT_S, color="grey", ls=":")  # where the accuracy figures start
     ax.set_xlabel("t (s)")
     ax.set_ylabel("|x - x_ref| (mm)")
     ax.set_title("Figs. 20-21: position error profile")
@@ -195,9 +197,9 @@ def flight_figures(plan, log):
 _ROWS = (
     ("mission_completed", "mission completed", "{}"),
     ("failure", "failure", "{}"),
-    ("max_position_error_m", "max position error after 5 s (mm)", "mm"),
-    ("rms_position_error_m", "RMS position error after 5 s (mm)", "mm"),
-    ("max_pointing_error_deg", "max pointing error after 5 s (deg)", "{:.2f}"),
+    ("max_position_error_m", f"max position error after {TRANSIENT_S:g} s (mm)", "mm"),
+    ("rms_position_error_m", f"RMS position error after {TRANSIENT_S:g} s (mm)", "mm"),
+    ("max_pointing_error_deg", f"max pointing error after {TRANSIENT_S:g} s (deg)", "{:.2f}"),
     ("min_obstacle_clearance_m", "min obstacle clearance (m)", "{:.3f}"),
     ("max_corridor_excursion_m", "max corridor excursion (m)", "{:.3f}"),
     ("coverage_fraction", "coverage of the free cells", "{:.3f}"),
