@@ -5,12 +5,13 @@ import inspect
 
 import numpy as np
 import pytest
+from finite_differences import assert_desired_rates_match
 
 from drake_gnc.config import load_mission
-from drake_gnc.controller import control_law, desired_attitude, make_gains
+from drake_gnc.controller import control_law, make_gains
 from drake_gnc.diagram import build_closed_loop, simulate
 from drake_gnc.planning import plan_mission
-from drake_gnc.riccati import solve_min_snap
+from drake_gnc.stability import hover_trajectory
 
 ROOT = __import__("pathlib").Path(__file__).resolve().parents[1]
 
@@ -22,18 +23,10 @@ def plan():
     return plan_mission(dataclasses.replace(m, sensors=quiet))
 
 
-def hover_reference(plan, T=10.0):
-    p0 = plan.waypoints.position[0]
-    Y = np.zeros((3, 9))
-    Y[:, :3] = p0
-    x0 = np.zeros(12)
-    x0[:3] = p0
-    return solve_min_snap([0.0, T / 2, T], Y, x0, *plan.weights), p0
-
-
 @pytest.mark.parametrize("use_filter", [False, True])
 def test_hover_converges_to_pointing_attitude(plan, use_filter):
-    ref, p0 = hover_reference(plan)
+    ref = hover_trajectory(plan, 10.0)
+    p0 = plan.waypoints.position[0]
     loop = build_closed_loop(plan, use_filter=use_filter, trajectory=ref)
     log, _ = simulate(loop, t_final=10.0)
     # Starting at attitude I, the vehicle must yaw to point b2 at S_p and hold position.
@@ -46,7 +39,7 @@ def test_hover_converges_to_pointing_attitude(plan, use_filter):
 
 
 def test_controller_inputs_carry_no_attitude(plan):
-    ref, _ = hover_reference(plan)
+    ref = hover_trajectory(plan, 10.0)
     loop = build_closed_loop(plan, trajectory=ref)
     names = {
         loop.controller.get_input_port(i).get_name()
@@ -74,19 +67,5 @@ def test_desired_rates_match_finite_differences(plan):
     reference, with the vehicle on it (zero feedback)."""
     g = make_gains(plan.mission, plan.pointing_target(), (0.0, 1.0, 0.0))
     tr = plan.trajectory
-
-    def Rd(t):
-        y = tr.derivatives([t])[0]
-        _, (b1, b2, b3), W, dW = desired_attitude(g, y[:3], y[3:6], y)
-        return np.column_stack([b1, b2, b3]), np.array(W), np.array(dW)
-
-    h = 1e-4
-    for t in np.random.default_rng(0).uniform(1, tr.t_final - 1, 12):
-        R0, W, dW = Rd(t)
-        Rp, Wp, _ = Rd(t + h)
-        Rm, Wm, _ = Rd(t - h)
-        Rdot = (Rp - Rm) / (2 * h)
-        S = R0.T @ Rdot
-        W_fd = np.array([S[2, 1], S[0, 2], S[1, 0]])
-        np.testing.assert_allclose(W, W_fd, atol=1e-6)
-        np.testing.assert_allclose(dW, (Wp - Wm) / (2 * h), atol=1e-5)
+    times = np.random.default_rng(0).uniform(1, tr.t_final - 1, 12)
+    assert_desired_rates_match(g, tr, times, atol_w=1e-6, atol_dw=1e-5)

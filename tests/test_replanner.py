@@ -54,19 +54,34 @@ def flat_plan():
     return plan_mission(load_mission(FLAT / "mission.yaml"))
 
 
+def _surface(c):
+    """Dense samples of a cylinder's side and top: the nearest one approximates a distance."""
+    h = c.top - c.base
+    th, z = np.meshgrid(np.linspace(0, 2 * np.pi, 400), np.linspace(0, h, 120))
+    side = np.column_stack(
+        [
+            c.x + c.radius * np.cos(th.ravel()),
+            c.y + c.radius * np.sin(th.ravel()),
+            c.base + z.ravel(),
+        ]
+    )
+    rr, tt = np.meshgrid(np.linspace(0, c.radius, 60), np.linspace(0, 2 * np.pi, 200))
+    r, t = rr.ravel(), tt.ravel()
+    top = np.column_stack([c.x + r * np.cos(t), c.y + r * np.sin(t), np.full(r.size, c.top)])
+    return np.vstack([side, top])
+
+
+def _outside(p, c):
+    return np.hypot(p[0] - c.x, p[1] - c.y) >= c.radius or p[2] >= c.top
+
+
 def test_cylinder_distance_against_brute_force():
     c = Cylinder(1.0, 2.0, 0.5, 0.0, 3.0)
+    surface = _surface(c)
     rng = np.random.default_rng(0)
-    # Sample the cylinder's surface densely; the nearest sample approximates the distance.
-    th, z = np.meshgrid(np.linspace(0, 2 * np.pi, 400), np.linspace(0, 3, 120))
-    side = np.column_stack([1 + 0.5 * np.cos(th.ravel()), 2 + 0.5 * np.sin(th.ravel()), z.ravel()])
-    rr, tt = np.meshgrid(np.linspace(0, 0.5, 60), np.linspace(0, 2 * np.pi, 200))
-    top = np.column_stack([1 + rr.ravel() * np.cos(tt.ravel()), 2 + rr.ravel() * np.sin(tt.ravel()),
-                           np.full(rr.size, 3.0)])  # fmt: skip
-    surface = np.vstack([side, top])
     for _ in range(40):
         p = rng.uniform([-2, -1, 0.5], [4, 5, 6])
-        if np.hypot(p[0] - 1, p[1] - 2) < 0.5 and p[2] < 3:
+        if not _outside(p, c):
             continue
         d, grad = cylinder_distance(p, c)
         brute = np.linalg.norm(surface - p, axis=1).min()
@@ -77,18 +92,21 @@ def test_cylinder_distance_against_brute_force():
 
 
 def test_range_sensor_is_the_distance_to_each_surface():
-    """The range sensor system reports cylinder_distance for each obstacle."""
+    """The range sensor system, fed a whole plant state, against the sampled surfaces."""
     cs = [Cylinder(8.0, 1.25, 0.2, 0.0, 1.5), Cylinder(12.0, 4.1, 0.15, 0.3, 4.0)]
+    surfaces = [_surface(c) for c in cs]
     sensor = RangeSensor(cs)
     ctx = sensor.CreateDefaultContext()
     rng = np.random.default_rng(4)
-    pts = np.c_[rng.uniform(6, 14, 40), rng.uniform(0, 6, 40), rng.uniform(0, 5, 40)]
-    for p in pts:
-        x = np.zeros(13)
-        x[4:7] = p
+    for p in np.c_[rng.uniform(6, 14, 40), rng.uniform(0, 6, 40), rng.uniform(0.5, 5, 40)]:
+        if not all(_outside(p, c) for c in cs):
+            continue
+        q = rng.normal(size=4)
+        x = np.concatenate([q / np.linalg.norm(q), p, rng.normal(size=6)])  # attitude, rates
         sensor.GetInputPort("plant_state").FixValue(ctx, x)
         got = sensor.GetOutputPort("ranges").Eval(ctx)
-        np.testing.assert_array_equal(got, [cylinder_distance(p, c)[0] for c in cs])
+        brute = [np.linalg.norm(sf - p, axis=1).min() for sf in surfaces]
+        np.testing.assert_allclose(got, brute, atol=0.02)
 
 
 @pytest.mark.parametrize(

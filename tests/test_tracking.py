@@ -5,6 +5,7 @@ import dataclasses
 
 import numpy as np
 import pytest
+from finite_differences import assert_desired_rates_match
 from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import DiagramBuilder
 from pydrake.systems.primitives import ConstantVectorSource, VectorLogSink
@@ -99,20 +100,8 @@ def test_flight_over_the_pointing_target_stays_smooth(plans):
 def test_desired_rates_in_the_singular_cone_match_finite_differences(plans):
     g, tr, t, D, passes = _flat_overpass(plans, 0.01)
     k = int(np.argmin(passes))
-
-    def Rd(tt):
-        y = tr.derivatives([tt])[0]
-        _, (b1, b2, b3), W, dW = desired_attitude(g, y[:3], y[3:6], y)
-        return np.column_stack([b1, b2, b3]), np.array(W), np.array(dW)
-
-    h = 1e-4
-    for tt in t[k] + np.linspace(-2.5, 2.5, 11):
-        R0, W, dW = Rd(tt)
-        Rp, Wp, _ = Rd(tt + h)
-        Rm, Wm, _ = Rd(tt - h)
-        S = R0.T @ (Rp - Rm) / (2 * h)
-        np.testing.assert_allclose(W, [S[2, 1], S[0, 2], S[1, 0]], atol=1e-5)
-        np.testing.assert_allclose(dW, (Wp - Wm) / (2 * h), atol=1e-4)
+    times = t[k] + np.linspace(-2.5, 2.5, 11)
+    assert_desired_rates_match(g, tr, times, atol_w=1e-5, atol_dw=1e-4)
 
 
 def test_imu_noise_mean_and_variance_match_the_setting():
