@@ -1,15 +1,19 @@
 """Command line: `drake-gnc plan MISSION.yaml --out DIR`, `drake-gnc fly MISSION.yaml --out DIR
 [--seed N]`.
 
-Bad input exits 2 with one line `error: FILE: KEY: what is wrong`; outputs are built in a
-temporary folder beside DIR and renamed into place, so DIR is never half-written. A flight
-that ends early writes its report and exits 1.
+Exit codes (DESIGN.md): 0 done; 1 a flight that did not complete its mission (its folder is
+written, with the reason); 2 bad input, one line `error: FILE: KEY: what is wrong`; 3 an
+internal error, one line `internal error: ...` with the traceback in `DIR.error.log`; 130
+interrupted. Outputs are built in a temporary folder beside DIR and renamed into place, so DIR
+is never half-written.
 """
 
 from __future__ import annotations
 
 import argparse
 import sys
+import tempfile
+import traceback
 from pathlib import Path
 
 from drake_gnc.errors import FlightError, InputError
@@ -70,3 +74,20 @@ def main(argv=None):
     except KeyboardInterrupt:
         print("error: interrupted; no output written", file=sys.stderr)
         return 130
+    except Exception as e:  # our bug, not the user's: one line here, the traceback in a file
+        log = internal_error_log(args.out)
+        what = " ".join(f"{type(e).__name__}: {e}".split())
+        print(f"internal error: {what} (traceback in {log}); no output written", file=sys.stderr)
+        return 3
+
+
+def internal_error_log(out: Path) -> Path:
+    """Write the traceback being handled to `DIR.error.log` beside DIR; returns its path."""
+    log = Path(out).resolve().with_name(Path(out).name + ".error.log")
+    try:
+        log.parent.mkdir(parents=True, exist_ok=True)
+        log.write_text(traceback.format_exc())
+    except OSError:
+        log = Path(tempfile.mkstemp(prefix="drake_gnc.", suffix=".error.log")[1])
+        log.write_text(traceback.format_exc())
+    return log

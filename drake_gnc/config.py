@@ -37,14 +37,17 @@ class TrajectoryConfig:
 @dataclass(frozen=True)
 class VehicleConfig:
     """Quadrotor of Sec. 3: m = 4.34 kg, J = diag(0.0820, 0.0845, 0.1377) kg m^2 (the printed
-    0.820 is a misprint, README of the paper); arm and rotor moment ratio only shape the mixer."""
+    0.820 is a misprint, docs/errata.md); arm and rotor moment ratio shape the mixer. The
+    airframe is a sphere of `radius` (half-span with rotors: 0.315 m arm + 0.12 m rotor) for
+    clearance and map inflation; each rotor gives a thrust in [0, rotor_max_thrust]."""
 
     mass_kg: float = _f(4.34, "mass", lo=0.0, lo_open=True)
     inertia_kg_m2: tuple = field(default=(0.0820, 0.0845, 0.1377), metadata={"yaml": "inertia"})
     gravity_m_s2: float = _f(9.81, "gravity", lo=0.0, lo_open=True)
     arm_length_m: float = _f(0.315, "arm_length", lo=0.0, lo_open=True)
     moment_ratio_m: float = _f(0.0245, "moment_ratio", lo=0.0, lo_open=True)
-    max_thrust_n: float = _f(120.0, "max_thrust", lo=0.0, lo_open=True)
+    radius_m: float = _f(0.435, "radius", lo=0.0, lo_open=True)
+    rotor_max_thrust_n: float = _f(30.0, "rotor_max_thrust", lo=0.0, lo_open=True)
 
 
 @dataclass(frozen=True)
@@ -85,11 +88,13 @@ class ControllerConfig:
     attitude_filter: str = field(default="mahony", metadata={"choices": ("none", "mahony")})
     filter_k_p: float = _f(2.0, lo=0.0, lo_open=True, doc="Mahony vector gain, 1/s")
     filter_k_rate: float = _f(40.0, lo=0.0, lo_open=True, doc="rate-observer gain, 1/s")
-    # sin of the angle between s and b3d below which the pointing blends to the fallback
-    # heading: 0.8 (53 deg) spreads the 180 deg yaw turn of a flight straight over S_p at 2 m
-    # and 1 m/s over 5 s (0.2 N m of yaw feed-forward; 0.2 would need over 4 N m); a fast
-    # turn also lets the noisy TRIAD estimate of E leak the yaw rate into roll and pitch.
-    singular_cone: float = _f(0.8, lo=0.0, lo_open=True, hi=0.9, doc="ERRATA 14 blend width")
+    # The commanded heading (docs/pointing.md): its bounds keep the yaw torque it asks
+    # (J_zz max_yaw_accel, 0.28 N m) well inside what the rotors give at hover (about 1 N m).
+    max_yaw_rate_rad_s: float = _f(1.0, "max_yaw_rate", lo=0.0, lo_open=True, doc="rad/s")
+    max_yaw_accel_rad_s2: float = _f(2.0, "max_yaw_accel", lo=0.0, lo_open=True, doc="rad/s^2")
+    pointing_hold_radius_m: float = _f(
+        1.0, "pointing_hold_radius", lo=0.0, lo_open=True, doc="heading held this near S_p, m"
+    )
 
 
 @dataclass(frozen=True)
@@ -103,10 +108,21 @@ class ReplannerConfig:
     n: float = _f(2.0, lo=0.0, lo_open=True)
     max_speed_m_s: float = _f(1.0, "max_speed", lo=0.0, lo_open=True)
     max_accel_m_s2: float = _f(1.0, "max_accel", lo=0.0, lo_open=True)
-    clearance_m: float = _f(0.4, "clearance", lo=0.0, doc="kept from obstacle surfaces, m")
+    clearance_m: float = _f(
+        0.05, "clearance", lo=0.0, doc="kept beyond vehicle.radius + safety_radius, m"
+    )
     max_climb_m: float = _f(1.5, "max_climb", lo=0.0, doc="above altitude_agl to fly over, m")
     wall_influence_m: float = _f(0.5, "wall_influence", lo=0.0, lo_open=True)
     range_rate_hz: float = _f(50.0, "range_rate", lo=1.0, hi=10000.0)
+
+
+@dataclass(frozen=True)
+class VerdictConfig:
+    """When a flight is not a completed mission, beyond touching anything, a rotor limit or
+    the re-planner giving up: tracking or pointing worse than these after the transient."""
+
+    max_position_error_m: float = _f(0.2, "max_position_error", lo=0.0, lo_open=True)
+    max_pointing_error_deg: float = _f(15.0, "max_pointing_error", lo=0.0, lo_open=True)
 
 
 @dataclass(frozen=True)
@@ -137,6 +153,7 @@ class Mission:
     sensors: SensorConfig = SensorConfig()
     controller: ControllerConfig = ControllerConfig()
     replanner: ReplannerConfig = ReplannerConfig()
+    verdict: VerdictConfig = VerdictConfig()
 
     def with_seed(self, seed: int) -> Mission:
         return dataclasses.replace(self, seed=int(seed))
@@ -148,6 +165,7 @@ _SECTIONS = {
     "sensors": SensorConfig,
     "controller": ControllerConfig,
     "replanner": ReplannerConfig,
+    "verdict": VerdictConfig,
 }
 
 
@@ -280,6 +298,14 @@ def _check_consistency(m: Mission):
     p = m.path
     if min(m.vehicle.inertia_kg_m2) <= 0:
         raise InputError(p, "vehicle.inertia", "must be positive")
+    weight = m.vehicle.mass_kg * m.vehicle.gravity_m_s2
+    if 4.0 * m.vehicle.rotor_max_thrust_n <= 1.2 * weight:
+        raise InputError(
+            p,
+            "vehicle.rotor_max_thrust",
+            f"four rotors of {m.vehicle.rotor_max_thrust_n:g} N leave no margin to fly "
+            f"{weight:.1f} N (need over {1.2 * weight / 4.0:.1f} N each)",
+        )
     if min(m.controller.rho) <= 0:
         raise InputError(p, "controller.rho", "must be positive")
     if min(m.controller.k_omega) <= 0:
@@ -290,6 +316,15 @@ def _check_consistency(m: Mission):
     ):
         if math.hypot(*v) < 1e-9:
             raise InputError(p, f"sensors.{key}", "must be a non-zero vector")
+    ticks = m.sensors.rate_hz / m.replanner.range_rate_hz
+    if abs(ticks - round(ticks)) > 1e-9 * ticks or round(ticks) < 1:
+        raise InputError(
+            p,
+            "replanner.range_rate",
+            f"{m.replanner.range_rate_hz:g} Hz is not sensors.rate_hz "
+            f"({m.sensors.rate_hz:g} Hz) over a whole number: its updates must fall on the "
+            "controller's ticks",
+        )
     g = _unit(m.sensors.gravity_direction)
     b = _unit(m.sensors.magnetic_direction)
     if abs(sum(x * y for x, y in zip(g, b, strict=True))) > 0.99:

@@ -7,8 +7,10 @@ numpy, and this runs 500 times per simulated second.
 
 Choices where the paper is silent or misprinted (see README):
 - Eq. 23 with a = x_d'' (ERRATA 13).
-- Pointing (Eqs. 21-22): near the singular case s || b3d the projected pointing direction is
-  blended with a fixed horizontal fallback heading (ERRATA 14), continuously.
+- Pointing (Eqs. 21-22, ERRATA 14): b2d is a commanded heading projected normal to b3d, the
+  heading a state that follows the bearing of S_p with bounded rate and acceleration and is
+  held near S_p (docs/pointing.md: any memoryless law has a singular point somewhere).
+- The mixer (`allocate`): rotor thrusts within [0, rotor_max_thrust], yaw given up first.
 - Omega_d, Omega_d' analytic from the reference's jerk and snap (ERRATA 18), plus the
   derivative of the position feedback's position term (-k_x e_v, from the measured velocity).
 - Eq. 23's feedback saturated in two stages (ERRATA 20): the closing speed, then the force.
@@ -27,7 +29,12 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from pydrake.common.eigen_geometry import Quaternion
+from pydrake.math import RotationMatrix
+from pydrake.systems.framework import LeafSystem
+from pydrake.systems.primitives import Demultiplexer
 
+from drake_gnc.plant import allocation_matrix
 from drake_gnc.sensors import rotate_to_body
 
 
@@ -87,31 +94,6 @@ def _project_derivs(s, s1, s2, b, b1, b2):
     return p, p1, p2
 
 
-_BLEND_K = 0.5 * math.pi * 15.0 / 8.0  # phi'(0) of the blend angle below
-
-
-def _blend(x):
-    """ERRATA 14 blend weight g(x) (mu = delta g(r / delta)) and its derivatives g', g''.
-
-    With p normal to the fallback q, b2d ~ p + mu q makes the angle phi(x) with q, where we
-    choose phi = (pi/2) (15/8) (x - 2x^3/3 + x^5/5): its rate is nearly uniform across the
-    cone (peak 1.9 times the mean, against 2.4 for a cubic weight) and g, g', g'' vanish at
-    x = 1, so b2d, Omega_d and Omega_d' are continuous where the blend starts."""
-    if x < 1e-3:  # series of x cot(phi) at 0, to O(x^4)
-        c = 2.0 / (3.0 * _BLEND_K) - _BLEND_K / 3.0
-        return 1.0 / _BLEND_K + c * x * x, 2.0 * c * x, 2.0 * c
-    x2 = x * x
-    phi = _BLEND_K * x * (1.0 - 2.0 * x2 / 3.0 + x2 * x2 / 5.0)
-    phi1 = _BLEND_K * (1.0 - x2) ** 2
-    phi2 = -4.0 * _BLEND_K * x * (1.0 - x2)
-    cot = math.cos(phi) / math.sin(phi)
-    csc2 = 1.0 + cot * cot
-    g = x * cot
-    g1 = cot - x * phi1 * csc2
-    g2 = csc2 * (-2.0 * phi1 - x * phi2 + 2.0 * x * phi1 * phi1 * cot)
-    return g, g1, g2
-
-
 def _saturate(y, y1, ny, limit):
     """y limit/|y| and its time derivative (limit/|y|) (y' - yhat (yhat . y'))."""
     k = limit / ny
@@ -163,13 +145,20 @@ class Gains:
     r2: tuple  # inertial direction seen by sensor 2 (unit)
     heading_scale: float  # 1 / |r1 x r2|^2
     pointing_target: tuple  # S_p, m
-    fallback_heading: tuple  # unit horizontal vector used near s || b3d (ERRATA 14)
-    singular_cone: float  # blend width on |s - (s.b3d) b3d|
+    fallback_heading_rad: float  # heading held when the flight starts over S_p
+    max_yaw_rate: float  # rad/s, bound on the commanded heading's rate
+    max_yaw_accel: float  # rad/s^2, bound on its acceleration (the yaw torque it asks)
+    hold_radius: float  # m: within it of S_p (horizontally) the heading is held
+    allocation: tuple  # rows: (f, tau) = allocation @ rotor thrusts
+    mixer: tuple  # rows of the allocation's inverse: rotor thrusts = mixer @ (f, tau)
+    rotor_max_thrust: float  # N per rotor
 
 
-def desired_attitude(g: Gains, x, v, ref):
-    """Eqs. 21-26 and 31: b3d from the position loop, b2d from the pointing direction, and
-    Omega_d, Omega_d' (body frame of R_d). Returns (|F|, (b1d, b2d, b3d), Omega_d, dOmega_d)."""
+def desired_attitude(g: Gains, x, v, ref, heading):
+    """Eqs. 21-26 and 31: b3d from the position loop, b2d from the commanded heading
+    `heading` = (psi, psi', psi'') (rad, rad/s, rad/s^2: b2d's horizontal direction
+    (cos psi, sin psi, 0) and its rates, from `heading_step`), and Omega_d, Omega_d' (body
+    frame of R_d). Returns (|F|, (b1d, b2d, b3d), Omega_d, dOmega_d)."""
     xd, vd, ad, jd, sd = ref[0:3], ref[3:6], ref[6:9], ref[9:12], ref[12:15]
     m = g.mass
     # -k_x e_x - k_v e_v written as -k_v (e_v + (k_x / k_v) e_x), with the position term
@@ -197,28 +186,14 @@ def desired_attitude(g: Gains, x, v, ref):
     F1 = _add(fb1, jd, m)
     F2 = _scale(sd, m)
     b3, b31, b32 = _unit_derivs(F, F1, F2)
-    w = (g.pointing_target[0] - xd[0], g.pointing_target[1] - xd[1], g.pointing_target[2] - xd[2])
-    s, s1, s2 = _unit_derivs(w, _scale(vd, -1.0), _scale(ad, -1.0))  # Eq. 21
-    p, p1, p2 = _project_derivs(s, s1, s2, b3, b31, b32)  # Eq. 22 before normalising
-    r = math.sqrt(_dot(p, p))
-    delta = g.singular_cone
-    if r < delta:  # ERRATA 14: add mu(r) times the projected fallback heading
-        h = g.fallback_heading
-        q, q1, q2 = _project_derivs(h, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), b3, b31, b32)
-        g0, g1, g2 = _blend(r / delta)
-        mu = delta * g0
-        if r > 1e-12:
-            ph = _scale(p, 1.0 / r)
-            r1 = _dot(ph, p1)
-            ph1 = _scale(_add(p1, ph, -r1), 1.0 / r)
-            r2 = _dot(ph1, p1) + _dot(ph, p2)
-            mu1 = g1 * r1
-            mu2 = g2 / delta * r1 * r1 + g1 * r2
-        else:
-            mu1 = mu2 = 0.0
-        p2 = _add(_add(_add(p2, q, mu2), q1, 2.0 * mu1), q2, mu)
-        p1 = _add(_add(p1, q, mu1), q1, mu)
-        p = _add(p, q, mu)
+    # Eqs. 21-22 with memory (docs/pointing.md): b2d is the heading h(psi) projected normal to b3d;
+    # psi follows the bearing of S_p through `heading_step`, never a function of x_d alone.
+    psi, w_psi, a_psi = heading
+    c, sn = math.cos(psi), math.sin(psi)
+    h, hp = (c, sn, 0.0), (-sn, c, 0.0)
+    h1 = _scale(hp, w_psi)
+    h2 = _add(_scale(hp, a_psi), h, -w_psi * w_psi)
+    p, p1, p2 = _project_derivs(h, h1, h2, b3, b31, b32)
     b2, b21, b22 = _unit_derivs(p, p1, p2)
     b1 = _cross(b2, b3)  # Eq. 26
     b11 = _add(_cross(b21, b3), _cross(b2, b31))
@@ -237,9 +212,10 @@ def desired_attitude(g: Gains, x, v, ref):
     return math.sqrt(_dot(F, F)), (b1, b2, b3), Wd, dWd
 
 
-def control_law(g: Gains, bm1, bm2, omega, x, v, ref):
-    """Eqs. 27-31 with ERRATA 15-17: (f, tau, b2d, b3d) from measurements and the reference."""
-    fmag, (b1, b2, b3), Wd, dWd = desired_attitude(g, x, v, ref)
+def control_law(g: Gains, bm1, bm2, omega, x, v, ref, heading):
+    """Eqs. 27-31 with ERRATA 15-17: (f, tau, b2d, b3d) from measurements, the reference and
+    the commanded heading (see `desired_attitude`)."""
+    fmag, (b1, b2, b3), Wd, dWd = desired_attitude(g, x, v, ref, heading)
     r1, r2 = g.r1, g.r2
     # b_id = R_d^T r_i: the directions as the desired body frame would see them.
     bd1 = (_dot(b1, r1), _dot(b2, r1), _dot(b3, r1))
@@ -259,6 +235,113 @@ def control_law(g: Gains, bm1, bm2, omega, x, v, ref):
     gyro = _cross(omega, JW)
     tau = (gyro[0] + Jx * acc[0], gyro[1] + Jy * acc[1], gyro[2] + Jz * acc[2])  # Eq. 27
     return f, tau, b2, b3
+
+
+# The commanded heading (docs/pointing.md). Gains of its second-order filter: psi'' =
+# k_w (psi'*_ff + k_psi e - psi'), a double pole at 4 1/s, before the rate and acceleration
+# bounds; the bearing's own rate is fed forward, so a steady turn is followed with no lag.
+_K_PSI = 2.0  # 1/s
+_K_W = 8.0  # 1/s
+_REVERSAL = 0.2  # rad: within this of a half-turn, keep turning the way the heading turns
+
+
+def _bearing(g: Gains, xd, vd):
+    """Bearing psi* of S_p seen from the reference (rad), its rate (rad/s), and the weight of
+    the pointing objective: 0 within `hold_radius` of S_p horizontally, where the bearing is
+    undefined or turns faster than the heading may, rising smoothly to 1 at twice it."""
+    wx, wy = g.pointing_target[0] - xd[0], g.pointing_target[1] - xd[1]
+    rho2 = wx * wx + wy * wy
+    x = (math.sqrt(rho2) - g.hold_radius) / g.hold_radius
+    if x <= 0.0:
+        return 0.0, 0.0, 0.0
+    weight = 1.0 if x >= 1.0 else x * x * (3.0 - 2.0 * x)
+    return math.atan2(wy, wx), (wy * vd[0] - wx * vd[1]) / rho2, weight
+
+
+def pointing_heading(g: Gains, xd):
+    """The heading the pointing objective asks for at x_d: toward S_p, or the fallback within
+    the hold radius (where a hovering vehicle settles)."""
+    psi, _, weight = _bearing(g, xd, (0.0, 0.0, 0.0))
+    return psi if weight > 0.0 else g.fallback_heading_rad
+
+
+def measured_heading(g: Gains, bm1, bm2, xd):
+    """The vehicle's own heading from the measured vectors (TRIAD), where the commanded heading
+    starts: the horizontal direction of b2 (pointing_heading when b2 is near vertical)."""
+    R = RotationMatrix(Quaternion(attitude_from_vectors(g, bm1, bm2))).matrix()
+    if math.hypot(R[0, 1], R[1, 1]) < 0.1:
+        return pointing_heading(g, xd)
+    return math.atan2(R[1, 1], R[0, 1])
+
+
+def heading_rates(g: Gains, psi, w_psi, xd, vd):
+    """psi'' commanded now for the heading (psi, psi'): toward the bearing of S_p, with the
+    rate bounded by max_yaw_rate and the acceleration by max_yaw_accel. Near a half-turn the
+    heading keeps the sense it is already turning in (hysteresis: no dithering between the
+    two ways round when S_p passes under the vehicle)."""
+    target, rate, weight = _bearing(g, xd, vd)
+    e = (target - psi + math.pi) % (2.0 * math.pi) - math.pi
+    if abs(e) > math.pi - _REVERSAL and e * w_psi < 0.0:
+        e += math.copysign(2.0 * math.pi, w_psi)
+    w_max = g.max_yaw_rate
+    w_star = max(-w_max, min(w_max, weight * (rate + _K_PSI * e)))
+    a_max = g.max_yaw_accel
+    return max(-a_max, min(a_max, _K_W * (w_star - w_psi)))
+
+
+def heading_step(g: Gains, psi, w_psi, a_psi, dt):
+    """The heading one tick on, psi'' held over the tick (the rates Omega_d assumes)."""
+    return psi + dt * (w_psi + 0.5 * dt * a_psi), w_psi + dt * a_psi
+
+
+def heading_profile(g: Gains, ref, dt):
+    """The commanded heading along reference samples `ref` (K, >= 6: position, velocity)
+    `dt` apart, as the controller runs it once its heading points at S_p: (K, 3) of psi,
+    psi', psi''."""
+    out = np.empty((len(ref), 3))
+    psi, w = pointing_heading(g, ref[0][:3]), 0.0
+    for k, y in enumerate(ref):
+        a = heading_rates(g, psi, w, y[:3], y[3:6])
+        out[k] = psi, w, a
+        psi, w = heading_step(g, psi, w, a, dt)
+    return out
+
+
+def allocate(g: Gains, f, tau):
+    """Rotor thrusts for (f, tau) within [0, rotor_max_thrust]; when the rotors can't give
+    all of it, yaw torque is given up first, then roll and pitch torque (scaled together, so
+    the tilt keeps its axis), and the collective thrust last (clipped). Returns the four
+    thrusts (N) and whether all of (f, tau) was given."""
+    M, top = g.mixer, g.rotor_max_thrust
+
+    def thrusts(w):
+        return [row[0] * w[0] + row[1] * w[1] + row[2] * w[2] + row[3] * w[3] for row in M]
+
+    def largest(base, extra):
+        """Largest k in [0, 1] with base + k extra within the limits (base within them)."""
+        k = 1.0
+        for b, d in zip(base, extra, strict=True):
+            if b + d > top:
+                k = min(k, (top - b) / d)
+            elif b + d < 0.0:
+                k = min(k, -b / d)
+        return max(k, 0.0)
+
+    def within(u):
+        return all(0.0 <= x <= top for x in u)
+
+    u = thrusts((f, *tau))
+    if within(u):
+        return u, True
+    roll_pitch = thrusts((f, tau[0], tau[1], 0.0))
+    if within(roll_pitch):
+        k = largest(roll_pitch, thrusts((0.0, 0.0, 0.0, tau[2])))
+        return thrusts((f, tau[0], tau[1], k * tau[2])), False
+    f = max(0.0, min(4.0 * top, f))
+    hover = thrusts((f, 0.0, 0.0, 0.0))
+    k = largest(hover, thrusts((0.0, tau[0], tau[1], 0.0)))
+    u = thrusts((f, k * tau[0], k * tau[1], 0.0))
+    return [max(0.0, min(top, x)) for x in u], False
 
 
 def mahony_step(g: Gains, k_p, k_rate, dt, q, W, bm1, bm2, omega_m, tau):
@@ -305,14 +388,19 @@ def mahony_step(g: Gains, k_p, k_rate, dt, q, W, bm1, bm2, omega_m, tau):
 def attitude_from_vectors(g: Gains, bm1, bm2):
     """Quaternion (w, x, y, z) of R from two measured directions alone (TRIAD): with rows
     t_k^b = R^T t_k^r, R = T_r^T T_b. Starts the filter where the vectors put it."""
-    from pydrake.math import RotationMatrix
-
     Tb = np.array(triad(bm1, bm2))
     Tr = np.array(triad(g.r1, g.r2))
     return tuple(RotationMatrix(Tr.T @ Tb).ToQuaternion().wxyz())
 
 
+def fallback_heading_rad(theta_rad):
+    """The heading held when a flight starts within the hold radius of S_p, where its bearing
+    is undefined: across the main lines (orientation theta_rad)."""
+    return theta_rad + 0.5 * math.pi
+
+
 def make_gains(mission, pointing_target, fallback_heading) -> Gains:
+    """The controller's model and gains; `fallback_heading` in rad (`fallback_heading_rad`)."""
     v, c, s = mission.vehicle, mission.controller, mission.sensors
 
     def unit(a):
@@ -321,6 +409,7 @@ def make_gains(mission, pointing_target, fallback_heading) -> Gains:
         return tuple(x / n for x in a)
 
     c12 = _cross(unit(s.gravity_direction), unit(s.magnetic_direction))
+    allocation = allocation_matrix(v.arm_length_m, v.moment_ratio_m)
     return Gains(
         mass=v.mass_kg,
         inertia=tuple(v.inertia_kg_m2),
@@ -335,96 +424,113 @@ def make_gains(mission, pointing_target, fallback_heading) -> Gains:
         r2=unit(s.magnetic_direction),
         heading_scale=1.0 / _dot(c12, c12),
         pointing_target=tuple(float(x) for x in pointing_target),
-        fallback_heading=unit(fallback_heading),
-        singular_cone=c.singular_cone,
+        fallback_heading_rad=float(fallback_heading),
+        max_yaw_rate=c.max_yaw_rate_rad_s,
+        max_yaw_accel=c.max_yaw_accel_rad_s2,
+        hold_radius=c.pointing_hold_radius_m,
+        allocation=tuple(tuple(float(x) for x in row) for row in allocation),
+        mixer=tuple(tuple(float(x) for x in row) for row in np.linalg.inv(allocation)),
+        rotor_max_thrust=v.rotor_max_thrust_n,
     )
 
 
 _STARTUP_S = 0.3  # s, time constant of the filter's start-up gain
 
+# The controller's state: one vector, one read and one write per tick.
+COMMAND = slice(0, 4)  # thrust f (N) and torque tau (N m, body frame) the law asks for
+POINTING = slice(4, 10)  # commanded pointing direction b2d, thrust direction b3d (map frame)
+FILTER = slice(10, 18)  # attitude filter: rate estimate (rad/s, body), quaternion, started
+HEADING = slice(18, 21)  # commanded heading psi (rad), psi' (rad/s), started
+ROTORS = slice(21, 25)  # rotor thrust commands (N), within the rotors' limits
+STATE_SIZE = 25
 
-def _make_system():
-    from pydrake.systems.framework import LeafSystem
 
-    class GeometricController(LeafSystem):
-        """Discrete-time (zero-order hold) vector-measurement SE(3) controller.
+class GeometricController(LeafSystem):
+    """Discrete-time (zero-order hold) vector-measurement SE(3) controller with its mixer.
 
-        Inputs: `imu` (9): measured b_1, b_2 (body frame, unitless) and gyro (rad/s, body);
-        `position_velocity` (6): measured position (m) and velocity (m/s), map frame;
-        `reference` (15): position, velocity, acceleration, jerk, snap (m, s), map frame.
-        No input carries the attitude. Output `state` (18, held between ticks, a C++ state
-        port): thrust f (N) and torque tau (N m, body frame); commanded pointing direction
-        b2d and thrust direction b3d (unit, map frame); the attitude filter's rate estimate
-        (rad/s, body), quaternion (w, x, y, z) and a started flag (TRIAD on the first
-        sample), constant when off. One state vector: one read and one write per tick.
-        Period: 1 / sensors.rate_hz."""
+    Inputs: `imu` (9): measured b_1, b_2 (body frame, unitless) and gyro (rad/s, body);
+    `position_velocity` (6): measured position (m) and velocity (m/s), map frame;
+    `reference` (15): position, velocity, acceleration, jerk, snap (m, s), map frame.
+    No input carries the attitude. Output `state` (25, held between ticks, a C++ state port),
+    laid out as COMMAND, POINTING, FILTER, HEADING, ROTORS above; ROTORS drives the rotors.
+    Period: 1 / sensors.rate_hz."""
 
-        def __init__(self, gains: Gains, period, use_filter, k_p, k_rate):
-            super().__init__()
-            self.set_name("controller")
-            self.gains, self.period = gains, period
-            self.use_filter, self.k_p, self.k_rate = use_filter, k_p, k_rate
-            self._imu = self.DeclareVectorInputPort("imu", 9)
-            self._pv = self.DeclareVectorInputPort("position_velocity", 6)
-            self._ref = self.DeclareVectorInputPort("reference", 15)
-            hover = [gains.mass * gains.gravity, 0.0, 0.0, 0.0]
-            level = [0.0, 1.0, 0.0, 0.0, 0.0, 1.0]
-            self._x = self.DeclareDiscreteState(
-                hover + level + [0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0]
+    def __init__(self, gains: Gains, period, use_filter, k_p, k_rate):
+        super().__init__()
+        self.set_name("controller")
+        self.gains, self.period = gains, period
+        self.use_filter, self.k_p, self.k_rate = use_filter, k_p, k_rate
+        self._imu = self.DeclareVectorInputPort("imu", 9)
+        self._pv = self.DeclareVectorInputPort("position_velocity", 6)
+        self._ref = self.DeclareVectorInputPort("reference", 15)
+        x0 = np.zeros(STATE_SIZE)
+        x0[0] = gains.mass * gains.gravity
+        x0[POINTING] = [0.0, 1.0, 0.0, 0.0, 0.0, 1.0]
+        x0[FILTER.start + 3] = 1.0  # identity quaternion
+        x0[ROTORS] = 0.25 * gains.mass * gains.gravity
+        self._x = self.DeclareDiscreteState(x0)
+        self.DeclarePeriodicDiscreteUpdateEvent(period, 0.0, self._update)
+        # State output ports are evaluated in C++: no Python on the plant's hot path.
+        self.DeclareStateOutputPort("state", self._x)
+
+    def _update(self, context, state):
+        g = self.gains
+        # Python floats: arithmetic on numpy scalars is several times slower.
+        m = self._imu.Eval(context).tolist()
+        pv = self._pv.Eval(context).tolist()
+        ref = self._ref.Eval(context).tolist()
+        bm1, bm2, om = (m[0], m[1], m[2]), (m[3], m[4], m[5]), (m[6], m[7], m[8])
+        x = context.get_discrete_state(self._x).get_value().tolist()
+        flt = x[FILTER]
+        if self.use_filter:
+            if flt[7] == 0.0:
+                flt[3:7] = attitude_from_vectors(g, bm1, bm2)
+            # The filter's model is driven by the torque the rotors gave at the last tick.
+            u = x[ROTORS]
+            tau = tuple(sum(a * b for a, b in zip(row, u, strict=True)) for row in g.allocation[1:])
+            q, W, bm1, bm2 = mahony_step(
+                g,
+                # Start-up: a vector gain decaying from 10 k_p over the first second
+                # averages out the noise of the TRIAD start (about 2 deg) quickly, then
+                # hands over to the gain that filters best in flight.
+                self.k_p * (1.0 + 9.0 * math.exp(-context.get_time() / _STARTUP_S)),
+                self.k_rate,
+                self.period,
+                (flt[3], flt[4], flt[5], flt[6]),
+                (flt[0], flt[1], flt[2]),
+                bm1,
+                bm2,
+                om,
+                tau,
             )
-            self.DeclarePeriodicDiscreteUpdateEvent(period, 0.0, self._update)
-            # State output ports are evaluated in C++: no Python on the plant's hot path.
-            self.DeclareStateOutputPort("state", self._x)
-
-        def _update(self, context, state):
-            # Python floats: arithmetic on numpy scalars is several times slower.
-            m = self._imu.Eval(context).tolist()
-            pv = self._pv.Eval(context).tolist()
-            ref = self._ref.Eval(context).tolist()
-            bm1, bm2, om = (m[0], m[1], m[2]), (m[3], m[4], m[5]), (m[6], m[7], m[8])
-            x = context.get_discrete_state(self._x).get_value().tolist()
-            flt = x[10:18]
-            if self.use_filter:
-                if flt[7] == 0.0:
-                    flt[3:7] = attitude_from_vectors(self.gains, bm1, bm2)
-                q, W, bm1, bm2 = mahony_step(
-                    self.gains,
-                    # Start-up: a vector gain decaying from 10 k_p over the first second
-                    # averages out the noise of the TRIAD start (about 2 deg) quickly, then
-                    # hands over to the gain that filters best in flight.
-                    self.k_p * (1.0 + 9.0 * math.exp(-context.get_time() / _STARTUP_S)),
-                    self.k_rate,
-                    self.period,
-                    (flt[3], flt[4], flt[5], flt[6]),
-                    (flt[0], flt[1], flt[2]),
-                    bm1,
-                    bm2,
-                    om,
-                    (x[1], x[2], x[3]),
-                )
-                om = W
-                flt = (*W, *q, 1.0)
-            f, tau, b2d, b3d = control_law(
-                self.gains, bm1, bm2, om, (pv[0], pv[1], pv[2]), (pv[3], pv[4], pv[5]), ref
-            )
-            state.get_mutable_vector(self._x).SetFromVector((f, *tau, *b2d, *b3d, *flt))
-
-    return GeometricController
+            om = W
+            flt = (*W, *q, 1.0)
+        psi, w_psi, started = x[HEADING]
+        if started == 0.0:  # from the heading the vehicle has: no yaw step on the first tick
+            psi, w_psi = measured_heading(g, (m[0], m[1], m[2]), (m[3], m[4], m[5]), ref), 0.0
+        a_psi = heading_rates(g, psi, w_psi, ref, (ref[3], ref[4], ref[5]))
+        f, tau, b2d, b3d = control_law(
+            g, bm1, bm2, om, (pv[0], pv[1], pv[2]), (pv[3], pv[4], pv[5]), ref, (psi, w_psi, a_psi)
+        )
+        rotors, _ = allocate(g, f, tau)
+        psi, w_psi = heading_step(g, psi, w_psi, a_psi, self.period)
+        state.get_mutable_vector(self._x).SetFromVector(
+            (f, *tau, *b2d, *b3d, *flt, psi, w_psi, 1.0, *rotors)
+        )
 
 
 def add_controller(builder, gains, period, use_filter, k_p, k_rate):
-    """Add the controller to a DiagramBuilder (pydrake imported lazily: the math above needs
-    none). Returns (controller, ports): the LeafSystem `controller`, inputs as its own (see
-    `_make_system`), and its held state split in C++ (a Demultiplexer, in the same diagram:
-    cheaper than an exported port of a sub-diagram) into output ports `command` (4): thrust f
-    (N) and torque tau (N m, body frame); `pointing` (6): commanded pointing direction b2d
-    and thrust direction b3d (unit, map frame); `filter` (8): the attitude filter's rate
-    estimate (rad/s, body), quaternion (w, x, y, z) and started flag."""
-    from pydrake.systems.primitives import Demultiplexer
-
-    law = builder.AddSystem(_make_system()(gains, period, use_filter, k_p, k_rate))
-    split = builder.AddSystem(Demultiplexer([4, 6, 8]))
+    """Add the controller to a DiagramBuilder. Returns (controller, ports): the LeafSystem
+    `controller` (its inputs, see `GeometricController`), and its held state split in C++ (a
+    Demultiplexer, in the same diagram: cheaper than an exported port of a sub-diagram) into
+    output ports `command` (4): thrust f (N) and torque tau (N m, body frame) the law asks
+    for; `pointing` (6): b2d and b3d (unit, map frame); `filter` (8): the attitude filter's
+    rate estimate (rad/s, body), quaternion (w, x, y, z) and started flag; `heading` (3):
+    psi (rad), psi' (rad/s), started flag; `rotors` (4): rotor thrust commands (N)."""
+    law = builder.AddSystem(GeometricController(gains, period, use_filter, k_p, k_rate))
+    parts = {"command": COMMAND, "pointing": POINTING, "filter": FILTER}
+    parts.update({"heading": HEADING, "rotors": ROTORS})
+    split = builder.AddSystem(Demultiplexer([p.stop - p.start for p in parts.values()]))
     split.set_name("controller_outputs")
     builder.Connect(law.GetOutputPort("state"), split.get_input_port())
-    names = ("command", "pointing", "filter")
-    return law, {name: split.get_output_port(i) for i, name in enumerate(names)}
+    return law, {name: split.get_output_port(i) for i, name in enumerate(parts)}

@@ -23,10 +23,12 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy import ndimage
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import dijkstra
 from scipy.spatial import cKDTree
 
+from drake_gnc.errors import NothingToCover
 from drake_gnc.terrain import OccupancyGrid
 
 _UNCOVERED_PENALTY = 8.0  # metres of path charged per metre of swath left uncovered
@@ -84,11 +86,16 @@ class _Beam:
         X = self.s[:, None] * n[0] + self.u[None, :] * d[0]
         Y = self.s[:, None] * n[1] + self.u[None, :] * d[1]
         self.free = p.inflated.is_free(X, Y)  # (lines, samples)
-        self.d, self.n = d, n
+        self.d, self.n, self.swath = d, n, w
         # Free samples with an inflated obstacle within _SIDE_REACH swaths: lines off the
         # corridors' centres (or crossing them at an angle) pay for it.
         self.near = self.free & ~p.deep.is_free(X, Y)
         self.segments = self._cut(p.min_segment)
+        # The samples the path flies: those of the kept segments (a free stretch shorter than
+        # a segment, where a line crosses a corridor, covers nothing).
+        self.flown = np.zeros_like(self.free)
+        for i, a, b in self.segments:
+            self.flown[i, np.searchsorted(self.u, a) : np.searchsorted(self.u, b, "right")] = True
 
     def _cut(self, min_len):
         f = np.pad(self.free, ((0, 0), (1, 1)))
@@ -117,7 +124,7 @@ class _Beam:
         )
 
     def coverage(self, xy):
-        """Share of the points xy within swath/2 of a free sample of their nearest line."""
+        """Share of the points xy within swath/2 of a flown sample of their nearest line."""
         if not self.segments:
             return 0.0
         s = xy @ self.n
@@ -130,7 +137,7 @@ class _Beam:
         ds = np.abs(s[ok] - self.s[li[ok]])
         reach = np.sqrt(np.maximum(half**2 - ds**2, 0.0))
         # A free sample within `reach` along the line: cumulative count over a window.
-        csum = np.concatenate([np.zeros((len(self.s), 1)), np.cumsum(self.free, axis=1)], axis=1)
+        csum = np.concatenate([np.zeros((len(self.s), 1)), np.cumsum(self.flown, axis=1)], axis=1)
         lo = np.clip(np.searchsorted(self.u, u[ok] - reach, "left"), 0, len(self.u))
         hi = np.clip(np.searchsorted(self.u, u[ok] + reach, "right"), 0, len(self.u))
         cover[ok] = csum[li[ok], hi] - csum[li[ok], lo] > 0
@@ -145,16 +152,22 @@ class ISOAPlanner:
         self.sample_xy, self.free_area = grid.sample_free(_OBJECTIVE_CELLS, seed=0)
         self.inflated_xy, inflated_area = inflated.sample_free(_OBJECTIVE_CELLS, seed=1)
         if inflated_area == 0:
-            raise ValueError("no free cell left after inflating the obstacles")
+            raise NothingToCover("no free cell left after inflating the obstacles")
         x0, x1, y0, y1 = grid.extent
         self.corners = np.array([[x0, y0], [x1, y0], [x0, y1], [x1, y1]])
+        self.vine_xy = _vine_cells(grid, self.swath)
 
     def corridor_offset(self, theta):
-        """Beam offset that centres the lines in the free corridors at this orientation: the
-        phase of the first Fourier coefficient of the inflated-free cells' cross-track position."""
+        """Beam offset that centres the lines in the free corridors at this orientation: half a
+        swath from the phase of the first Fourier coefficient of the vine cells' cross-track
+        position (the rows mark the corridors better than the free cells, of which the
+        headlands hold most once the corridors are inflated thin); of the inflated-free
+        cells' own phase on a map without rows."""
         _, n = _axes(theta)
-        s = self.inflated_xy @ n
-        z = np.exp(2j * np.pi * s / self.swath).sum()
+        if len(self.vine_xy):
+            z = -np.exp(2j * np.pi * (self.vine_xy @ n) / self.swath).sum()
+        else:
+            z = np.exp(2j * np.pi * (self.inflated_xy @ n) / self.swath).sum()
         return (np.angle(z) / (2 * np.pi)) * self.swath
 
     def beam_at(self, theta, step_cells=2.0):
@@ -221,6 +234,25 @@ class ISOAPlanner:
         return self.refine_offset(theta)
 
 
+def _vine_cells(grid: OccupancyGrid, swath, n_max=_OBJECTIVE_CELLS):
+    """Centres of up to about n_max occupied cells not joined to the map's border (the rows,
+    not the outside of the field), found on blocks of about swath / 10 (fast on big maps)."""
+    f = max(1, int(0.1 * swath / grid.resolution))
+    h, w = (np.array(grid.shape) // f) * f
+    if min(h, w) < 3 * f:
+        return np.zeros((0, 2))
+    occ = (~grid.free[:h, :w]).reshape(h // f, f, w // f, f).any(axis=(1, 3))
+    labels, _ = ndimage.label(occ)
+    border = np.unique(np.concatenate([labels[0], labels[-1], labels[:, 0], labels[:, -1]]))
+    i, j = np.nonzero(occ & ~np.isin(labels, border[border > 0]))
+    if len(i) > n_max:
+        keep = np.random.default_rng(0).choice(len(i), n_max, replace=False)
+        i, j = i[keep], j[keep]
+    x0, y0 = grid.origin
+    size = f * grid.resolution
+    return np.column_stack([x0 + (j + 0.5) * size, y0 + (i + 0.5) * size])
+
+
 def plan_coverage(
     grid: OccupancyGrid,
     inflated: OccupancyGrid,
@@ -232,9 +264,9 @@ def plan_coverage(
     planner = ISOAPlanner(grid, inflated, swath_width_m)
     beam = planner.search() if theta_rad is None else planner.refine_offset(theta_rad)
     if not beam.segments:
-        raise ValueError("no main segment fits in the free space")
+        raise NothingToCover("no main segment fits in the free space")
     segs = [
-        (beam.s[i] * beam.n + a * beam.d, beam.s[i] * beam.n + b * beam.d)
+        _centred(beam.s[i] * beam.n + a * beam.d, beam.s[i] * beam.n + b * beam.d, beam, inflated)
         for i, a, b in beam.segments
     ]
     order = _visiting_order(segs)
@@ -254,6 +286,27 @@ def plan_coverage(
         planning_time_s=time.perf_counter() - t_start,
         main_segments=mains,
     )
+
+
+def _centred(p0, p1, beam, inflated: OccupancyGrid):
+    """The main segment p0-p1 moved across its line to the middle of its free band (the beam's
+    offset is one for all lines, and a corridor's own centre may lie off it): the band is the
+    narrowest free extent on each side along the segment. Where the shift would leave free
+    space (the band changes along the segment), the segment stays."""
+    n, h = beam.n, inflated.resolution
+    m = max(int(np.linalg.norm(p1 - p0) / h), 1)
+    along = p0 + np.linspace(0.0, 1.0, m + 1)[:, None] * (p1 - p0)
+    steps = np.arange(1, int(0.5 * beam.swath / h) + 1) * h
+    side = []
+    for sign in (1.0, -1.0):
+        pts = along[:, None, :] + sign * steps[None, :, None] * n
+        free = inflated.is_free(pts[..., 0], pts[..., 1])
+        first_blocked = np.where(free.all(axis=1), len(steps), np.argmin(free, axis=1))
+        side.append(float(np.concatenate([[0.0], steps])[first_blocked].min()))
+    shift = 0.5 * (side[0] - side[1])
+    q0, q1 = p0 + shift * n, p1 + shift * n
+    moved = along + shift * n
+    return (q0, q1) if inflated.is_free(moved[:, 0], moved[:, 1]).all() else (p0, p1)
 
 
 def _visiting_order(segs):
@@ -342,7 +395,7 @@ def grid_path(grid: OccupancyGrid, a, b, margin_m=5.0):
         if path is not None:
             break
         if i0 == 0 and j0 == 0 and i1 == h and j1 == w:
-            raise ValueError(f"no collision-free join from {a.round(2)} to {b.round(2)}")
+            raise NothingToCover(f"no collision-free join from {a.round(2)} to {b.round(2)}")
         margin *= 3
     x, y = grid.cell_centres(path[:, 0], path[:, 1])
     pts = [a, *np.column_stack([x, y])[1:-1], b]

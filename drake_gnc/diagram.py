@@ -1,11 +1,11 @@
 """The closed loop as one Drake diagram (stages 4-7), and its simulation.
 
 reference (C++ TrajectorySource) -> [replanner: global + correction (C++ Adder and
-TrajectorySource), the correction planned at 50 Hz] -> controller (Python, 500 Hz, ZOH)
--> mixer (C++ MatrixGain) -> propellers (C++) -> plant (C++ MultibodyPlant) -> IMU (Python,
-noise from a C++ RandomSource) and position/velocity sensor (C++ MatrixGain) -> controller.
-Every periodic event falls on the controller's instants, so the simulator takes no extra
-steps.
+TrajectorySource), the correction planned at 50 Hz] -> controller with its mixer (Python,
+500 Hz, ZOH) -> rotor limits (C++ Saturation) -> propellers (C++) -> plant (C++
+MultibodyPlant) -> IMU (Python, noise from a C++ RandomSource) and position/velocity sensor
+(C++ MatrixGain) -> controller. Every periodic event falls on the controller's ticks
+(`tick_period`), so the simulator takes no extra steps.
 
 Integrator: fixed-step second-order Runge-Kutta at the controller's period (2 ms). The input is
 held between controller samples, so the step cannot usefully exceed it; at that step RK2's
@@ -17,6 +17,7 @@ the same 2 ms by the discrete events anyway.
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass
 
@@ -33,8 +34,9 @@ from pydrake.systems.primitives import (
     VectorLogSink,
 )
 
-from drake_gnc.controller import add_controller, make_gains
+from drake_gnc.controller import add_controller, fallback_heading_rad, make_gains
 from drake_gnc.errors import FlightError
+from drake_gnc.interrupts import deferred_sigint
 from drake_gnc.plant import add_quadrotor
 from drake_gnc.replanner import (
     AVOIDING,
@@ -48,6 +50,7 @@ from drake_gnc.replanner import (
 )
 from drake_gnc.riccati import make_reference_source
 from drake_gnc.sensors import Imu
+from drake_gnc.verdict import FlightChecks
 
 
 @dataclass
@@ -62,7 +65,7 @@ class ClosedLoop:
     period: float
     t_final: float
     x0: np.ndarray  # initial position
-    max_thrust: float  # N
+    mixer: np.ndarray  # (4, 4): rotor thrust demand = mixer @ (f, tau)
     replanner: object = None
 
 
@@ -73,28 +76,33 @@ def _logger(b, name, port, period):
     return log
 
 
-def fallback_heading(plan):
-    """ERRATA 14: the horizontal direction across the main lines (the pointing direction's
-    stand-in where it is parallel to b3d)."""
-    t = plan.path.theta_rad
-    return (-np.sin(t), np.cos(t), 0.0)
+def tick_period(rate_hz, multiples=()):
+    """The controller's period, 1 / rate_hz to within a few units of round-off, chosen so that
+    every multiple n P (n in `multiples`: the slower clocks' ticks) is exact: then Drake's
+    event times j (n P) and the ticks (j n) P are the same real number, rounded once, and
+    every event falls on a tick (with P = 1 / rate_hz, 300 Hz and 50 Hz do not)."""
+    mantissa, exponent = math.frexp(1.0 / rate_hz)
+    bits = max((int(n).bit_length() for n in multiples), default=0)
+    return math.ldexp(round(math.ldexp(mantissa, 53 - bits)), exponent - 53 + bits)
 
 
 def build_closed_loop(plan, use_filter=None, trajectory=None):
     """The diagram for `plan` (a planning.Plan); `trajectory` overrides the reference."""
     mission = plan.mission
     sens, ctrl = mission.sensors, mission.controller
-    period = 1.0 / sens.rate_hz
+    # The re-planner's updates are a whole number of control ticks apart (config checks it).
+    every_ticks = round(sens.rate_hz / mission.replanner.range_rate_hz)
+    period = tick_period(sens.rate_hz, (every_ticks,) if mission.obstacles else ())
     use_filter = (ctrl.attitude_filter == "mahony") if use_filter is None else use_filter
     traj = plan.trajectory if trajectory is None else trajectory
     b = DiagramBuilder()
-    plant, scene_graph, mixer = add_quadrotor(b, mission.vehicle)
+    plant, scene_graph, rotors = add_quadrotor(b, mission.vehicle)
     ref = b.AddSystem(make_reference_source(traj))
-    gains = make_gains(mission, plan.pointing_target(), fallback_heading(plan))
+    gains = make_gains(mission, plan.pointing_target(), fallback_heading_rad(plan.path.theta_rad))
     controller, ctrl_out = add_controller(
         b, gains, period, use_filter, ctrl.filter_k_p, ctrl.filter_k_rate
     )
-    imu = b.AddSystem(Imu(sens))
+    imu = b.AddSystem(Imu(sens, period))
     noise = b.AddSystem(RandomSource(RandomDistribution.kGaussian, 9, period))
     noise.set_name("imu_noise")
     b.Connect(noise.get_output_port(), imu.GetInputPort("noise"))
@@ -122,11 +130,10 @@ def build_closed_loop(plan, use_filter=None, trajectory=None):
     b.Connect(imu.get_output_port(), controller.GetInputPort("imu"))
     tracked = ref.get_output_port()
     replanner = None
+    every = every_ticks * period
     if mission.obstacles:
         # The re-planner between the reference and the controller: global + its correction.
         obstacles = cylinders(mission, plan.field.terrain)
-        # Updates a whole number of control ticks apart, on the controller's instants.
-        every = max(1, round(sens.rate_hz / mission.replanner.range_rate_hz)) * period
         ranges = b.AddSystem(RangeSensor(obstacles))
         b.Connect(plant.get_state_output_port(), ranges.GetInputPort("plant_state"))
         replanner, global_in, tracked = add_replanner(
@@ -135,7 +142,7 @@ def build_closed_loop(plan, use_filter=None, trajectory=None):
         b.Connect(ref.get_output_port(), global_in)
         b.Connect(ranges.GetOutputPort("ranges"), replanner.GetInputPort("ranges"))
     b.Connect(tracked, controller.GetInputPort("reference"))
-    b.Connect(ctrl_out["command"], mixer.get_input_port())
+    b.Connect(ctrl_out["rotors"], rotors.get_input_port())
     # One logger at the controller's samples for everything that changes at its rate (one
     # system publishing per tick, not five), split into named rows when read.
     logged = {
@@ -143,6 +150,8 @@ def build_closed_loop(plan, use_filter=None, trajectory=None):
         "reference": tracked,
         "command": ctrl_out["command"],
         "pointing": ctrl_out["pointing"],
+        "heading": ctrl_out["heading"],
+        "rotors": rotors.get_output_port(),
         "imu": imu.get_output_port(),
     }
     mux = b.AddSystem(Multiplexer([port.size() for port in logged.values()]))
@@ -167,7 +176,7 @@ def build_closed_loop(plan, use_filter=None, trajectory=None):
         period,
         traj.t_final,
         traj.state([traj.t0])[0, :3],
-        mission.vehicle.max_thrust_n,
+        np.array(gains.mixer),
         replanner,
     )
 
@@ -179,16 +188,16 @@ def simulate(
     initial_rotation=None,
     initial_position=None,
     progress=None,
-    divergence_m=2.0,
-    field=None,
+    checks=None,
     caching=True,
 ):
     """Simulate from rest at the first way-point, attitude I (Eq. 45) unless given; returns
-    (log dict, wall time s). The simulation advances in 1 s chunks and stops with FlightError
-    on NaN, divergence (position error over `divergence_m`), a thrust command beyond the
-    airframe's limit, or, when `field` (terrain.Field) is given, a crash: the vehicle over an
-    occupied cell (a vine row or outside the field) or below the ground. `caching=False`
+    (log dict, wall time s). The simulation advances in chunks of about 1 s, on the
+    controller's ticks, and stops with FlightError at the first sample that breaks one of
+    `checks` (verdict.FlightChecks; default: NaN and divergence only) or when the re-planner
+    gives up. Ctrl-C is taken between chunks (interrupts.deferred_sigint). `caching=False`
     runs with Drake's cache disabled: slower, and by Drake's rule the same numbers."""
+    checks = FlightChecks() if checks is None else checks
     diagram = loop.diagram
     sim = Simulator(diagram)
     ctx = sim.get_mutable_context()
@@ -204,77 +213,65 @@ def simulate(
     loop.plant.SetVelocities(pctx, np.zeros(6))
     ResetIntegratorFromFlags(sim, "runge_kutta2", loop.period)
     sim.get_mutable_integrator().set_fixed_step_mode(True)
-    sim.Initialize()
-    t_end = loop.t_final if t_final is None else t_final
+    # Chunk ends m P with m a whole number of ticks: the same numbers as the ticks' times.
+    chunk = max(round(1.0 / loop.period), 1)
+    ticks_end = math.ceil((loop.t_final if t_final is None else t_final) / loop.period - 1e-9)
     wall0 = time.perf_counter()
-    t, k0 = 0.0, 0
-    try:
-        while t < t_end - 1e-12:
-            t = min(t + 1.0, t_end)
-            sim.AdvanceTo(t)
-            k0 = _check_flight(loop, ctx, k0, divergence_m, field)
-            if loop.replanner is not None:
-                status = loop.replanner.status(ctx)
-                if int(status[0]) == BLOCKED:
-                    raise FlightError(f"mission not completed: {loop.replanner.blocked_reason}")
-                if t_final is None:  # the detours' delay lengthens the flight
-                    t_end = loop.t_final + float(status[2])
-                    if int(status[0]) not in (IDLE, RESUMED):  # still on a detour
-                        t_end = max(t_end, t + 2.0)
-            if progress:
-                progress(t, t_end, time.perf_counter() - wall0)
-    except FlightError as e:
-        # The log up to the failure goes with the error, for the report.
-        e.log, e.wall_s = collect_log(loop, ctx), time.perf_counter() - wall0
-        raise
+    m, k0 = 0, 0
+    with deferred_sigint() as interrupted:
+        try:
+            sim.Initialize()
+            while m < ticks_end:
+                m = min(m + chunk, ticks_end)
+                t = m * loop.period
+                sim.AdvanceTo(t)
+                interrupted()
+                k0 = _check_chunk(loop, ctx, k0, checks)
+                if loop.replanner is not None:
+                    status = loop.replanner.status(ctx)
+                    if int(status[0]) == BLOCKED:
+                        raise FlightError(f"mission not completed: {loop.replanner.blocked_reason}")
+                    if t_final is None:  # the detours' delay lengthens the flight
+                        t_end = loop.t_final + float(status[2])
+                        if int(status[0]) not in (IDLE, RESUMED):  # still on a detour
+                            t_end = max(t_end, t + 2.0)
+                        ticks_end = math.ceil(t_end / loop.period - 1e-9)
+                if progress:
+                    progress(t, ticks_end * loop.period, time.perf_counter() - wall0)
+        except FlightError as e:
+            # The log up to the failure goes with the error, for the report.
+            e.log, e.wall_s = collect_log(loop, ctx), time.perf_counter() - wall0
+            raise
     wall = time.perf_counter() - wall0
     return collect_log(loop, ctx), wall
 
 
-def _check_flight(loop, ctx, k0, divergence_m, field):
+def _check_chunk(loop, ctx, k0, checks):
     """Check the samples logged since index k0; returns the next index."""
     log = loop.loggers["flight"].FindLog(ctx)
-    ts = log.sample_times()[k0:]
-    D = log.data()[:, k0:]
-    X = D[loop.rows["state"]]
-    ref = D[loop.rows["reference"]][:3]
-    thrust = D[loop.rows["command"]][0]
-    bad = ~np.all(np.isfinite(X), axis=0)
-    if bad.any():
-        raise FlightError(f"NaN in the vehicle state at t = {ts[np.argmax(bad)]:.3f} s")
-    p = X[4:7]
-    err = np.linalg.norm(p - ref, axis=0)
-    if (err > divergence_m).any():
-        k = int(np.argmax(err > divergence_m))
-        raise FlightError(f"diverged: position error {err[k]:.2f} m at t = {ts[k]:.3f} s")
-    if (thrust > loop.max_thrust).any():
-        k = int(np.argmax(thrust > loop.max_thrust))
-        raise FlightError(
-            f"thrust saturated: {thrust[k]:.1f} N > {loop.max_thrust:.1f} N at t = {ts[k]:.3f} s"
-        )
-    if field is not None:
-        over = ~field.grid.is_free(p[0], p[1])
-        below = p[2] < field.terrain.height(p[0], p[1])
-        if over.any():
-            k = int(np.argmax(over))
-            raise FlightError(
-                f"crashed: over an occupied cell (a vine row or outside the field) at "
-                f"({p[0, k]:.2f}, {p[1, k]:.2f}) m, t = {ts[k]:.3f} s"
-            )
-        if below.any():
-            k = int(np.argmax(below))
-            raise FlightError(
-                f"crashed into the ground at ({p[0, k]:.2f}, {p[1, k]:.2f}) m, t = {ts[k]:.3f} s"
-            )
-    return k0 + len(ts)
+    D = log.data()[:, k0:].T
+    pointing = D[:, loop.rows["pointing"]]
+    quat = D[:, loop.rows["state"]][:, :4]
+    w, x, y, z = (quat / np.linalg.norm(quat, axis=1, keepdims=True)).T
+    b2 = np.column_stack([2 * (x * y - w * z), 1 - 2 * (x * x + z * z), 2 * (y * z + w * x)])
+    checks.check(
+        log.sample_times()[k0:],
+        D[:, loop.rows["state"]][:, 4:7],
+        D[:, loop.rows["reference"]][:, :3],
+        D[:, loop.rows["command"]],
+        b2,
+        pointing[:, :3],
+    )
+    return k0 + len(D)
 
 
 def collect_log(loop: ClosedLoop, ctx):
     logs = {k: v.FindLog(ctx) for k, v in loop.loggers.items()}
     t = logs["flight"].sample_times()
     D = logs["flight"].data().T
-    X, ref, cmd, pnt, imu = (
-        D[:, loop.rows[k]] for k in ("state", "reference", "command", "pointing", "imu")
+    X, ref, cmd, pnt, heading, rotors, imu = (
+        D[:, loop.rows[k]]
+        for k in ("state", "reference", "command", "pointing", "heading", "rotors", "imu")
     )
     quat = X[:, :4] / np.linalg.norm(X[:, :4], axis=1, keepdims=True)
     R = np.array([Quaternion(qq).rotation() for qq in quat])
@@ -295,6 +292,10 @@ def collect_log(loop: ClosedLoop, ctx):
             "reference_acceleration": ref[:, 6:9],
             "thrust": cmd[:, 0],
             "torque": cmd[:, 1:4],
+            "rotor_thrust": rotors,
+            "rotor_thrust_demand": cmd @ loop.mixer.T,
+            "heading_rad": heading[:, 0],
+            "heading_rate_rad_s": heading[:, 1],
             "pointing_command": pnt[:, :3],
             "thrust_direction_command": pnt[:, 3:6],
             "measured_b1": imu[:, 0:3],

@@ -1,4 +1,5 @@
-"""The one error type users see: bad input, reported as `error: FILE: KEY: what is wrong`."""
+"""The errors users see. Bad input is reported as `error: FILE: KEY: what is wrong` (exit 2);
+trouble in flight ends the flight with a report (exit 1); anything else is our bug (exit 3)."""
 
 
 class InputError(Exception):
@@ -11,9 +12,14 @@ class InputError(Exception):
         super().__init__(f"{self.file}: {self.key}: {message}")
 
 
+class NothingToCover(ValueError):
+    """The map leaves no room for a coverage path (a property of the user's map, so the
+    planner turns it into an InputError); other ValueErrors are internal errors."""
+
+
 class FlightError(Exception):
-    """Trouble in flight (NaN, divergence, saturation, a crash, a blocked corridor). `log` and
-    `wall_s` hold the flight up to it, when the simulation got that far."""
+    """Trouble in flight (NaN, divergence, a rotor limit, a collision, a blocked corridor).
+    `log` and `wall_s` hold the flight up to it, when the simulation got that far."""
 
     log = None
     wall_s = 0.0

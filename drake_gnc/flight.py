@@ -23,10 +23,11 @@ from drake_gnc.config import load_mission
 from drake_gnc.diagram import build_closed_loop, simulate
 from drake_gnc.errors import FlightError
 from drake_gnc.files import atomic_folder
-from drake_gnc.metrics import flight_metrics
+from drake_gnc.metrics import flight_metrics, surroundings
 from drake_gnc.planning import plan_mission, write_plan
 from drake_gnc.replay import write_replay
 from drake_gnc.report import write_report
+from drake_gnc.verdict import FlightChecks
 
 
 @dataclasses.dataclass
@@ -86,10 +87,11 @@ def fly(mission_path, out, seed=None, progress=None, t_final=None) -> FlightResu
         mission = dataclasses.replace(mission, seed=int(seed))
     plan = plan_mission(mission)
     loop = build_closed_loop(plan)
+    checks = FlightChecks.for_flight(plan, loop.mixer, surroundings(plan))
     failure = None
     try:
         log, wall = simulate(
-            loop, seed=mission.seed, t_final=t_final, progress=progress, field=plan.field
+            loop, seed=mission.seed, t_final=t_final, progress=progress, checks=checks
         )
     except FlightError as e:
         if e.log is None:
@@ -98,7 +100,7 @@ def fly(mission_path, out, seed=None, progress=None, t_final=None) -> FlightResu
     with atomic_folder(out) as tmp:
         write_plan(plan, tmp)
         save_log(tmp / "log.npz", log)
-        metrics = flight_metrics(plan, log, wall, mission.seed, failure)
+        metrics = flight_metrics(plan, log, wall, mission.seed, failure, checks.surroundings)
         t0 = time.perf_counter()
         svg = diagram_picture(loop.diagram, tmp)
         replay_bytes = write_replay(tmp / "replay.html", plan, log)

@@ -11,8 +11,7 @@ from scipy import ndimage
 
 from drake_gnc.coverage import coverage_fraction
 from drake_gnc.replanner import cylinder_distance, cylinders
-
-TRANSIENT_S = 5.0  # the window of the accuracy figures starts after the take-over transient
+from drake_gnc.verdict import TRANSIENT_S, Surroundings
 
 
 def angle_deg(a, b):
@@ -61,12 +60,30 @@ def obstacle_clearance_m(cylinders, position):
     return np.array([min(cylinder_distance(p, c)[0] for c in cylinders) for p in position])
 
 
-def flight_metrics(plan, log, wall_s, seed, failure=None):
-    """`metrics.json` (DESIGN.md), every figure from the log."""
+def surroundings(plan):
+    """What the airframe must keep clear of, for `plan` (verdict.Surroundings)."""
+    m = plan.mission
+    return Surroundings(plan.field, cylinders(m, plan.field.terrain), m.vehicle.radius_m)
+
+
+def flight_metrics(plan, log, wall_s, seed, failure=None, around=None):
+    """`metrics.json` (DESIGN.md), every figure from the log. The mission is completed only
+    when the flight broke none of the verdict's rules (`failure` is None: simulate checked
+    them as it flew) and ended at the last way-point."""
     t = log["t"]
     last = plan.waypoints.position[-1]
     final_err = float(np.linalg.norm(log["position"][-1] - last))
-    reached = failure is None and t[-1] >= plan.trajectory.t_final - 0.01 and final_err < 0.1
+    around = surroundings(plan) if around is None else around
+    hull = around.hull_clearance(log["position"])
+    airframe = np.minimum.reduce(list(hull.values()))
+    if failure is None and airframe.min() < 0.0:  # the flight's checks should have said so
+        k = int(np.argmin(airframe))
+        failure = f"collision: the airframe touched something at t = {t[k]:.3f} s"
+    if failure is None and final_err >= 0.1:
+        failure = f"ended {final_err:.3f} m from the last way-point"
+    reached = failure is None and t[-1] >= plan.trajectory.t_final - 0.01
+    if failure is None and not reached:
+        failure = f"ended at t = {t[-1]:.2f} s, before the mission's end"
     m = {"mission_completed": bool(reached), "failure": failure}
     track = tracking_figures(log) if t[-1] > TRANSIENT_S else {}
     clear = obstacle_clearance_m(cylinders(plan.mission, plan.field.terrain), log["position"])
@@ -78,6 +95,8 @@ def flight_metrics(plan, log, wall_s, seed, failure=None):
             "rms_position_error_m": track.get("rms_position_error_m"),
             "max_pointing_error_deg": track.get("max_pointing_error_deg"),
             "min_obstacle_clearance_m": None if clear is None else float(clear.min()),
+            "min_airframe_clearance_m": float(airframe.min()),
+            "min_airframe_clearance_by_kind_m": {k: float(v.min()) for k, v in hull.items()},
             "max_corridor_excursion_m": float(exc.max()),
             "coverage_fraction": coverage_fraction(
                 plan.field.grid, log["position"][::step, :2], plan.mission.swath_width_m
@@ -91,6 +110,15 @@ def flight_metrics(plan, log, wall_s, seed, failure=None):
             "peak_torque_n_m": track.get("peak_torque_n_m"),
             "rms_torque_n_m": track.get("rms_torque_n_m"),
             "peak_thrust_n": float(log["thrust"].max()),
+            "rotor_thrust_range_n": [
+                float(log["rotor_thrust"].min()),
+                float(log["rotor_thrust"].max()),
+            ],  # fmt: skip
+            "rotor_thrust_demand_range_n": [
+                float(log["rotor_thrust_demand"].min()),
+                float(log["rotor_thrust_demand"].max()),
+            ],  # fmt: skip
+            "peak_yaw_rate_command_rad_s": float(np.abs(log["heading_rate_rad_s"]).max()),
         }
     )
     return m

@@ -14,7 +14,7 @@ import numpy as np
 
 from drake_gnc.config import Mission
 from drake_gnc.coverage import CoveragePath, plan_coverage
-from drake_gnc.errors import InputError
+from drake_gnc.errors import InputError, NothingToCover
 from drake_gnc.riccati import (
     MinSnapTrajectory,
     corridor_deviation,
@@ -64,31 +64,62 @@ def check_obstacles(mission: Mission, field):
             )
 
 
+# Margins (m) inside the inflated free space that the coverage path keeps, tried in turn: the
+# smoothed trajectory cuts or overshoots corners by centimetres, and a path on the inflated
+# boundary would take it out. The first margin whose trajectory stays inside is flown.
+PLANNING_MARGINS_M = (0.1, 0.2, 0.3)
+
+
+def _stays_inside(field, D):
+    """Index of the first sample (K, >= 2) outside the inflated free space, or None."""
+    outside = ~field.inflated.is_free(D[:, 0], D[:, 1])
+    return int(np.argmax(outside)) if outside.any() else None
+
+
 def plan_mission(mission: Mission) -> Plan:
     field = load_field(mission)
     check_obstacles(mission, field)
-    try:
-        path = plan_coverage(field.grid, field.inflated, mission.swath_width_m)
-    except ValueError as e:
-        raise InputError(mission.map, "image", f"nothing to cover: {e}") from None
-    wps = make_waypoints(
-        path.vertices,
-        field.terrain,
-        mission.altitude_agl_m,
-        mission.cruise_speed_m_s,
-        mission.waypoint_interval_s,
-    )
     tc = mission.trajectory
     S, Q, R = default_weights(tc.s_position, tc.s_velocity, tc.s_acceleration, tc.q, tc.r)
-    x0 = np.zeros(12)
-    x0[:3] = wps.position[0]
-    t_start = time.perf_counter()
-    traj = solve_min_snap(wps.t, wps.Y, x0, S, Q, R)
-    t_solve = time.perf_counter() - t_start
-    t = sample_times(traj, 100.0)
-    D = traj.derivatives(t)
+    for margin in PLANNING_MARGINS_M:
+        try:
+            roomy = field.grid.inflated(field.inflation_m + margin)
+            path = plan_coverage(field.grid, roomy, mission.swath_width_m)
+        except NothingToCover as e:
+            if margin == PLANNING_MARGINS_M[0]:
+                try:  # no room for a margin: the path on the inflated boundary, if it fits
+                    path = plan_coverage(field.grid, field.inflated, mission.swath_width_m)
+                except NothingToCover as e0:
+                    raise InputError(mission.map, "image", f"nothing to cover: {e0}") from None
+            else:
+                raise InputError(mission.map, "image", f"nothing to cover: {e}") from None
+        wps = make_waypoints(
+            path.vertices,
+            field.terrain,
+            mission.altitude_agl_m,
+            mission.cruise_speed_m_s,
+            mission.waypoint_interval_s,
+        )
+        x0 = np.zeros(12)
+        x0[:3] = wps.position[0]
+        t_start = time.perf_counter()
+        traj = solve_min_snap(wps.t, wps.Y, x0, S, Q, R)
+        t_solve = time.perf_counter() - t_start
+        t = sample_times(traj, 100.0)
+        D = traj.derivatives(t)
+        k = _stays_inside(field, D)
+        if k is None:
+            break
+    else:  # a plan that would take the airframe into a row is not flown
+        raise InputError(
+            mission.path,
+            "trajectory",
+            f"the planned trajectory leaves the free space inflated by vehicle.radius + "
+            f"safety_radius ({field.inflation_m:.3f} m) at ({D[k, 0]:.2f}, {D[k, 1]:.2f}) m, "
+            f"t = {t[k]:.2f} s: widen the corridors or lower the radii",
+        )
     dev, _ = corridor_deviation(D[:, :2], path.vertices)
-    leaves = not bool(field.inflated.is_free(D[:, 0], D[:, 1]).all())
+    leaves = False
     return Plan(
         mission,
         field,

@@ -1,7 +1,9 @@
 """The quadrotor (paper Eq. 20) as Drake C++ systems: a MultibodyPlant rigid body driven by
-four Drake `Propeller`s through a `MatrixGain` mixer, so the plant's hot path has no Python.
+four Drake `Propeller`s behind a `Saturation` (a rotor gives no negative thrust and at most
+`rotor_max_thrust`), so the plant's hot path has no Python. The mixer that turns the
+controller's [f, tau] into rotor thrusts is the controller's (`controller.allocate`).
 
-Input of the mixer: [f (N), tau (N m, body frame)]. Plant state (13): quaternion
+Plant state (13): quaternion
 (w, x, y, z) of R (body to map), position (m), angular velocity in the map frame (rad/s),
 velocity (m/s). The body is registered with the SceneGraph for visualisation.
 """
@@ -13,7 +15,7 @@ from pydrake.geometry import Box, Cylinder, Sphere
 from pydrake.math import RigidTransform, RotationMatrix
 from pydrake.multibody.plant import AddMultibodyPlantSceneGraph, Propeller, PropellerInfo
 from pydrake.multibody.tree import SpatialInertia, UnitInertia
-from pydrake.systems.primitives import MatrixGain
+from pydrake.systems.primitives import Saturation
 
 BODY = "quadrotor"
 
@@ -45,7 +47,9 @@ def add_rigid_body(builder, vehicle):
 
 
 def add_quadrotor(builder, vehicle):
-    """Add plant, scene graph, propellers and mixer; returns (plant, scene_graph, mixer)."""
+    """Add plant, scene graph and rotors; returns (plant, scene_graph, rotors): `rotors` the
+    C++ Saturation that stands for the rotors' physical limits, its input the four rotor
+    thrust commands (N) and its output the thrusts they give, in [0, rotor_max_thrust]."""
     plant, scene_graph, body = add_rigid_body(builder, vehicle)
     props = builder.AddSystem(
         Propeller(
@@ -62,12 +66,10 @@ def add_quadrotor(builder, vehicle):
         props.get_spatial_forces_output_port(), plant.get_applied_spatial_force_input_port()
     )
     builder.Connect(plant.get_body_poses_output_port(), props.get_body_poses_input_port())
-    mixer = builder.AddSystem(
-        MatrixGain(np.linalg.inv(allocation_matrix(vehicle.arm_length_m, vehicle.moment_ratio_m)))
-    )
-    mixer.set_name("mixer")
-    builder.Connect(mixer.get_output_port(), props.get_command_input_port())
-    return plant, scene_graph, mixer
+    rotors = builder.AddSystem(Saturation(np.zeros(4), np.full(4, vehicle.rotor_max_thrust_n)))
+    rotors.set_name("rotor_limits")
+    builder.Connect(rotors.get_output_port(), props.get_command_input_port())
+    return plant, scene_graph, rotors
 
 
 def _register_shape(plant, body, arm):

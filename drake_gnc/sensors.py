@@ -50,7 +50,7 @@ def _make_imu():
         (a C++ state port): a controller ticking at the same instants reads the previous tick's
         sample, one period of latency as on a flight controller's sensor bus."""
 
-        def __init__(self, sensors):
+        def __init__(self, sensors, period_s):
             super().__init__()
             self.set_name("imu")
             self._r1 = tuple(
@@ -61,7 +61,7 @@ def _make_imu():
             )
             self._sv = math.sqrt(sensors.vector_noise_variance)
             self._sg = math.sqrt(sensors.gyro_noise_variance)
-            self.period_s = 1.0 / sensors.rate_hz
+            self.period_s = period_s  # the controller's tick (diagram.tick_period)
             self._state = self.DeclareVectorInputPort("plant_state", 13)
             self._noise = self.DeclareVectorInputPort("noise", 9)
             x0 = np.zeros(9)
@@ -89,6 +89,7 @@ def _make_imu():
     return _Imu
 
 
-def Imu(sensors):  # noqa: N802
-    """Factory for the Drake system (pydrake imported lazily: the math above needs none)."""
-    return _make_imu()(sensors)
+def Imu(sensors, period_s=None):  # noqa: N802
+    """Factory for the Drake system (pydrake imported lazily: the math above needs none);
+    `period_s` defaults to 1 / sensors.rate_hz."""
+    return _make_imu()(sensors, 1.0 / sensors.rate_hz if period_s is None else period_s)

@@ -15,10 +15,17 @@ from dataclasses import dataclass
 import numpy as np
 from pydrake.math import RotationMatrix
 
-from drake_gnc.controller import desired_attitude, make_gains
-from drake_gnc.diagram import build_closed_loop, fallback_heading, simulate
+from drake_gnc.controller import (
+    desired_attitude,
+    fallback_heading_rad,
+    pointing_heading,
+    make_gains,
+)
+from drake_gnc.diagram import build_closed_loop, simulate
 from drake_gnc.errors import FlightError
+from drake_gnc.metrics import surroundings
 from drake_gnc.riccati import solve_min_snap
+from drake_gnc.verdict import FlightChecks
 
 ATTITUDE_TOL_DEG = 2.0
 POSITION_TOL_M = 0.05
@@ -32,11 +39,15 @@ class SweepCase:
     final_attitude_error_deg: float
     final_position_error_m: float
     note: str = ""
+    height_loss_m: float = float("nan")  # deepest fall below the hover point
 
 
-def hover_trajectory(plan, duration_s):
-    """A min-snap reference holding the first way-point for `duration_s`."""
-    p0 = plan.waypoints.position[0]
+def hover_trajectory(plan, duration_s, height_agl_m=None):
+    """A min-snap reference holding the first way-point (or the point `height_agl_m` above
+    its ground) for `duration_s`."""
+    p0 = plan.waypoints.position[0].copy()
+    if height_agl_m is not None:
+        p0[2] = float(plan.field.terrain.height(p0[0], p0[1])) + height_agl_m
     Y = np.zeros((3, 9))
     Y[:, :3] = p0
     x0 = np.zeros(12)
@@ -49,8 +60,21 @@ def random_axes(n, seed=0):
     return v / np.linalg.norm(v, axis=1, keepdims=True)
 
 
-def attitude_sweep(plan, axes, angle_deg=170.0, attitude_only=True, use_filter=None, t_s=None):
+def attitude_sweep(
+    plan,
+    axes,
+    angle_deg=170.0,
+    attitude_only=True,
+    use_filter=None,
+    t_s=None,
+    height_agl_m=None,
+):
     """Simulate hover from R0 = R_d Rot(axis, angle) for each axis; one diagram for all runs.
+
+    The rotors are the real ones (thrust in [0, rotor_max_thrust], the mixer giving up yaw,
+    then roll and pitch, when it must). With `height_agl_m` the vehicle hovers that high and
+    a run that touches the ground with its airframe is a crash (not converged); without it,
+    at the plan's altitude with no ground check (Theorem 1's attitude dynamics alone).
 
     Converged: attitude error (angle of R^T R_d) under ATTITUDE_TOL_DEG at the end and, for
     the full loop, position error under POSITION_TOL_M (noise off, so the end state is the
@@ -65,17 +89,21 @@ def attitude_sweep(plan, axes, angle_deg=170.0, attitude_only=True, use_filter=N
         ctrl = dataclasses.replace(ctrl, k_x=1e-9, k_v=1e-9)
     mission = dataclasses.replace(m, sensors=quiet, controller=ctrl)
     plan_q = dataclasses.replace(plan, mission=mission)
-    ref = hover_trajectory(plan_q, t_s)
+    ref = hover_trajectory(plan_q, t_s, height_agl_m)
     loop = build_closed_loop(plan_q, use_filter=use_filter, trajectory=ref)
+    checks = FlightChecks(divergence_m=1e6)
+    if height_agl_m is not None:
+        checks = FlightChecks(divergence_m=1e6, surroundings=surroundings(plan_q), ground_only=True)
     y0 = ref.derivatives([0.0])[0]
-    g = make_gains(mission, plan_q.pointing_target(), fallback_heading(plan_q))
-    _, (b1, b2, b3), _, _ = desired_attitude(g, y0[:3], y0[3:6], y0)
+    g = make_gains(mission, plan_q.pointing_target(), fallback_heading_rad(plan_q.path.theta_rad))
+    heading = (pointing_heading(g, y0), 0.0, 0.0)
+    _, (b1, b2, b3), _, _ = desired_attitude(g, y0[:3], y0[3:6], y0, heading)
     Rd = np.column_stack([b1, b2, b3])
     out = []
     for axis in axes:
         R0 = Rd @ _rot(axis, angle_deg)
         try:
-            log, _ = simulate(loop, t_final=t_s, initial_rotation=R0, divergence_m=1e6)
+            log, _ = simulate(loop, t_final=t_s, initial_rotation=R0, checks=checks)
         except FlightError as e:
             out.append(SweepCase(axis, angle_deg, False, np.nan, np.nan, str(e)))
             continue
@@ -83,7 +111,8 @@ def attitude_sweep(plan, axes, angle_deg=170.0, attitude_only=True, use_filter=N
         err_deg = float(np.degrees(RotationMatrix(R_end.T @ Rd).ToAngleAxis().angle()))
         pos_err = float(np.linalg.norm(log["position"][-1] - log["reference_position"][-1]))
         ok = err_deg < ATTITUDE_TOL_DEG and (attitude_only or pos_err < POSITION_TOL_M)
-        out.append(SweepCase(axis, angle_deg, ok, err_deg, pos_err))
+        drop = float(log["reference_position"][0, 2] - log["position"][:, 2].min())
+        out.append(SweepCase(axis, angle_deg, ok, err_deg, pos_err, height_loss_m=drop))
     return out
 
 

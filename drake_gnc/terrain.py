@@ -73,7 +73,9 @@ class OccupancyGrid:
             i, j = np.nonzero(self.free)
         else:
             rng = np.random.default_rng(seed)
-            draw = rng.choice(h * w, int(1.2 * n_max * h * w / n_free) + 16, replace=False)
+            # Enough draws to find about n_max free cells, never more than the map has.
+            n_draw = min(int(1.2 * n_max * h * w / n_free) + 16, h * w)
+            draw = rng.choice(h * w, n_draw, replace=False)
             i, j = np.divmod(np.sort(draw), w)
             keep = self.free[i, j]
             i, j = i[keep][:n_max], j[keep][:n_max]
@@ -284,12 +286,13 @@ def write_dem(path, heights_north_up, x_left, y_top, pixel_size):
 
 @dataclass
 class Field:
-    """The mission's terrain: occupancy grid, its inflated copy and the ground."""
+    """The mission's terrain: occupancy grid, its copy inflated by the airframe's radius plus
+    the safety radius (where the vehicle's centre may go), and the ground."""
 
     grid: OccupancyGrid
     inflated: OccupancyGrid
     terrain: Terrain
-    safety_radius_m: float
+    inflation_m: float
 
     def centroid(self):
         """Centroid (x, y) of the field's free cells: the paper's polygon centroid S_p."""
@@ -303,4 +306,5 @@ def load_field(mission) -> Field:
     if not grid.free.any():
         raise InputError(mission.map, "image", "the map has no free cell: nothing to cover")
     terrain = load_dem(mission.dem, grid) if mission.dem else Terrain()
-    return Field(grid, grid.inflated(mission.safety_radius_m), terrain, mission.safety_radius_m)
+    inflation = mission.vehicle.radius_m + mission.safety_radius_m
+    return Field(grid, grid.inflated(inflation), terrain, inflation)

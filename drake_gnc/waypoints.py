@@ -1,8 +1,9 @@
 """Timed 3D way-points from the coverage path (paper Sec. 2.2 end, Sec. 2.3.1, ERRATA 7).
 
-Corners at every piece end; each piece split evenly into ceil(L / (v T)) intervals so that
+Corners at every piece end; each piece split evenly into k = ceil(L / (v T)) intervals so that
 consecutive way-points are T = `waypoint_interval` apart; z = ground + altitude AGL; velocity 0
-at corners and cruise speed along the piece in between; acceleration 0 everywhere.
+at corners and, in between, the piece's own mean speed L / (k T) <= v along it (so speed and
+spacing agree); acceleration 0 everywhere.
 """
 
 from __future__ import annotations
@@ -38,10 +39,13 @@ def make_waypoints(vertices_xy, terrain, altitude_agl_m, cruise_speed_m_s, inter
         d = b - a
         length = float(np.hypot(*d))
         k = max(int(np.ceil(length / step - 1e-9)), 1)
+        # Inner way-points at the piece's own mean speed (at most cruise_speed): equal steps
+        # in distance and in time, so the speeds asked agree with the way-points' spacing.
+        speed = length / (k * interval_s)
         u = d / length
         for m in range(1, k):
             xy.append(a + d * (m / k))
-            vel.append(cruise_speed_m_s * u)
+            vel.append(speed * u)
             corner.append(False)
         xy.append(b)
         vel.append(np.zeros(2))

@@ -23,7 +23,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from drake_gnc.terrain import write_dem  # noqa: E402
 
 HERE = Path(__file__).resolve().parent
-RES = 0.1  # m per cell
+RES = 0.05  # m per cell: a 0.435 m airframe plus 0.3 m margin leaves 0.43 m of a 1.9 m corridor
 ROW_SPACING = 2.5
 CANOPY = 0.6
 DEM_PIXEL = 0.5
@@ -107,7 +107,7 @@ def main():
         polygon=[(0.0, 0.0), (11.0, -1.5), (19.5, 3.5), (18.0, 10.5), (6.5, 12.5), (-1.5, 6.0)],
         rows_theta_deg=20.0,
         row_offsets=[-0.5, 2.0, 4.5, 7.0],
-        headland=1.8,
+        headland=2.0,
         slope=(0.08, 0.06, 0.0),
     )
 

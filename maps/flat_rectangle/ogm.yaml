@@ -1,5 +1,5 @@
 image: ogm.png
-resolution: 0.1
+resolution: 0.05
 origin: [-1.000, -3.500, 0.0]
 negate: 0
 occupied_thresh: 0.65

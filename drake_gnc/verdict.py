@@ -1,0 +1,171 @@
+"""When is a flight a completed mission? The rules, checked while the flight runs.
+
+A flight is never "completed" when (docs/verdict.md):
+- the airframe, a sphere of `vehicle.radius` about the centre, touches a vine row, the field's
+  edge (any occupied cell, taken as infinitely tall: the map is 2D and the plan never flies
+  over a row), an obstacle or the ground;
+- a rotor is asked for a thrust outside [0, `vehicle.rotor_max_thrust`] (the mixer then gave
+  something up: the flight did not do what its controller asked);
+- after the transient the tracking or the pointing error passes its limit (`verdict`);
+- the state holds NaN, or the vehicle diverges from its reference;
+- the re-planner gives up (checked in `diagram.simulate`, which knows its status).
+
+`Surroundings` measures the hull's clearance (m, negative when it cuts into something);
+`FlightChecks` raises FlightError on the first sample that breaks a rule, saying where.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import ndimage
+from scipy.spatial import cKDTree
+
+from drake_gnc.errors import FlightError
+from drake_gnc.replanner import cylinder_distance
+
+TRANSIENT_S = 5.0  # the window of the accuracy figures starts after the take-over transient
+_NEAREST = 8  # occupied cells whose squares are measured exactly, nearest centres first
+
+
+class Surroundings:
+    """Distances from points to what the airframe must not touch: the occupied cells' squares
+    and the map's edge (horizontally), the obstacles' cylinders, and the ground."""
+
+    def __init__(self, field, cylinders, radius_m):
+        self.grid, self.terrain = field.grid, field.terrain
+        self.cylinders, self.radius_m = list(cylinders), float(radius_m)
+        occ = ~self.grid.free
+        # The nearest occupied square to a free point is one with a free 8-neighbour.
+        near_free = ndimage.binary_dilation(self.grid.free, structure=np.ones((3, 3), bool))
+        i, j = np.nonzero(occ & near_free)
+        self._centres = np.column_stack(self.grid.cell_centres(i, j))
+        self._tree = cKDTree(self._centres) if len(i) else None
+
+    def to_rows(self, xy):
+        """Horizontal distance (m) from each point (K, 2) to the nearest occupied cell's square
+        or the map's edge (0 inside an occupied cell, negative outside the map)."""
+        xy = np.atleast_2d(np.asarray(xy, float))
+        x0, x1, y0, y1 = self.grid.extent
+        d = np.minimum.reduce([xy[:, 0] - x0, x1 - xy[:, 0], xy[:, 1] - y0, y1 - xy[:, 1]])
+        if self._tree is not None:
+            k = min(_NEAREST, len(self._centres))
+            _, idx = self._tree.query(xy, k=k)
+            c = self._centres[np.asarray(idx).reshape(len(xy), k)]
+            gap = np.maximum(np.abs(c - xy[:, None, :]) - 0.5 * self.grid.resolution, 0.0)
+            d = np.minimum(d, np.hypot(gap[..., 0], gap[..., 1]).min(axis=1))
+        return d
+
+    def to_obstacles(self, p):
+        """Distance (m) from each point (K, 3) to the nearest obstacle's surface (negative
+        inside); +inf without obstacles."""
+        p = np.atleast_2d(p)
+        if not self.cylinders:
+            return np.full(len(p), np.inf)
+        return np.array([min(cylinder_distance(q, c)[0] for c in self.cylinders) for q in p])
+
+    def to_ground(self, p):
+        """Distance (m) from each point (K, 3) to the ground's local tangent plane."""
+        p = np.atleast_2d(p)
+        h, e = self.terrain.height, 0.05
+        x, y = p[:, 0], p[:, 1]
+        gx = (h(x + e, y) - h(x - e, y)) / (2 * e)
+        gy = (h(x, y + e) - h(x, y - e)) / (2 * e)
+        return (p[:, 2] - h(x, y)) / np.sqrt(1.0 + gx * gx + gy * gy)
+
+    def hull_clearance(self, p):
+        """Per point (K, 3): the hull's clearance (m) from rows and edge, obstacles, ground."""
+        r = self.radius_m
+        return {
+            "a vine row or the field's edge": self.to_rows(np.atleast_2d(p)[:, :2]) - r,
+            "an obstacle": self.to_obstacles(p) - r,
+            "the ground": self.to_ground(p) - r,
+        }
+
+
+@dataclass(frozen=True)
+class FlightChecks:
+    """The rules a simulation checks as it runs (all on for `fly`; a test or the recovery
+    sweep switches off what it studies). NaN and divergence are always checked."""
+
+    divergence_m: float = 2.0
+    surroundings: Surroundings | None = None
+    ground_only: bool = False  # hull against the ground alone (the recovery sweep)
+    mixer: np.ndarray | None = None  # (4, 4): rotor thrust demand = mixer @ (f, tau)
+    rotor_max_thrust_n: float = np.inf
+    max_position_error_m: float = np.inf
+    max_pointing_error_deg: float = np.inf
+    transient_s: float = TRANSIENT_S
+
+    @classmethod
+    def for_flight(cls, plan, mixer, surroundings):
+        v = plan.mission.verdict
+        return cls(
+            surroundings=surroundings,
+            mixer=mixer,
+            rotor_max_thrust_n=plan.mission.vehicle.rotor_max_thrust_n,
+            max_position_error_m=v.max_position_error_m,
+            max_pointing_error_deg=v.max_pointing_error_deg,
+        )
+
+    def check(self, t, position, reference, command, b2, pointing):
+        """Raise FlightError at the first sample of this chunk that breaks a rule. Arrays are
+        (K, n) rows of the log: times, position, reference position, (f, tau), b2, b2d."""
+        bad = ~np.all(np.isfinite(position), axis=1)
+        _first(bad, t, lambda k: "NaN in the vehicle state")
+        err = np.linalg.norm(position - reference, axis=1)
+        _first(err > self.divergence_m, t, lambda k: f"diverged: position error {err[k]:.2f} m")
+        if self.mixer is not None:
+            demand = command @ self.mixer.T
+            top = self.rotor_max_thrust_n
+            over = (demand < -1e-9) | (demand > top + 1e-9)
+            _first(
+                over.any(axis=1),
+                t,
+                lambda k: (
+                    f"rotor limit: rotor thrusts {np.array2string(demand[k], precision=2)} N "
+                    f"asked for, each must be in [0, {top:g}] N"
+                ),
+            )
+        if self.surroundings is not None:
+            hull = self.surroundings.hull_clearance(position)
+            for what, clear in hull.items():
+                if self.ground_only and what != "the ground":
+                    continue
+                _first(
+                    clear < 0.0,
+                    t,
+                    lambda k, what=what, clear=clear: (
+                        f"collision: the airframe touched {what} ({-clear[k]:.3f} m into it) "
+                        f"at ({position[k, 0]:.2f}, {position[k, 1]:.2f}, "
+                        f"{position[k, 2]:.2f}) m"
+                    ),
+                )
+        late = t > self.transient_s
+        _first(
+            late & (err > self.max_position_error_m),
+            t,
+            lambda k: (
+                f"tracking error {err[k]:.3f} m over the limit "
+                f"{self.max_position_error_m:g} m (verdict.max_position_error)"
+            ),
+        )
+        cosine = np.einsum("ij,ij->i", b2, pointing) / (
+            np.linalg.norm(b2, axis=1) * np.linalg.norm(pointing, axis=1)
+        )
+        ang = np.degrees(np.arccos(np.clip(cosine, -1.0, 1.0)))
+        _first(
+            late & (ang > self.max_pointing_error_deg),
+            t,
+            lambda k: (
+                f"pointing error {ang[k]:.1f} deg over the limit "
+                f"{self.max_pointing_error_deg:g} deg (verdict.max_pointing_error)"
+            ),
+        )
+
+
+def _first(mask, t, message):
+    if mask.any():
+        k = int(np.argmax(mask))
+        raise FlightError(f"{message(k)} at t = {t[k]:.3f} s")
