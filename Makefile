@@ -2,7 +2,7 @@ PY := .venv/bin/python
 STAMP := .venv/.installed-stamp
 SCENARIO ?= flat_rectangle
 
-.PHONY: venv fly plan test bench lint format maps clean
+.PHONY: venv fly plan test sysdeps bench lint format maps clean
 
 venv: $(STAMP)
 
@@ -19,7 +19,16 @@ fly: $(STAMP)
 plan: $(STAMP)
 	$(PY) -m drake_gnc plan maps/$(SCENARIO)/mission.yaml --out reports/$(SCENARIO)
 
-test: $(STAMP)
+# The system packages the tests need (the browser test's Chromium, the diagram's Graphviz):
+# Debian's, installed when missing (as root, or through sudo).
+SYSDEPS := chromium graphviz
+APT := $(shell [ "$$(id -u)" = 0 ] || echo sudo) env DEBIAN_FRONTEND=noninteractive apt-get
+
+sysdeps:
+	@if ! command -v chromium >/dev/null || ! command -v dot >/dev/null; then \
+	  $(APT) update -qq && $(APT) install -y -qq $(SYSDEPS) >/dev/null; fi
+
+test: $(STAMP) sysdeps
 	$(PY) -m pytest -q
 
 bench: $(STAMP)

@@ -309,9 +309,12 @@ def heading_profile(g: Gains, ref, dt):
 
 def allocate(g: Gains, f, tau):
     """Rotor thrusts for (f, tau) within [0, rotor_max_thrust]; when the rotors can't give
-    all of it, yaw torque is given up first, then roll and pitch torque (scaled together, so
-    the tilt keeps its axis), and the collective thrust last (clipped). Returns the four
-    thrusts (N) and whether all of (f, tau) was given."""
+    all of it, yaw torque is given up first. Then, where thrust and roll/pitch torque don't
+    fit together, the collective moves as little as lets the roll/pitch torque fit (with no
+    thrust, rotors that can't pull give no torque: an inverted vehicle could never right
+    itself), and only what no collective allows is scaled off roll and pitch together (the
+    tilt keeps its axis). Returns the four thrusts (N) and whether all of (f, tau) was
+    given."""
     M, top = g.mixer, g.rotor_max_thrust
 
     def thrusts(w):
@@ -337,11 +340,12 @@ def allocate(g: Gains, f, tau):
     if within(roll_pitch):
         k = largest(roll_pitch, thrusts((0.0, 0.0, 0.0, tau[2])))
         return thrusts((f, tau[0], tau[1], k * tau[2])), False
-    f = max(0.0, min(4.0 * top, f))
-    hover = thrusts((f, 0.0, 0.0, 0.0))
-    k = largest(hover, thrusts((0.0, tau[0], tau[1], 0.0)))
-    u = thrusts((f, k * tau[0], k * tau[1], 0.0))
-    return [max(0.0, min(top, x)) for x in u], False
+    d = thrusts((0.0, tau[0], tau[1], 0.0))  # each rotor's share of the roll/pitch torque
+    spread = max(d) - min(d)
+    k = 1.0 if spread <= top else top / spread
+    lo, hi = -k * min(d), top - k * max(d)  # where a rotor's collective share may lie
+    share = max(lo, min(hi, 0.25 * f))
+    return [max(0.0, min(top, share + k * x)) for x in d], False
 
 
 def mahony_step(g: Gains, k_p, k_rate, dt, q, W, bm1, bm2, omega_m, tau):

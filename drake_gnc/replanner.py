@@ -42,6 +42,7 @@ IDLE, AVOIDING, RESUMED, BLOCKED, MERGING = 0, 1, 2, 3, 4
 _TANGENT = 2.0  # weight of the tangent in a "beside" episode's repulsion
 _MAX_EPISODE_S = 60.0
 _MERGE_TOL = 0.01  # m and m/s from rest at the corner before merging
+_AHEAD_DT_S = 0.05  # s between the samples of the global path the re-planner looks along
 # an avoidance still going after this is reported, not waited for
 _ACCEL_BOUND = 4**4 * math.exp(-4.0) / 12.0  # int |h'| = 2 max h for (s + w)^-5, over w
 
@@ -64,6 +65,8 @@ class Episode:
     mode: str  # "over", "beside" or "blocked"
     escape: tuple  # unit escape axis (map frame)
     walls: tuple  # ((point, inward normal), ...) of the corridor's sides, horizontal
+    barrier: float  # m kept from obstacle surfaces: vehicle.radius + safety_radius + clearance
+    wall_reach: float = 0.5  # m: the corridor's sides repel within this of them
     reason: str = ""
     sense: float = 1.0  # +1: round the obstacle counter-clockwise seen from above
 
@@ -115,15 +118,16 @@ def apf_velocity(p, target, obstacles, episode: Episode, cfg):
     """The carrot's velocity: the improved APF force (Eqs. 14-19), its repulsion tilted toward
     the escape axis (ERRATA 11), the corridor's sides repelling, capped at max_speed.
 
-    Distances are measured to a barrier `clearance_m` outside each obstacle's surface, so the
-    field keeps the carrot at least that far from it."""
+    Distances are measured to a barrier `episode.barrier` outside each obstacle's surface
+    (the airframe's radius, the safety radius and the re-planner's clearance), so the field
+    keeps the carrot at least that far from it."""
     k_att, k_rep, n, d_o = cfg.k_att, cfg.k_rep, cfg.n, cfg.d_o_m
     F = [k_att * (target[i] - p[i]) for i in range(3)]  # Eq. 15
     beside = episode.mode == "beside"
     e = episode.escape
     for c in obstacles:
         rho, grad = cylinder_distance(p, c, infinite=beside)
-        rho = max(rho - cfg.clearance_m, 1e-3)
+        rho = max(rho - episode.barrier, 1e-3)
         if rho >= d_o:
             continue
         if beside:
@@ -143,7 +147,7 @@ def apf_velocity(p, target, obstacles, episode: Episode, cfg):
     for point, normal in episode.walls:
         rho = (p[0] - point[0]) * normal[0] + (p[1] - point[1]) * normal[1]
         rho = max(rho, 1e-3)
-        f = _wall_repulsion(rho, normal, cfg.wall_influence_m, k_rep)
+        f = _wall_repulsion(rho, normal, episode.wall_reach, k_rep)
         F = [F[i] + f[i] for i in range(3)]
     speed = math.sqrt(F[0] ** 2 + F[1] ** 2 + F[2] ** 2)
     if speed > cfg.max_speed_m_s:
@@ -217,9 +221,10 @@ def corridor_walls(field, point, direction, span=3.0, step=0.05):
     return out[0], out[1], n
 
 
-def plan_episode(field, obstacle: Cylinder, ref_p, direction, ceiling, cfg) -> Episode:
-    """Choose how to pass the sensed obstacle: over it (when its top plus the clearance is
-    under the ceiling), beside it (when the corridor leaves room), or report it blocking."""
+def plan_episode(field, obstacle: Cylinder, ref_p, direction, ceiling, cfg, barrier) -> Episode:
+    """Choose how to pass the sensed obstacle: over it (when its top plus the barrier is
+    under the ceiling), beside it (when the corridor, inflated already by the airframe's and
+    the safety radius, leaves `barrier` beside it), or report it blocking."""
     c = (obstacle.x, obstacle.y)
     # The corridor's centre line through the reference, at the obstacle's along-track place.
     along = (c[0] - ref_p[0]) * direction[0] + (c[1] - ref_p[1]) * direction[1]
@@ -229,23 +234,33 @@ def plan_episode(field, obstacle: Cylinder, ref_p, direction, ceiling, cfg) -> E
         ((foot[0] - w_minus * n[0], foot[1] - w_minus * n[1]), (n[0], n[1])),
         ((foot[0] + w_plus * n[0], foot[1] + w_plus * n[1]), (-n[0], -n[1])),
     )
-    if obstacle.top + cfg.clearance_m <= ceiling:
-        return Episode("over", (0.0, 0.0, 1.0), walls)
+    # The sides repel only near themselves: in a corridor inflated thin, walls reaching past
+    # its middle would push from both sides at once, and their stiff balance would take the
+    # carrot's speed budget.
+    reach = min(cfg.wall_influence_m, 0.5 * min(w_minus, w_plus))
+    if reach <= 0.0:
+        reach = cfg.wall_influence_m
+    if obstacle.top + barrier <= ceiling:
+        return Episode("over", (0.0, 0.0, 1.0), walls, barrier, reach)
     s_c = (c[0] - foot[0]) * n[0] + (c[1] - foot[1]) * n[1]  # obstacle's lateral offset
     room_plus = w_plus - (s_c + obstacle.radius)
     room_minus = (s_c - obstacle.radius) + w_minus
     room, sign = max((room_plus, 1.0), (room_minus, -1.0))
-    if room >= cfg.clearance_m + 0.05:
+    # The inflated walls already keep the airframe clear of the rows; from the obstacle the
+    # centre must keep the barrier, with 5 cm to move in.
+    if room >= barrier + 0.05:
         e = (sign * n[0], sign * n[1])
         sense = 1.0 if (-e[1] * direction[0] + e[0] * direction[1]) >= 0 else -1.0  # (z x e).d
-        return Episode("beside", (e[0], e[1], 0.0), walls, sense=sense)
+        return Episode("beside", (e[0], e[1], 0.0), walls, barrier, reach, sense=sense)
     return Episode(
         "blocked",
         (0.0, 0.0, 0.0),
         walls,
-        f"too tall to fly over (top {obstacle.top:.2f} m + clearance {cfg.clearance_m:.2f} m"
+        barrier,
+        reach,
+        f"too tall to fly over (top {obstacle.top:.2f} m + barrier {barrier:.2f} m"
         f" > ceiling {ceiling:.2f} m) and no room beside it ({max(room, 0.0):.2f} m left in"
-        f" the corridor, {cfg.clearance_m + 0.05:.2f} m needed)",
+        f" the corridor, {barrier + 0.05:.2f} m needed)",
     )
 
 
@@ -324,6 +339,14 @@ def _make_planner():
             self._delayed_by = (0.0, self.global_reference)
             alt = plan.mission.altitude_agl_m
             self.ceilings = [c.base + alt + cfg.max_climb_m for c in self.obstacles]
+            m = plan.mission
+            self.barrier = m.vehicle.radius_m + m.safety_radius_m + cfg.clearance_m
+            # The global path sampled every 50 ms with its arc length: what lies ahead.
+            ts = np.arange(0.0, plan.trajectory.t_final + _AHEAD_DT_S, _AHEAD_DT_S)
+            self._ahead_t = ts
+            self._ahead_p = plan.trajectory.derivatives(ts)[:, :3]
+            steps = np.linalg.norm(np.diff(self._ahead_p, axis=0), axis=1)
+            self._ahead_s = np.concatenate([[0.0], np.cumsum(steps)])
             self.episode = None
             self.in_corridor = []  # obstacles the episode's field repels from
             self.blocked_reason = ""
@@ -384,18 +407,25 @@ def _make_planner():
             state.get_mutable_vector(self._status).SetFromVector(st)
 
         def _watch(self, context, st, x, mode, t):
-            """Re-arm obstacles left behind, and start (or join) an episode for one sensed in
-            sight. Returns the mode."""
+            """Start (or join) an episode for an obstacle sensed in sight. Returns the mode.
+
+            While avoiding, every obstacle sensed in sight joins the episode's field. At any
+            other time (watching, merging, resumed) an obstacle sensed in sight starts an
+            episode when it stands within the barrier of the path ahead: the global trajectory
+            (delayed by the detours) over the next 2 d_det of its length. So no obstacle that
+            is in range and in the way is ever ignored: not after a merge, not on the leg
+            after a corner, not the one an episode has just passed (armed is cleared only
+            for the running episode's own obstacles)."""
             r = self._ranges.Eval(context).tolist()
             d_det, n = self.cfg.d_det_m, len(self.obstacles)
-            armed = x[23 : 23 + n]
-            for i in range(n):
-                if not armed[i] and r[i] > d_det:
-                    armed[i] = 1.0
+            armed = x[23 : 23 + n] if mode == AVOIDING else [1.0] * n
             hits = [i for i in range(n) if armed[i] and r[i] <= d_det]
             if hits:  # one behind a vine row, in the next corridor, is no threat
                 now = self._reference_at(t)
                 hits = [i for i in hits if self._in_sight(now[0:2], i)]
+            if hits and mode not in (AVOIDING, BLOCKED):
+                ahead = self._path_ahead(t - st[2], 2.0 * d_det)
+                hits = [i for i in hits if self._threatens(i, ahead)]
             if mode == AVOIDING:  # a second obstacle joins the running episode
                 for i in hits:
                     armed[i] = 0.0
@@ -492,6 +522,17 @@ def _make_planner():
             ref = combine(((1.0, delayed), (-1.0, glob)), start, min(later, default=start + 1e6))
             return ref, ref.to_drake()
 
+        def _path_ahead(self, t_global, length):
+            """Samples (K, 3) of the global path from global time t_global over `length` m."""
+            k0 = min(int(np.searchsorted(self._ahead_t, t_global)), len(self._ahead_t) - 1)
+            k1 = int(np.searchsorted(self._ahead_s, self._ahead_s[k0] + length, "right"))
+            return self._ahead_p[k0 : max(k1, k0 + 1)]
+
+        def _threatens(self, i, path):
+            """Whether the path passes within the barrier of obstacle i."""
+            c = self.obstacles[i]
+            return min(cylinder_distance(p, c)[0] for p in path) < self.barrier
+
         def _in_sight(self, xy, i):
             c = self.obstacles[i]
             d = math.hypot(c.x - xy[0], c.y - xy[1])
@@ -516,7 +557,9 @@ def _make_planner():
             d = ((target[0] - p[0]) / h, (target[1] - p[1]) / h) if h > 1e-6 else (1.0, 0.0)
             self.in_corridor = [k for k in range(n) if k == i or self._in_sight(p[0:2], k)]
             c = self.obstacles[i]
-            self.episode = plan_episode(self.field, c, p, d, self.ceilings[i], self.cfg)
+            self.episode = plan_episode(
+                self.field, c, p, d, self.ceilings[i], self.cfg, self.barrier
+            )
             if self.episode.mode == "blocked":
                 self.blocked_reason = (
                     f"obstacle {i} at ({c.x:.2f}, {c.y:.2f}) m blocks the corridor: "

@@ -18,8 +18,8 @@ from pydrake.math import RotationMatrix
 from drake_gnc.controller import (
     desired_attitude,
     fallback_heading_rad,
-    pointing_heading,
     make_gains,
+    pointing_heading,
 )
 from drake_gnc.diagram import build_closed_loop, simulate
 from drake_gnc.errors import FlightError
@@ -42,10 +42,10 @@ class SweepCase:
     height_loss_m: float = float("nan")  # deepest fall below the hover point
 
 
-def hover_trajectory(plan, duration_s, height_agl_m=None):
-    """A min-snap reference holding the first way-point (or the point `height_agl_m` above
-    its ground) for `duration_s`."""
-    p0 = plan.waypoints.position[0].copy()
+def hover_trajectory(plan, duration_s, height_agl_m=None, at=None):
+    """A min-snap reference holding the first way-point (or the point `at`; or the point
+    `height_agl_m` above its ground) for `duration_s`."""
+    p0 = np.array(plan.waypoints.position[0] if at is None else at, float)
     if height_agl_m is not None:
         p0[2] = float(plan.field.terrain.height(p0[0], p0[1])) + height_agl_m
     Y = np.zeros((3, 9))

@@ -5,13 +5,19 @@ import numpy as np
 from drake_gnc.controller import desired_attitude
 
 
+def turning_heading(t):
+    """A commanded heading with a known rate and acceleration: psi = 0.3 + 0.4 t - 0.05 t^2."""
+    return 0.3 + 0.4 * t - 0.05 * t * t, 0.4 - 0.1 * t, -0.1
+
+
 def assert_desired_rates_match(gains, traj, times, atol_w, atol_dw, h=1e-4):
-    """Along the reference `traj` with the vehicle on it (zero feedback): Omega_d against
-    vex(R_d^T dR_d/dt) and Omega_d' against dOmega_d/dt, both by central differences."""
+    """Along the reference `traj` with the vehicle on it (zero feedback) and the heading
+    `turning_heading`: Omega_d against vex(R_d^T dR_d/dt) and Omega_d' against dOmega_d/dt,
+    both by central differences."""
 
     def rd(t):
         y = traj.derivatives([t])[0]
-        _, (b1, b2, b3), W, dW = desired_attitude(gains, y[:3], y[3:6], y)
+        _, (b1, b2, b3), W, dW = desired_attitude(gains, y[:3], y[3:6], y, turning_heading(t))
         return np.column_stack([b1, b2, b3]), np.array(W), np.array(dW)
 
     for t in times:

@@ -54,7 +54,7 @@ def test_controller_inputs_carry_no_attitude(plan):
     for (dst, i), (src, _) in loop.diagram.connection_map().items():
         if dst.get_name() == "controller":
             feeds[dst.get_input_port(i).get_name()] = src.get_name()
-    assert feeds == {
+    assert feeds == {  # and the rotors get only the controller's mixer's commands
         "imu": "imu",
         "position_velocity": "position_velocity_sensor",
         "reference": "reference",
@@ -65,7 +65,7 @@ def test_controller_inputs_carry_no_attitude(plan):
 def test_desired_rates_match_finite_differences(plan):
     """Omega_d and Omega_d' (ERRATA 18) against central differences of R_d(t) on the plan's
     reference, with the vehicle on it (zero feedback)."""
-    g = make_gains(plan.mission, plan.pointing_target(), (0.0, 1.0, 0.0))
+    g = make_gains(plan.mission, plan.pointing_target(), 0.5 * np.pi)
     tr = plan.trajectory
     times = np.random.default_rng(0).uniform(1, tr.t_final - 1, 12)
     assert_desired_rates_match(g, tr, times, atol_w=1e-6, atol_dw=1e-5)

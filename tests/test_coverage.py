@@ -88,7 +88,11 @@ def test_sloped_ground_sets_waypoint_heights():
     assert steps.max() <= 4.0 + 1e-9
     assert np.all(np.linalg.norm(w.velocity[w.corner], axis=1) == 0)
     inner = ~w.corner
-    np.testing.assert_allclose(np.linalg.norm(w.velocity[inner, :2], axis=1), 1.0)
+    # Inner speeds: the piece's step over the 4 s between way-points (at most cruise speed).
+    speed = np.linalg.norm(w.velocity[inner, :2], axis=1)
+    before = np.flatnonzero(inner) - 1
+    np.testing.assert_allclose(speed, steps[before] / 4.0)
+    assert speed.max() <= 1.0 + 1e-12
     # vz follows the slope along the segment
     vz_expected = 0.1 * w.velocity[inner, 0] + 0.05 * w.velocity[inner, 1]
     np.testing.assert_allclose(w.velocity[inner, 2], vz_expected, atol=1e-6)

@@ -1,7 +1,6 @@
 """Issue 6: `drake-gnc fly` end to end, its files, the browser test, atomic output, --seed."""
 
 import json
-import os
 import re
 import shutil
 import signal
@@ -64,7 +63,12 @@ def test_full_flight_writes_design_files_and_meets_the_bar(flights, scenario):
     assert m["max_position_error_m"] < BARS_M[scenario]
     assert m["max_corridor_excursion_m"] == 0.0
     assert m["min_obstacle_clearance_m"] is None  # the shipped scenarios have no obstacles
-    assert m["coverage_fraction"] > 0.95
+    # The hexagon's slanted rim lies beyond swath/2 of any line parallel to the rows that
+    # keeps the airframe's 0.435 m + 0.3 m from the edge: 0.87 of it is reached.
+    assert m["coverage_fraction"] > {"flat_rectangle": 0.95, "tilted_hexagon": 0.85}[scenario]
+    assert m["min_airframe_clearance_m"] > 0.3  # the safety radius kept from everything
+    log_rotors = np.load(d / "log.npz")["rotor_thrust"]
+    assert log_rotors.shape[1] == 4 and log_rotors.min() > 0 and log_rotors.max() < 30
     assert m["seed"] == 0
     # Every figure from the log: recompute two of them from log.npz.
     log = np.load(d / "log.npz")
@@ -92,7 +96,7 @@ def test_report_and_replay_contents(flights):
     if shutil.which("dot"):
         assert "<svg" in report and (d / "diagram.svg").is_file()
     dot = (d / "diagram.dot").read_text()
-    for system in ("controller", "imu", "reference", "plant", "propellers", "mixer"):
+    for system in ("controller", "imu", "reference", "plant", "propellers", "rotor_limits"):
         assert system in dot, system
     replay = (d / "replay.html").read_text()
     # Self-contained: nothing the page loads comes from the network.
@@ -123,11 +127,8 @@ def _screenshot(page, png, size="1000,800"):
     return np.asarray(Image.open(png).convert("RGB")).astype(int)
 
 
-@pytest.mark.skipif(
-    CHROMIUM is None and not os.environ.get("CI"),
-    reason="needs Debian's chromium (.ci/run installs it; in CI this test never skips)",
-)
 def test_browser_renders_replay_and_report(flights, tmp_path):
+    assert CHROMIUM, "needs Debian's chromium: `make test` installs it (Makefile: sysdeps)"
     d = flights["flat_rectangle"]
     img = _screenshot(d / "replay.html", tmp_path / "replay.png")
     r, g, b = img[..., 0], img[..., 1], img[..., 2]

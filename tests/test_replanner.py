@@ -34,11 +34,14 @@ ROOT = __import__("pathlib").Path(__file__).resolve().parents[1]
 FLAT = ROOT / "maps" / "flat_rectangle"
 # Flat field: corridors' centre lines at y = 1.25, 3.75, 6.25 between rows at 0, 2.5, 5, 7.5
 # (x in [2, 18]); the inflated free corridor is 0.65 m either side of a centre line.
+# The airframe's 0.435 m radius plus the 0.3 m safety radius leave its centre a 0.43 m band
+# in each corridor: a tall obstacle leaves room beside it only close to a row.
 THREE = """
   - {x: 8.0, y: 1.25, radius: 0.2, height: 1.5}    # dead centre, low: flown over
-  - {x: 12.0, y: 4.1, radius: 0.15, height: 4.0}   # off centre, too tall: passed beside
+  - {x: 12.0, y: 4.55, radius: 0.1, height: 4.0}   # off centre, too tall: passed beside
   - {x: 17.0, y: 6.25, radius: 0.2, height: 1.0}   # near a row's end
 """
+BARRIER = 0.435 + 0.3 + ReplannerConfig().clearance_m  # kept from obstacle surfaces
 
 
 def scenario(tmp_path, obstacles, extra=""):
@@ -113,31 +116,32 @@ def test_range_sensor_is_the_distance_to_each_surface():
     "obstacle,mode",
     [
         (Cylinder(8.0, 1.25, 0.2, 0.0, 1.5), "over"),  # dead centre: the collinear minimum
-        (Cylinder(8.0, 1.25, 0.15, 0.0, 5.0), "beside"),  # dead centre, too tall
-        (Cylinder(8.0, 1.6, 0.15, 0.0, 5.0), "beside"),  # off centre, too tall
+        # Too tall, against either row: the airframe (0.87 m across) passes on the far side.
+        (Cylinder(8.0, 2.05, 0.1, 0.0, 5.0), "beside"),
+        (Cylinder(8.0, 0.45, 0.1, 0.0, 5.0), "beside"),
     ],
 )
 def test_particle_passes_cylinders_in_the_flat_field(flat_plan, obstacle, mode):
     """The paper's test: the re-planner's field alone moves a point around the cylinder."""
     cfg = ReplannerConfig()
     start, target = (5.0, 1.25, 2.0), (17.9, 1.25, 2.0)
-    ep = plan_episode(flat_plan.field, obstacle, start, (1.0, 0.0), 3.5, cfg)
+    ep = plan_episode(flat_plan.field, obstacle, start, (1.0, 0.0), 3.5, cfg, BARRIER)
     assert ep.mode == mode
     path = run_particle(start, target, [obstacle], ep, cfg)
     assert np.linalg.norm(path[-1] - target) < 1e-3  # reached, no stall
     clear = obstacle_clearance_m([obstacle], path)
-    assert clear.min() >= cfg.clearance_m - 0.01
+    assert clear.min() >= BARRIER - 0.01
     assert corridor_excursion_m(flat_plan.field, path[:, :2]).max() == 0.0
     speed = np.linalg.norm(np.diff(path, axis=0), axis=1) / 0.002
     assert speed.max() <= cfg.max_speed_m_s + 1e-9
     if mode == "over":
-        assert path[:, 2].max() > obstacle.top + cfg.clearance_m - 0.01
+        assert path[:, 2].max() > obstacle.top + BARRIER - 0.01
 
 
 def test_blocked_corridor_is_reported_not_crashed(flat_plan):
     cfg = ReplannerConfig()
     wide = Cylinder(8.0, 1.25, 0.5, 0.0, 5.0)
-    ep = plan_episode(flat_plan.field, wide, (5.0, 1.25, 2.0), (1.0, 0.0), 3.5, cfg)
+    ep = plan_episode(flat_plan.field, wide, (5.0, 1.25, 2.0), (1.0, 0.0), 3.5, cfg, BARRIER)
     assert ep.mode == "blocked" and "no room beside it" in ep.reason
 
 
@@ -152,8 +156,9 @@ def test_closed_loop_three_cylinders(three_cylinders):
     res, log, plan = three_cylinders
     m = res.metrics
     assert m["mission_completed"], m["failure"]
-    assert m["min_obstacle_clearance_m"] >= 0.3
-    assert m["max_corridor_excursion_m"] == 0.0  # never within 0.3 m of a vine row
+    assert m["min_obstacle_clearance_m"] >= BARRIER - 0.05
+    assert m["min_airframe_clearance_m"] > 0.0
+    assert m["max_corridor_excursion_m"] == 0.0  # the airframe never within 0.3 m of a row
     assert m["final_waypoint_error_m"] < 0.05
     assert m["coverage_fraction"] > 0.97
     # Every main segment still flown: most of its centre line within 0.3 m of the flight.
@@ -162,8 +167,14 @@ def test_closed_loop_three_cylinders(three_cylinders):
         pts = a + (b - a) * np.linspace(0, 1, 60)[:, None]
         d = np.min(np.linalg.norm(pts[:, None] - xy[None, ::20], axis=2), axis=1)
         assert np.mean(d < 0.3) > 0.8
-    # All three obstacles were met, each in its own episode, and the flight took longer.
-    assert set(np.unique(log["replanner_obstacle"])) >= {0, 1, 2}
+    # Every obstacle was passed at its barrier (one may join a running episode), in more than
+    # one episode, and the flight took longer.
+    from drake_gnc.replanner import cylinder_distance
+
+    for c in cylinders(plan.mission, plan.field.terrain):
+        clear = min(cylinder_distance(p, c)[0] for p in log["position"][::5])
+        assert clear >= BARRIER - 0.05
+    assert len(set(np.unique(log["replanner_obstacle"])) - {-1}) >= 2
     assert m["flight_time_s"] > plan.trajectory.t_final
     # The reference the controller tracked: continuous (a jump would show as a step far
     # above v dt at 2 ms), and the vehicle tracked it within the paper's bar.
@@ -237,14 +248,14 @@ def test_blocking_obstacle_raises_flight_error_in_simulate(tmp_path):
     wall = "\n  - {x: 9.0, y: 1.25, radius: 0.5, height: 5.0}\n"
     plan = plan_mission(load_mission(scenario(tmp_path, wall)))
     with pytest.raises(FlightError, match="blocks the corridor"):
-        simulate(build_closed_loop(plan), seed=0, field=plan.field)
+        simulate(build_closed_loop(plan), seed=0)
 
 
 def test_apf_target_is_the_minimum(flat_plan):
     """At the target the field vanishes (the improved repulsion's d^n factor)."""
     cfg = dataclasses.replace(ReplannerConfig(), d_o_m=3.0)
     c = Cylinder(8.0, 1.25, 0.2, 0.0, 1.5)
-    ep = plan_episode(flat_plan.field, c, (5.0, 1.25, 2.0), (1.0, 0.0), 3.5, cfg)
+    ep = plan_episode(flat_plan.field, c, (5.0, 1.25, 2.0), (1.0, 0.0), 3.5, cfg, BARRIER)
     target = (9.2, 1.25, 2.0)  # inside the obstacle's influence
     v = apf_velocity(target, target, [c], ep, cfg)
     assert np.linalg.norm(v) < 1e-12

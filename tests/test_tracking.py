@@ -11,12 +11,20 @@ from pydrake.systems.framework import DiagramBuilder
 from pydrake.systems.primitives import ConstantVectorSource, VectorLogSink
 
 from drake_gnc.config import SensorConfig, load_mission
-from drake_gnc.controller import desired_attitude, make_gains
-from drake_gnc.diagram import build_closed_loop, fallback_heading, simulate
-from drake_gnc.metrics import tracking_figures
+from drake_gnc.controller import desired_attitude, fallback_heading_rad, heading_profile, make_gains
+from drake_gnc.diagram import build_closed_loop, simulate
+from drake_gnc.errors import FlightError
+from drake_gnc.metrics import surroundings, tracking_figures
 from drake_gnc.planning import plan_mission
 from drake_gnc.sensors import Imu
 from drake_gnc.stability import attitude_sweep, random_axes
+from drake_gnc.verdict import FlightChecks
+
+
+def flight_checks(plan, loop):
+    """Every rule of the verdict, as `drake-gnc fly` checks it."""
+    return FlightChecks.for_flight(plan, loop.mixer, surroundings(plan))
+
 
 ROOT = __import__("pathlib").Path(__file__).resolve().parents[1]
 BARS_M = {"flat_rectangle": 2.8e-3, "tilted_hexagon": 4.1e-3}  # paper Sec. 4, after 5 s
@@ -34,7 +42,15 @@ def test_full_flight_meets_the_papers_bar(plans, scenario, use_filter):
     paper's figure, torque within what a 4.34 kg airframe gives (10 N m roll/pitch, ~1 yaw)."""
     plan = plans[scenario]
     loop = build_closed_loop(plan, use_filter=use_filter)
-    log, _ = simulate(loop, seed=0, field=plan.field)
+    checks = flight_checks(plan, loop)
+    if not use_filter:
+        # The paper's raw design: its noisy torque (peaks near 3 N m) asks a rotor for
+        # negative thrust, which the verdict calls not completed; flown on, the mixer gives
+        # up the yaw it can't have. The paper's bar is checked on that flight.
+        with pytest.raises(FlightError, match="rotor limit"):
+            simulate(loop, seed=0, t_final=20.0, checks=checks)
+        checks = dataclasses.replace(checks, mixer=None)
+    log, _ = simulate(loop, seed=0, checks=checks)
     assert log["t"][-1] == pytest.approx(plan.trajectory.t_final, abs=0.01)
     f = tracking_figures(log)
     assert f["max_position_error_m"] < BARS_M[scenario]
@@ -71,7 +87,7 @@ def _flat_overpass(plans, dt):
     to S_p at each sample."""
     plan = plans["flat_rectangle"]
     sp = plan.pointing_target()
-    g = make_gains(plan.mission, sp, fallback_heading(plan))
+    g = make_gains(plan.mission, sp, fallback_heading_rad(plan.path.theta_rad))
     tr = plan.trajectory
     t = np.arange(0.0, tr.t_final, dt)
     D = tr.derivatives(t)
@@ -80,11 +96,13 @@ def _flat_overpass(plans, dt):
 
 def test_flight_over_the_pointing_target_stays_smooth(plans):
     """Flat field: the corridor y = 3.75 runs straight over S_p (ERRATA 14). Along the
-    reference b2d must turn continuously: no step of more than a smooth rate allows, and
-    Omega_d' stays bounded, so the yaw torque it asks stays within 1 N m."""
+    reference, with the heading the controller commands, b2d must turn continuously: no step
+    of more than a smooth rate allows, and Omega_d' stays bounded, so the yaw torque it asks
+    stays within 1 N m."""
     g, tr, t, D, passes = _flat_overpass(plans, 0.002)
     assert passes.min() < 0.05  # the flight does pass over S_p
-    out = [desired_attitude(g, y[:3], y[3:6], y) for y in D]
+    H = heading_profile(g, D, 0.002)
+    out = [desired_attitude(g, y[:3], y[3:6], y, h) for y, h in zip(D, H, strict=True)]
     b2d = np.array([o[1][1] for o in out])
     W = np.array([o[2] for o in out])
     dW = np.array([o[3] for o in out])
@@ -94,10 +112,10 @@ def test_flight_over_the_pointing_target_stays_smooth(plans):
     assert 0.1377 * np.abs(dW[:, 2]).max() < 1.0
     # The turn really happens: b2d reverses across the pass.
     k = int(np.argmin(passes))
-    assert b2d[k - 2000] @ b2d[k + 2000] < -0.9
+    assert b2d[k - 4000] @ b2d[k + 4000] < -0.9
 
 
-def test_desired_rates_in_the_singular_cone_match_finite_differences(plans):
+def test_desired_rates_near_the_pointing_target_match_finite_differences(plans):
     g, tr, t, D, passes = _flat_overpass(plans, 0.01)
     k = int(np.argmin(passes))
     times = t[k] + np.linspace(-2.5, 2.5, 11)
