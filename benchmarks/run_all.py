@@ -167,6 +167,16 @@ def bench_attitude_sweep(n=50):
             loop = "attitude alone" if attitude_only else "full loop"
             design = "filtered" if use_filter else "raw"
             print(f"{loop:>16} {design:>10} {f'{ok}/{n}':>10} {worst:>20.4f}", flush=True)
+    print(f"\nRecovery with the ground (full loop, filtered, real rotors, {n // 5} axes)")
+    print(f"{'height AGL m':>13} {'upset deg':>10} {'recovered':>10} {'crashed':>8} {'loss m':>7}")
+    for h in (2.0, 5.0, 10.0):
+        for angle in (90.0, 170.0):
+            cases = attitude_sweep(plan, random_axes(n // 5, 1), angle, False, height_agl_m=h)
+            ok = sum(c.converged for c in cases)
+            crashed = sum("ground" in c.note for c in cases)
+            loss = np.nanmax([c.height_loss_m for c in cases] + [0.0])
+            k = len(cases)
+            print(f"{h:>13.0f} {angle:>10.0f} {f'{ok}/{k}':>10} {f'{crashed}/{k}':>8} {loss:>7.2f}")
 
 
 def bench_replanner():
@@ -178,7 +188,9 @@ def bench_replanner():
     from drake_gnc import replanner as rp
     from drake_gnc.config import load_mission
     from drake_gnc.diagram import build_closed_loop, simulate
+    from drake_gnc.metrics import surroundings
     from drake_gnc.planning import plan_mission
+    from drake_gnc.verdict import FlightChecks
 
     mission = ROOT / "maps" / "flat_rectangle" / "mission.yaml"
     with tempfile.TemporaryDirectory() as tmp:
@@ -188,7 +200,7 @@ def bench_replanner():
             (d / "mission.yaml").read_text()
             + "obstacles:\n"
             + "  - {x: 8.0, y: 1.25, radius: 0.2, height: 1.5}\n"
-            + "  - {x: 12.0, y: 4.1, radius: 0.15, height: 4.0}\n"
+            + "  - {x: 12.0, y: 4.55, radius: 0.1, height: 4.0}\n"
             + "  - {x: 17.0, y: 6.25, radius: 0.2, height: 1.0}\n"
         )
         plan = plan_mission(load_mission(d / "mission.yaml"))
@@ -208,17 +220,19 @@ def bench_replanner():
         loop = build_closed_loop(plan)
     finally:
         rp._make_planner = make_planner
-    bare = build_closed_loop(plan_mission(load_mission(mission)))
+    bare_plan = plan_mission(load_mission(mission))
+    bare = build_closed_loop(bare_plan)
     print("\nRe-planner, flat_rectangle with three cylinders (best of 2, runs alternated)")
     print(f"{'flight':>28} {'simulated s':>12} {'wall s':>8} {'RTF':>6}")
     best = {}
     for _ in range(2):
-        for name, lp, field in (
-            ("no obstacles", bare, None),
-            ("three cylinders", loop, plan.field),
+        for name, lp, p in (
+            ("no obstacles", bare, bare_plan),
+            ("three cylinders", loop, plan),
         ):
             updates.clear()
-            log, wall = simulate(lp, seed=0, field=field)
+            checks = FlightChecks.for_flight(p, lp.mixer, surroundings(p))
+            log, wall = simulate(lp, seed=0, checks=checks)
             if wall < best.get(name, (np.inf,))[0]:
                 best[name] = (wall, log["t"][-1], list(updates))
     for name, (wall, T, _) in best.items():
