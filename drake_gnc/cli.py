@@ -18,11 +18,13 @@ from pathlib import Path
 
 from drake_gnc.errors import FlightError, InputError
 from drake_gnc.files import atomic_folder
+from drake_gnc.interrupts import deferred_sigint
 
 
 def _plan(args):
-    from drake_gnc.config import load_mission
-    from drake_gnc.planning import plan_mission, write_plan
+    with deferred_sigint():  # Ctrl-C inside an extension's initialisation breaks the import
+        from drake_gnc.config import load_mission
+        from drake_gnc.planning import plan_mission, write_plan
 
     mission = load_mission(args.mission)
     plan = plan_mission(mission)
@@ -33,7 +35,8 @@ def _plan(args):
 
 
 def _fly(args):
-    from drake_gnc.flight import ProgressBar, fly
+    with deferred_sigint():
+        from drake_gnc.flight import ProgressBar, fly
 
     res = fly(args.mission, args.out, seed=args.seed, progress=ProgressBar())
     m = res.metrics

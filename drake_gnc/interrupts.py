@@ -1,4 +1,5 @@
-"""Ctrl-C while Drake simulates: caught between simulation chunks, never inside a system.
+"""Ctrl-C while Drake simulates or loads: caught between simulation chunks, or after the
+import, never inside a system's callback or an extension module's initialisation.
 
 Python runs a signal handler at the next bytecode it executes; during `Simulator.AdvanceTo`
 that is inside one of our systems' callbacks, called from C++, where a KeyboardInterrupt
