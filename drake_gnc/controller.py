@@ -29,7 +29,6 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from pydrake.common.eigen_geometry import Quaternion
 from pydrake.math import RotationMatrix
 from pydrake.systems.framework import LeafSystem
 from pydrake.systems.primitives import Demultiplexer
@@ -268,7 +267,7 @@ def pointing_heading(g: Gains, xd):
 def measured_heading(g: Gains, bm1, bm2, xd):
     """The vehicle's own heading from the measured vectors (TRIAD), where the commanded heading
     starts: the horizontal direction of b2 (pointing_heading when b2 is near vertical)."""
-    R = RotationMatrix(Quaternion(attitude_from_vectors(g, bm1, bm2))).matrix()
+    R = _rotation_from_vectors(g, bm1, bm2)
     if math.hypot(R[0, 1], R[1, 1]) < 0.1:
         return pointing_heading(g, xd)
     return math.atan2(R[1, 1], R[0, 1])
@@ -289,7 +288,7 @@ def heading_rates(g: Gains, psi, w_psi, xd, vd):
     return max(-a_max, min(a_max, _K_W * (w_star - w_psi)))
 
 
-def heading_step(g: Gains, psi, w_psi, a_psi, dt):
+def heading_step(psi, w_psi, a_psi, dt):
     """The heading one tick on, psi'' held over the tick (the rates Omega_d assumes)."""
     return psi + dt * (w_psi + 0.5 * dt * a_psi), w_psi + dt * a_psi
 
@@ -303,7 +302,7 @@ def heading_profile(g: Gains, ref, dt):
     for k, y in enumerate(ref):
         a = heading_rates(g, psi, w, y[:3], y[3:6])
         out[k] = psi, w, a
-        psi, w = heading_step(g, psi, w, a, dt)
+        psi, w = heading_step(psi, w, a, dt)
     return out
 
 
@@ -392,9 +391,12 @@ def mahony_step(g: Gains, k_p, k_rate, dt, q, W, bm1, bm2, omega_m, tau):
 def attitude_from_vectors(g: Gains, bm1, bm2):
     """Quaternion (w, x, y, z) of R from two measured directions alone (TRIAD): with rows
     t_k^b = R^T t_k^r, R = T_r^T T_b. Starts the filter where the vectors put it."""
-    Tb = np.array(triad(bm1, bm2))
-    Tr = np.array(triad(g.r1, g.r2))
-    return tuple(RotationMatrix(Tr.T @ Tb).ToQuaternion().wxyz())
+    return tuple(RotationMatrix(_rotation_from_vectors(g, bm1, bm2)).ToQuaternion().wxyz())
+
+
+def _rotation_from_vectors(g: Gains, bm1, bm2):
+    """R (body to map) from the two measured directions by TRIAD, R = T_r^T T_b."""
+    return np.array(triad(g.r1, g.r2)).T @ np.array(triad(bm1, bm2))
 
 
 def fallback_heading_rad(theta_rad):
@@ -517,7 +519,7 @@ class GeometricController(LeafSystem):
             g, bm1, bm2, om, (pv[0], pv[1], pv[2]), (pv[3], pv[4], pv[5]), ref, (psi, w_psi, a_psi)
         )
         rotors, _ = allocate(g, f, tau)
-        psi, w_psi = heading_step(g, psi, w_psi, a_psi, self.period)
+        psi, w_psi = heading_step(psi, w_psi, a_psi, self.period)
         state.get_mutable_vector(self._x).SetFromVector(
             (f, *tau, *b2d, *b3d, *flt, psi, w_psi, 1.0, *rotors)
         )

@@ -10,8 +10,8 @@ import numpy as np
 from scipy import ndimage
 
 from drake_gnc.coverage import coverage_fraction
-from drake_gnc.replanner import cylinder_distance, cylinders
-from drake_gnc.verdict import TRANSIENT_S, Surroundings
+from drake_gnc.replanner import cylinders
+from drake_gnc.verdict import KINDS, TRANSIENT_S, Surroundings
 
 
 def angle_deg(a, b):
@@ -52,14 +52,6 @@ def corridor_excursion_m(field, xy):
     return out
 
 
-def obstacle_clearance_m(cylinders, position):
-    """Distance from each position to the nearest obstacle's surface (replanner.Cylinder),
-    m; None without obstacles."""
-    if not cylinders:
-        return None
-    return np.array([min(cylinder_distance(p, c)[0] for c in cylinders) for p in position])
-
-
 def surroundings(plan):
     """What the airframe must keep clear of, for `plan` (verdict.Surroundings)."""
     m = plan.mission
@@ -78,7 +70,8 @@ def flight_metrics(plan, log, wall_s, seed, failure=None, around=None):
     airframe = np.minimum.reduce(list(hull.values()))
     if failure is None and airframe.min() < 0.0:  # the flight's checks should have said so
         k = int(np.argmin(airframe))
-        failure = f"collision: the airframe touched something at t = {t[k]:.3f} s"
+        kind = min(hull, key=lambda n: hull[n][k])
+        failure = f"collision: the airframe touched {KINDS[kind]} at t = {t[k]:.3f} s"
     if failure is None and final_err >= 0.1:
         failure = f"ended {final_err:.3f} m from the last way-point"
     reached = failure is None and t[-1] >= plan.trajectory.t_final - 0.01
@@ -86,7 +79,8 @@ def flight_metrics(plan, log, wall_s, seed, failure=None, around=None):
         failure = f"ended at t = {t[-1]:.2f} s, before the mission's end"
     m = {"mission_completed": bool(reached), "failure": failure}
     track = tracking_figures(log) if t[-1] > TRANSIENT_S else {}
-    clear = obstacle_clearance_m(cylinders(plan.mission, plan.field.terrain), log["position"])
+    # The hull's clearance plus its radius: the centre's, to the nearest obstacle surface.
+    clear = hull["obstacles"] + around.radius_m if around.cylinders else None
     exc = corridor_excursion_m(plan.field, log["position"][:, :2])
     step = max(len(t) // 20000, 1)
     m.update(

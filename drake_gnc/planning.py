@@ -39,7 +39,7 @@ class Plan:
     samples_X: np.ndarray  # (K, 12)
     samples_U: np.ndarray  # (K, 3)
     corridor_deviation_m: float
-    leaves_corridor: bool
+    planning_margin_m: float  # kept inside the inflated free space by the coverage path
     trajectory_time_s: float
 
     def pointing_target(self):
@@ -66,14 +66,9 @@ def check_obstacles(mission: Mission, field):
 
 # Margins (m) inside the inflated free space that the coverage path keeps, tried in turn: the
 # smoothed trajectory cuts or overshoots corners by centimetres, and a path on the inflated
-# boundary would take it out. The first margin whose trajectory stays inside is flown.
-PLANNING_MARGINS_M = (0.1, 0.2, 0.3)
-
-
-def _stays_inside(field, D):
-    """Index of the first sample (K, >= 2) outside the inflated free space, or None."""
-    outside = ~field.inflated.is_free(D[:, 0], D[:, 1])
-    return int(np.argmax(outside)) if outside.any() else None
+# boundary would take it out. The first margin whose trajectory stays inside is flown; where
+# no margin leaves room for a path, the path on the boundary itself (0) is the last try.
+PLANNING_MARGINS_M = (0.1, 0.2, 0.3, 0.0)
 
 
 def plan_mission(mission: Mission) -> Plan:
@@ -81,18 +76,17 @@ def plan_mission(mission: Mission) -> Plan:
     check_obstacles(mission, field)
     tc = mission.trajectory
     S, Q, R = default_weights(tc.s_position, tc.s_velocity, tc.s_acceleration, tc.q, tc.r)
-    for margin in PLANNING_MARGINS_M:
+    margins = list(PLANNING_MARGINS_M)
+    while margins:
+        margin = margins.pop(0)
         try:
             roomy = field.grid.inflated(field.inflation_m + margin)
             path = plan_coverage(field.grid, roomy, mission.swath_width_m)
         except NothingToCover as e:
-            if margin == PLANNING_MARGINS_M[0]:
-                try:  # no room for a margin: the path on the inflated boundary, if it fits
-                    path = plan_coverage(field.grid, field.inflated, mission.swath_width_m)
-                except NothingToCover as e0:
-                    raise InputError(mission.map, "image", f"nothing to cover: {e0}") from None
-            else:
+            if not margins:
                 raise InputError(mission.map, "image", f"nothing to cover: {e}") from None
+            margins = [0.0]  # a wider margin fits no better
+            continue
         wps = make_waypoints(
             path.vertices,
             field.terrain,
@@ -107,10 +101,11 @@ def plan_mission(mission: Mission) -> Plan:
         t_solve = time.perf_counter() - t_start
         t = sample_times(traj, 100.0)
         D = traj.derivatives(t)
-        k = _stays_inside(field, D)
-        if k is None:
+        outside = ~field.inflated.is_free(D[:, 0], D[:, 1])
+        if not outside.any():
             break
     else:  # a plan that would take the airframe into a row is not flown
+        k = int(np.argmax(outside))
         raise InputError(
             mission.path,
             "trajectory",
@@ -119,7 +114,6 @@ def plan_mission(mission: Mission) -> Plan:
             f"t = {t[k]:.2f} s: widen the corridors or lower the radii",
         )
     dev, _ = corridor_deviation(D[:, :2], path.vertices)
-    leaves = False
     return Plan(
         mission,
         field,
@@ -132,7 +126,7 @@ def plan_mission(mission: Mission) -> Plan:
         D[:, :12],
         D[:, 12:],
         dev,
-        leaves,
+        margin,
         t_solve,
     )
 
@@ -163,7 +157,7 @@ def plan_summary(plan: Plan) -> dict:
             "max_residual_velocity_m_s": float(res[:, 3:6].max()),
             "max_residual_acceleration_m_s2": float(res[:, 6:].max()),
             "max_lateral_deviation_m": plan.corridor_deviation_m,
-            "leaves_corridor": plan.leaves_corridor,
+            "planning_margin_m": plan.planning_margin_m,
             "solve_time_s": plan.trajectory_time_s,
             "weights": {
                 k: getattr(plan.mission.trajectory, k)

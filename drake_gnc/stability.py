@@ -91,9 +91,8 @@ def attitude_sweep(
     plan_q = dataclasses.replace(plan, mission=mission)
     ref = hover_trajectory(plan_q, t_s, height_agl_m)
     loop = build_closed_loop(plan_q, use_filter=use_filter, trajectory=ref)
-    checks = FlightChecks(divergence_m=1e6)
-    if height_agl_m is not None:
-        checks = FlightChecks(divergence_m=1e6, surroundings=surroundings(plan_q), ground_only=True)
+    ground = surroundings(plan_q) if height_agl_m is not None else None
+    checks = FlightChecks(divergence_m=1e6, surroundings=ground, ground_only=True)
     y0 = ref.derivatives([0.0])[0]
     g = make_gains(mission, plan_q.pointing_target(), fallback_heading_rad(plan_q.path.theta_rad))
     heading = (pointing_heading(g, y0), 0.0, 0.0)

@@ -63,7 +63,7 @@ class Surroundings:
         p = np.atleast_2d(p)
         if not self.cylinders:
             return np.full(len(p), np.inf)
-        return np.array([min(cylinder_distance(q, c)[0] for c in self.cylinders) for q in p])
+        return obstacle_clearance_m(self.cylinders, p)
 
     def to_ground(self, p):
         """Distance (m) from each point (K, 3) to the ground's local tangent plane."""
@@ -75,13 +75,28 @@ class Surroundings:
         return (p[:, 2] - h(x, y)) / np.sqrt(1.0 + gx * gx + gy * gy)
 
     def hull_clearance(self, p):
-        """Per point (K, 3): the hull's clearance (m) from rows and edge, obstacles, ground."""
+        """Per point (K, 3): the hull's clearance (m) from each kind of surface (KINDS)."""
         r = self.radius_m
         return {
-            "a vine row or the field's edge": self.to_rows(np.atleast_2d(p)[:, :2]) - r,
-            "an obstacle": self.to_obstacles(p) - r,
-            "the ground": self.to_ground(p) - r,
+            "rows": self.to_rows(np.atleast_2d(p)[:, :2]) - r,
+            "obstacles": self.to_obstacles(p) - r,
+            "ground": self.to_ground(p) - r,
         }
+
+
+KINDS = {
+    "rows": "a vine row or the field's edge",
+    "obstacles": "an obstacle",
+    "ground": "the ground",
+}
+
+
+def obstacle_clearance_m(cylinders, position):
+    """Distance from each position (K, 3) to the nearest obstacle's surface (cylinders as
+    replanner.Cylinder), m; None without obstacles."""
+    if not cylinders:
+        return None
+    return np.array([min(cylinder_distance(p, c)[0] for c in cylinders) for p in position])
 
 
 @dataclass(frozen=True)
@@ -130,13 +145,13 @@ class FlightChecks:
             )
         if self.surroundings is not None:
             hull = self.surroundings.hull_clearance(position)
-            for what, clear in hull.items():
-                if self.ground_only and what != "the ground":
+            for kind, clear in hull.items():
+                if self.ground_only and kind != "ground":
                     continue
                 _first(
                     clear < 0.0,
                     t,
-                    lambda k, what=what, clear=clear: (
+                    lambda k, what=KINDS[kind], clear=clear: (
                         f"collision: the airframe touched {what} ({-clear[k]:.3f} m into it) "
                         f"at ({position[k, 0]:.2f}, {position[k, 1]:.2f}, "
                         f"{position[k, 2]:.2f}) m"

@@ -5,11 +5,11 @@ import re
 import shutil
 import signal
 import subprocess
-import sys
 
 import numpy as np
 import pytest
 from PIL import Image
+from processes import start_fly
 
 from drake_gnc.cli import main
 from drake_gnc.flight import fly
@@ -156,13 +156,7 @@ def test_interrupted_flight_leaves_no_output(tmp_path):
 
 def test_sigint_from_the_shell_leaves_no_output(tmp_path):
     out = tmp_path / "run"
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "drake_gnc", "fly", str(ROOT / "maps/flat_rectangle/mission.yaml")]
-        + ["--out", str(out)],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
+    proc = start_fly(ROOT / "maps/flat_rectangle/mission.yaml", out)
     seen = ""
     while "RTF" not in seen:  # into the simulation: its progress bar is showing
         c = proc.stderr.read(1)

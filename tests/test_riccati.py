@@ -62,7 +62,9 @@ def test_shipped_scenarios_match_kkt_and_pass_waypoints(scenario):
     assert abs(plan.trajectory.cost - J) / J < 1e-8
     res = np.abs(plan.trajectory.residuals)
     assert res[:, :3].max() < 0.01 and res[:, 3:6].max() < 0.05
-    assert not plan.leaves_corridor
+    # The trajectory stays where the airframe's centre may go (the plan refuses otherwise).
+    X = plan.samples_X
+    assert plan.field.inflated.is_free(X[:, 0], X[:, 1]).all()
 
 
 def test_q_nonzero_zoh_converges_from_above():

@@ -3,7 +3,6 @@ it end with the reason; the mixer, the heading, the event grid, exit codes and i
 
 import json
 import math
-import os
 import shutil
 import signal
 import subprocess
@@ -16,6 +15,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from processes import start_fly
 
 from drake_gnc import cli
 from drake_gnc.config import load_mission
@@ -325,7 +325,6 @@ def test_two_obstacles_in_one_corridor_are_both_passed(tmp_path):
 def test_waypoint_speeds_agree_with_their_spacing(flat_plan):
     """Between corners each way-point's speed is the piece's length over its duration, and
     way-points are equally spaced in time and distance along each piece."""
-    m = flat_plan.mission
     v = np.array([[0.0, 0.0], [16.4, 0.0], [16.4, 2.5]])
     w = make_waypoints(v, flat_plan.field.terrain, 2.0, 1.0, 4.0)
     corners = np.flatnonzero(w.corner)
@@ -337,7 +336,6 @@ def test_waypoint_speeds_agree_with_their_spacing(flat_plan):
         for k in range(a + 1, b):
             assert np.linalg.norm(w.velocity[k, :2]) == pytest.approx(length / duration)
     assert np.linalg.norm(w.velocity[1, :2]) == pytest.approx(16.4 / 20.0)  # not 1 m/s
-    assert m.cruise_speed_m_s == 1.0
 
 
 @pytest.mark.parametrize("rate,slow", [(500, 50), (300, 50), (300, 30), (1000, 10), (600, 25)])
@@ -424,18 +422,10 @@ def test_sigint_at_random_moments_is_always_clean(tmp_path):
     writing): every run exits 130 with one 'interrupted' line and leaves nothing, or, when
     the signal came after the end, completed normally."""
     rng = np.random.default_rng(11)
-    env = dict(os.environ, PYTHONUNBUFFERED="1")
     interrupted = 0
     for k, delay in enumerate(rng.uniform(0.0, 9.0, 8)):
         out = tmp_path / f"run{k}"
-        proc = subprocess.Popen(
-            [sys.executable, "-m", "drake_gnc", "fly", str(FLAT / "mission.yaml")]
-            + ["--out", str(out)],
-            stdout=subprocess.PIPE,
-            stderr=subprocess.PIPE,
-            text=True,
-            env=env,
-        )
+        proc = start_fly(FLAT / "mission.yaml", out)
         time.sleep(delay)
         proc.send_signal(signal.SIGINT)
         _, err = proc.communicate(timeout=120)
