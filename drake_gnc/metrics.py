@@ -90,7 +90,10 @@ def flight_metrics(plan, log, wall_s, seed, failure=None, around=None):
             "max_pointing_error_deg": track.get("max_pointing_error_deg"),
             "min_obstacle_clearance_m": None if clear is None else float(clear.min()),
             "min_airframe_clearance_m": float(airframe.min()),
-            "min_airframe_clearance_by_kind_m": {k: float(v.min()) for k, v in hull.items()},
+            # null for a kind that is absent (no obstacles): JSON has no infinity.
+            "min_airframe_clearance_by_kind_m": {
+                k: float(v.min()) if np.isfinite(v.min()) else None for k, v in hull.items()
+            },
             "max_corridor_excursion_m": float(exc.max()),
             "coverage_fraction": coverage_fraction(
                 plan.field.grid, log["position"][::step, :2], plan.mission.swath_width_m

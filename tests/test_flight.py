@@ -67,6 +67,8 @@ def test_full_flight_writes_design_files_and_meets_the_bar(flights, scenario):
     # keeps the airframe's 0.435 m + 0.3 m from the edge: 0.87 of it is reached.
     assert m["coverage_fraction"] > {"flat_rectangle": 0.95, "tilted_hexagon": 0.85}[scenario]
     assert m["min_airframe_clearance_m"] > 0.3  # the safety radius kept from everything
+    assert m["min_airframe_clearance_by_kind_m"]["obstacles"] is None
+    json.loads((d / "metrics.json").read_text(), parse_constant=pytest.fail)  # strict JSON
     log_rotors = np.load(d / "log.npz")["rotor_thrust"]
     assert log_rotors.shape[1] == 4 and log_rotors.min() > 0 and log_rotors.max() < 30
     assert m["seed"] == 0
