@@ -13,7 +13,7 @@ from drake_gnc.config import ReplannerConfig, load_mission
 from drake_gnc.diagram import build_closed_loop, simulate
 from drake_gnc.errors import FlightError
 from drake_gnc.flight import fly
-from drake_gnc.metrics import corridor_excursion_m, obstacle_clearance_m
+from drake_gnc.metrics import corridor_excursion_m
 from drake_gnc.planning import plan_mission
 from drake_gnc.replanner import (
     AVOIDING,
@@ -29,6 +29,7 @@ from drake_gnc.replanner import (
     plan_episode,
     run_particle,
 )
+from drake_gnc.verdict import obstacle_clearance_m
 
 ROOT = __import__("pathlib").Path(__file__).resolve().parents[1]
 FLAT = ROOT / "maps" / "flat_rectangle"
