@@ -17,6 +17,7 @@ the same 2 ms by the discrete events anyway.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from dataclasses import dataclass
@@ -34,7 +35,7 @@ from pydrake.systems.primitives import (
     VectorLogSink,
 )
 
-from drake_gnc.controller import add_controller, fallback_heading_rad, make_gains
+from drake_gnc.controller import add_controller, make_gains
 from drake_gnc.errors import FlightError
 from drake_gnc.interrupts import deferred_sigint
 from drake_gnc.plant import add_quadrotor
@@ -93,15 +94,14 @@ def build_closed_loop(plan, use_filter=None, trajectory=None):
     # The re-planner's updates are a whole number of control ticks apart (config checks it).
     every_ticks = round(sens.rate_hz / mission.replanner.range_rate_hz)
     period = tick_period(sens.rate_hz, (every_ticks,) if mission.obstacles else ())
-    use_filter = (ctrl.attitude_filter == "mahony") if use_filter is None else use_filter
+    if use_filter is not None:
+        ctrl = dataclasses.replace(ctrl, attitude_filter="mahony" if use_filter else "none")
     traj = plan.trajectory if trajectory is None else trajectory
     b = DiagramBuilder()
     plant, scene_graph, rotors = add_quadrotor(b, mission.vehicle)
     ref = b.AddSystem(make_reference_source(traj))
-    gains = make_gains(mission, plan.pointing_target(), fallback_heading_rad(plan.path.theta_rad))
-    controller, ctrl_out = add_controller(
-        b, gains, period, use_filter, ctrl.filter_k_p, ctrl.filter_k_rate
-    )
+    gains = make_gains(mission.vehicle, ctrl, sens, plan.pointing_target(), plan.path.theta_rad)
+    controller, ctrl_out = add_controller(b, gains, period)
     imu = b.AddSystem(Imu(sens, period))
     noise = b.AddSystem(RandomSource(RandomDistribution.kGaussian, 9, period))
     noise.set_name("imu_noise")

@@ -17,7 +17,6 @@ from pydrake.math import RotationMatrix
 
 from drake_gnc.controller import (
     desired_attitude,
-    fallback_heading_rad,
     make_gains,
     pointing_heading,
 )
@@ -94,7 +93,7 @@ def attitude_sweep(
     ground = surroundings(plan_q) if height_agl_m is not None else None
     checks = FlightChecks(divergence_m=1e6, surroundings=ground, ground_only=True)
     y0 = ref.derivatives([0.0])[0]
-    g = make_gains(mission, plan_q.pointing_target(), fallback_heading_rad(plan_q.path.theta_rad))
+    g = make_gains(mission.vehicle, ctrl, quiet, plan_q.pointing_target(), plan_q.path.theta_rad)
     heading = (pointing_heading(g, y0), 0.0, 0.0)
     _, (b1, b2, b3), _, _ = desired_attitude(g, y0[:3], y0[3:6], y0, heading)
     Rd = np.column_stack([b1, b2, b3])

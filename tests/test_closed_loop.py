@@ -65,7 +65,8 @@ def test_controller_inputs_carry_no_attitude(plan):
 def test_desired_rates_match_finite_differences(plan):
     """Omega_d and Omega_d' (ERRATA 18) against central differences of R_d(t) on the plan's
     reference, with the vehicle on it (zero feedback)."""
-    g = make_gains(plan.mission, plan.pointing_target(), 0.5 * np.pi)
+    m = plan.mission
+    g = make_gains(m.vehicle, m.controller, m.sensors, plan.pointing_target(), 0.0)
     tr = plan.trajectory
     times = np.random.default_rng(0).uniform(1, tr.t_final - 1, 12)
     assert_desired_rates_match(g, tr, times, atol_w=1e-6, atol_dw=1e-5)

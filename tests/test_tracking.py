@@ -11,7 +11,7 @@ from pydrake.systems.framework import DiagramBuilder
 from pydrake.systems.primitives import ConstantVectorSource, VectorLogSink
 
 from drake_gnc.config import SensorConfig, load_mission
-from drake_gnc.controller import desired_attitude, fallback_heading_rad, heading_profile, make_gains
+from drake_gnc.controller import desired_attitude, heading_profile, make_gains
 from drake_gnc.diagram import build_closed_loop, simulate
 from drake_gnc.errors import FlightError
 from drake_gnc.metrics import surroundings, tracking_figures
@@ -87,7 +87,8 @@ def _flat_overpass(plans, dt):
     to S_p at each sample."""
     plan = plans["flat_rectangle"]
     sp = plan.pointing_target()
-    g = make_gains(plan.mission, sp, fallback_heading_rad(plan.path.theta_rad))
+    m = plan.mission
+    g = make_gains(m.vehicle, m.controller, m.sensors, sp, plan.path.theta_rad)
     tr = plan.trajectory
     t = np.arange(0.0, tr.t_final, dt)
     D = tr.derivatives(t)

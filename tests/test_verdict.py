@@ -20,8 +20,8 @@ from processes import start_fly
 from drake_gnc import cli
 from drake_gnc.config import load_mission
 from drake_gnc.controller import (
-    _bearing,
     allocate,
+    bearing,
     desired_attitude,
     heading_profile,
     make_gains,
@@ -64,7 +64,8 @@ def scenario(tmp_path, text):
     tz=st.floats(-5.0, 5.0),
 )
 def test_mixer_stays_within_the_rotors_and_gives_up_yaw_first(flat_plan, f, tx, ty, tz):
-    g = make_gains(flat_plan.mission, flat_plan.pointing_target(), 0.0)
+    m = flat_plan.mission
+    g = make_gains(m.vehicle, m.controller, m.sensors, flat_plan.pointing_target(), -0.5 * math.pi)
     M = np.array(g.allocation)
     u, exact = allocate(g, f, (tx, ty, tz))
     u = np.array(u)
@@ -114,7 +115,7 @@ def test_heading_sweep_has_no_singular_point(flat_plan):
     (J_zz Omega_d,z' plus the gyroscopic part) stays inside what the rotors give at hover.
     The memoryless law of before asked up to 6000 N m in this sweep."""
     m = flat_plan.mission
-    g = make_gains(m, (0.0, 0.0, 0.0), 0.0)
+    g = make_gains(m.vehicle, m.controller, m.sensors, (0.0, 0.0, 0.0), -0.5 * math.pi)
     J = np.array(m.vehicle.inertia_kg_m2)
     hover = 0.25 * m.vehicle.mass_kg * m.vehicle.gravity_m_s2
     yaw_capacity = 4 * m.vehicle.moment_ratio_m * min(hover, m.vehicle.rotor_max_thrust_n - hover)
@@ -134,11 +135,12 @@ def test_heading_sweep_has_no_singular_point(flat_plan):
 def test_heading_points_at_the_target_away_from_it(flat_plan):
     """Far from S_p the commanded b2d lies in the vertical plane through S_p (the paper's
     pointing), once the heading has caught up."""
-    g = make_gains(flat_plan.mission, (0.0, 0.0, 0.0), 0.0)
+    m = flat_plan.mission
+    g = make_gains(m.vehicle, m.controller, m.sensors, (0.0, 0.0, 0.0), -0.5 * math.pi)
     ref = _pass(6.0, dt=0.01, length=30.0)
     H = heading_profile(g, ref, 0.01)
     for y, h in list(zip(ref, H, strict=True))[::100]:
-        psi, _, weight = _bearing(g, y[:3], y[3:6])
+        psi, _, weight = bearing(g, y[:3], y[3:6])
         assert weight == 1.0
         b2 = np.array(desired_attitude(g, y[:3], y[3:6], y, h)[1][1])
         s = -y[:2] / np.linalg.norm(y[:2])

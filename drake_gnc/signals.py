@@ -1,0 +1,95 @@
+"""The layouts of the flight diagram's vector signals, defined once.
+
+Each layout is a named tuple of indices into the vector: a field of one number is an int, a
+longer one a slice; `size` is the vector's length. Every module and test that reads a plant
+state, a reference, the controller's state, the re-planner's status or a log row reads it by
+these names. They are plain tuples of ints and slices, so numba-compiled code reads them as
+constants too.
+"""
+
+from __future__ import annotations
+
+from collections import namedtuple
+
+
+def layout(typename, **sizes):
+    """A layout of consecutive fields of the given sizes (a size of 1 gives an int index)."""
+    fields, k = {}, 0
+    for name, n in sizes.items():
+        fields[name] = k if n == 1 else slice(k, k + n)
+        k += n
+    return namedtuple(typename, [*fields, "size"])(*fields.values(), k)
+
+
+def groups(lay, **members):
+    """Named slices covering runs of a layout's fields: {group: slice}, in the given order."""
+    out = {}
+    for name, (first, last) in members.items():
+        a, b = getattr(lay, first), getattr(lay, last)
+        out[name] = slice(
+            a if isinstance(a, int) else a.start, b + 1 if isinstance(b, int) else b.stop
+        )
+    return out
+
+
+# MultibodyPlant's state of the free body: quaternion (w, x, y, z) of R (body to map),
+# position (m), angular velocity in the map frame (rad/s), velocity (m/s).
+PLANT_STATE = layout("PlantState", quaternion=4, position=3, angular_velocity_world=3, velocity=3)
+
+# The reference the controller tracks (map frame): position (m) and its first four time
+# derivatives (m/s, m/s^2, m/s^3, m/s^4).
+REFERENCE = layout("Reference", position=3, velocity=3, acceleration=3, jerk=3, snap=3)
+
+# The IMU's output: the measured directions of r_1 ("up") and r_2 (magnetic), body frame,
+# unitless, and the gyro (rad/s, body frame).
+IMU = layout("Imu", v1=3, v2=3, gyro=3)
+
+# The position/velocity sensor's output (map frame): m, m/s.
+POSITION_VELOCITY = layout("PositionVelocity", position=3, velocity=3)
+
+# The controller's state, held between ticks: the command the law asks for (N, N m body
+# frame), the pointing command b2_d and thrust direction b3_d (map frame), the attitude
+# filter's rate estimate (rad/s, body), quaternion and started flag, the commanded heading
+# psi (rad), psi' (rad/s) and started flag, the rotor thrust commands (N).
+CONTROLLER_STATE = layout(
+    "ControllerState",
+    thrust=1,
+    torque=3,
+    pointing_command=3,
+    thrust_direction_command=3,
+    rate_estimate=3,
+    quaternion=4,
+    filter_started=1,
+    heading=1,
+    heading_rate=1,
+    heading_started=1,
+    rotors=4,
+)
+# The controller's output ports, one per group (controller.add_controller).
+CONTROLLER_OUTPUTS = groups(
+    CONTROLLER_STATE,
+    command=("thrust", "torque"),
+    pointing=("pointing_command", "thrust_direction_command"),
+    filter=("rate_estimate", "filter_started"),
+    heading=("heading", "heading_started"),
+    rotors=("rotors", "rotors"),
+)
+
+# The re-planner's status: its mode (replanner.Mode), the obstacle of the last episode (-1:
+# none), the time shift of the global trajectory (s), the episode count, the last episode's
+# start (s).
+REPLANNER_STATUS = layout(
+    "ReplannerStatus", mode=1, obstacle=1, time_shift_s=1, episodes=1, episode_start_s=1
+)
+
+# The flight log's rows, one logger at the controller's samples (diagram.build_closed_loop).
+FLIGHT_LOG = layout(
+    "FlightLog",
+    state=PLANT_STATE.size,
+    reference=REFERENCE.size,
+    command=4,
+    pointing=6,
+    heading=3,
+    rotors=4,
+    imu=IMU.size,
+)
