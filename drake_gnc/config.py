@@ -127,12 +127,22 @@ class VerdictConfig:
 
 @dataclass(frozen=True)
 class Obstacle:
-    """A vertical cylinder standing on the ground, unknown to the planner (Sec. 3.5)."""
+    """A vertical cylinder standing on the ground, unknown to the planner (Sec. 3.5), map
+    frame, m. `base` is the ground's height at its centre: 0 as read, set by `standing_on`."""
 
     x: float
     y: float
     radius: float
     height: float
+    base: float = 0.0
+
+    @property
+    def top(self):
+        return self.base + self.height
+
+    def standing_on(self, terrain):
+        """The obstacle on the DEM's ground (`terrain.Terrain`)."""
+        return dataclasses.replace(self, base=float(terrain.height(self.x, self.y)))
 
 
 @dataclass(frozen=True)

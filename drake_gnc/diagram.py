@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 from pydrake.common import RandomDistribution, RandomGenerator
 from pydrake.common.eigen_geometry import Quaternion
-from pydrake.systems.analysis import ResetIntegratorFromFlags, Simulator
+from pydrake.systems.analysis import InitializeParams, ResetIntegratorFromFlags, Simulator
 from pydrake.systems.framework import DiagramBuilder
 from pydrake.systems.primitives import (
     Adder,
@@ -39,18 +39,17 @@ from drake_gnc.controller import add_controller, make_gains
 from drake_gnc.errors import FlightError
 from drake_gnc.interrupts import deferred_sigint
 from drake_gnc.plant import add_quadrotor
-from drake_gnc.replanner import (
-    AVOIDING,
-    BLOCKED,
-    IDLE,
-    MERGING,
-    RESUMED,
-    RangeSensor,
-    add_replanner,
-    cylinders,
-)
-from drake_gnc.riccati import make_reference_source
+from drake_gnc.reference import make_reference_source
+from drake_gnc.replanner import Mode, RangeSensor, Replanner, ReplannerSetup
 from drake_gnc.sensors import Imu
+from drake_gnc.signals import (
+    FLIGHT_LOG,
+    IMU,
+    PLANT_STATE,
+    POSITION_VELOCITY,
+    REFERENCE,
+    REPLANNER_STATUS,
+)
 from drake_gnc.verdict import FlightChecks
 
 
@@ -61,8 +60,7 @@ class ClosedLoop:
     scene_graph: object
     controller: object
     imu: object
-    loggers: dict
-    rows: dict  # name -> rows of the "flight" log
+    loggers: dict  # "flight" (rows: signals.FLIGHT_LOG), "replanner" (REPLANNER_STATUS)
     period: float
     t_final: float
     x0: np.ndarray  # initial position
@@ -108,9 +106,9 @@ def build_closed_loop(plan, use_filter=None, trajectory=None):
     b.Connect(noise.get_output_port(), imu.GetInputPort("noise"))
     b.Connect(plant.get_state_output_port(), imu.GetInputPort("plant_state"))
     # Position/velocity sensor: select p and v from the plant state (+ optional noise).
-    sel = np.zeros((6, 13))
-    sel[0:3, 4:7] = np.eye(3)
-    sel[3:6, 10:13] = np.eye(3)
+    sel = np.zeros((POSITION_VELOCITY.size, PLANT_STATE.size))
+    sel[POSITION_VELOCITY.position, PLANT_STATE.position] = np.eye(3)
+    sel[POSITION_VELOCITY.velocity, PLANT_STATE.velocity] = np.eye(3)
     pv = b.AddSystem(MatrixGain(sel))
     pv.set_name("position_velocity_sensor")
     b.Connect(plant.get_state_output_port(), pv.get_input_port())
@@ -132,19 +130,29 @@ def build_closed_loop(plan, use_filter=None, trajectory=None):
     replanner = None
     every = every_ticks * period
     if mission.obstacles:
-        # The re-planner between the reference and the controller: global + its correction.
-        obstacles = cylinders(mission, plan.field.terrain)
+        # The re-planner between the reference and the controller.
+        obstacles = plan.obstacles()
         ranges = b.AddSystem(RangeSensor(obstacles))
         b.Connect(plant.get_state_output_port(), ranges.GetInputPort("plant_state"))
-        replanner, global_in, tracked = add_replanner(
-            b, plan, obstacles, mission.replanner, every, period
+        w = plan.waypoints
+        setup = ReplannerSetup.build(
+            obstacles,
+            plan.field,
+            plan.trajectory,
+            w.t[w.corner.astype(bool)],
+            mission.altitude_agl_m,
+            mission.vehicle.radius_m + mission.safety_radius_m + mission.replanner.clearance_m,
+            mission.replanner,
+            every,
         )
-        b.Connect(ref.get_output_port(), global_in)
+        replanner = b.AddSystem(Replanner(setup))
+        b.Connect(ref.get_output_port(), replanner.GetInputPort("global_reference"))
         b.Connect(ranges.GetOutputPort("ranges"), replanner.GetInputPort("ranges"))
+        tracked = replanner.GetOutputPort("reference")
     b.Connect(tracked, controller.GetInputPort("reference"))
     b.Connect(ctrl_out["rotors"], rotors.get_input_port())
     # One logger at the controller's samples for everything that changes at its rate (one
-    # system publishing per tick, not five), split into named rows when read.
+    # system publishing per tick, not seven), its rows named by signals.FLIGHT_LOG.
     logged = {
         "state": plant.get_state_output_port(),
         "reference": tracked,
@@ -154,12 +162,11 @@ def build_closed_loop(plan, use_filter=None, trajectory=None):
         "rotors": rotors.get_output_port(),
         "imu": imu.get_output_port(),
     }
+    assert list(logged) == list(FLIGHT_LOG._fields[:-1])
     mux = b.AddSystem(Multiplexer([port.size() for port in logged.values()]))
     mux.set_name("logged_signals")
-    rows, k = {}, 0
-    for i, (name, port) in enumerate(logged.items()):
+    for i, port in enumerate(logged.values()):
         b.Connect(port, mux.get_input_port(i))
-        rows[name], k = slice(k, k + port.size()), k + port.size()
     loggers = {"flight": _logger(b, "flight", mux.get_output_port(), period)}
     if replanner is not None:  # its status changes only at its updates: logged at their rate
         loggers["replanner"] = _logger(b, "replanner", replanner.GetOutputPort("status"), every)
@@ -172,7 +179,6 @@ def build_closed_loop(plan, use_filter=None, trajectory=None):
         controller,
         imu,
         loggers,
-        rows,
         period,
         traj.t_final,
         traj.state([traj.t0])[0, :3],
@@ -181,115 +187,152 @@ def build_closed_loop(plan, use_filter=None, trajectory=None):
     )
 
 
-def simulate(
-    loop: ClosedLoop,
-    seed=0,
-    t_final=None,
-    initial_rotation=None,
-    initial_position=None,
-    progress=None,
-    checks=None,
-    caching=True,
-):
-    """Simulate from rest at the first way-point, attitude I (Eq. 45) unless given; returns
-    (log dict, wall time s). The simulation advances in chunks of about 1 s, on the
-    controller's ticks, and stops with FlightError at the first sample that breaks one of
-    `checks` (verdict.FlightChecks; default: NaN and divergence only) or when the re-planner
-    gives up. Ctrl-C is taken between chunks (interrupts.deferred_sigint). `caching=False`
-    runs with Drake's cache disabled: slower, and by Drake's rule the same numbers."""
-    checks = FlightChecks() if checks is None else checks
-    diagram = loop.diagram
-    sim = Simulator(diagram)
-    ctx = sim.get_mutable_context()
-    if not caching:
-        ctx.DisableCaching()
-    diagram.SetRandomContext(ctx, RandomGenerator(int(seed)))
-    pctx = loop.plant.GetMyMutableContextFromRoot(ctx)
-    q = np.zeros(7)
-    quat = Quaternion(np.asarray(initial_rotation)) if initial_rotation is not None else None
-    q[:4] = quat.wxyz() if quat is not None else [1.0, 0.0, 0.0, 0.0]
-    q[4:] = loop.x0 if initial_position is None else initial_position
-    loop.plant.SetPositions(pctx, q)
-    loop.plant.SetVelocities(pctx, np.zeros(6))
-    ResetIntegratorFromFlags(sim, "runge_kutta2", loop.period)
-    sim.get_mutable_integrator().set_fixed_step_mode(True)
-    # Chunk ends m P with m a whole number of ticks: the same numbers as the ticks' times.
-    chunk = max(round(1.0 / loop.period), 1)
-    ticks_end = math.ceil((loop.t_final if t_final is None else t_final) / loop.period - 1e-9)
-    wall0 = time.perf_counter()
-    m, k0 = 0, 0
-    with deferred_sigint() as interrupted:
-        try:
-            sim.Initialize()
-            while m < ticks_end:
-                m = min(m + chunk, ticks_end)
-                t = m * loop.period
-                sim.AdvanceTo(t)
-                interrupted()
-                k0 = _check_chunk(loop, ctx, k0, checks)
-                if loop.replanner is not None:
-                    status = loop.replanner.status(ctx)
-                    if int(status[0]) == BLOCKED:
-                        raise FlightError(f"mission not completed: {loop.replanner.blocked_reason}")
-                    if t_final is None:  # the detours' delay lengthens the flight
-                        t_end = loop.t_final + float(status[2])
-                        if int(status[0]) not in (IDLE, RESUMED):  # still on a detour
-                            t_end = max(t_end, t + 2.0)
-                        ticks_end = math.ceil(t_end / loop.period - 1e-9)
-                if progress:
-                    progress(t, ticks_end * loop.period, time.perf_counter() - wall0)
-        except FlightError as e:
-            # The log up to the failure goes with the error, for the report.
-            e.log, e.wall_s = collect_log(loop, ctx), time.perf_counter() - wall0
-            raise
-    wall = time.perf_counter() - wall0
-    return collect_log(loop, ctx), wall
+class Flight:
+    """One simulation of a ClosedLoop: its own Simulator and Context (all per-simulation state
+    is in the Context), started from rest at `initial_position` (default: the first
+    way-point) with attitude `initial_rotation` (default I, Eq. 45). Several flights of one
+    diagram may run side by side; `clone` continues one as it would have gone on.
+    `caching=False` runs with Drake's cache disabled: slower, and by Drake's rule the same
+    numbers."""
+
+    def __init__(self, loop: ClosedLoop, seed=0, initial_rotation=None, initial_position=None,
+                 caching=True, _context=None):  # fmt: skip
+        self.loop = loop
+        self.sim = Simulator(loop.diagram, _context) if _context else Simulator(loop.diagram)
+        self.context = self.sim.get_mutable_context()
+        self.checked = 0  # flight-log samples already checked
+        if _context is None:
+            if not caching:
+                self.context.DisableCaching()
+            loop.diagram.SetRandomContext(self.context, RandomGenerator(int(seed)))
+            pctx = loop.plant.GetMyMutableContextFromRoot(self.context)
+            q = np.zeros(7)
+            if initial_rotation is not None:
+                q[:4] = Quaternion(np.asarray(initial_rotation)).wxyz()
+            else:
+                q[0] = 1.0
+            q[4:] = loop.x0 if initial_position is None else initial_position
+            loop.plant.SetPositions(pctx, q)
+            loop.plant.SetVelocities(pctx, np.zeros(6))
+        ResetIntegratorFromFlags(self.sim, "runge_kutta2", loop.period)
+        self.sim.get_mutable_integrator().set_fixed_step_mode(True)
+        # A clone's initialisation events have run already: run again, they would sample anew.
+        # (Its loggers do log its first instant a second time: `collect_log` keeps one.)
+        self.sim.Initialize(InitializeParams(suppress_initialization_events=_context is not None))
+
+    def clone(self):
+        """A flight that continues from this one's Context (copied) exactly as it would."""
+        other = Flight(self.loop, _context=self.context.Clone())
+        other.checked = self.checked
+        return other
+
+    @property
+    def ticks(self):
+        """Control ticks simulated so far."""
+        return round(self.context.get_time() / self.loop.period)
+
+    def advance(self, ticks):
+        """Advance to tick `ticks` (time ticks P: the same number as the ticks' own times);
+        nothing if it is not ahead (Drake would publish that instant's samples again)."""
+        if ticks > self.ticks:
+            self.sim.AdvanceTo(ticks * self.loop.period)
+
+    def check(self, checks):
+        """Check the samples logged since the last check (verdict.FlightChecks)."""
+        log = self.loop.loggers["flight"].FindLog(self.context)
+        D = log.data()[:, self.checked :].T
+        quat = D[:, FLIGHT_LOG.state][:, PLANT_STATE.quaternion]
+        w, x, y, z = (quat / np.linalg.norm(quat, axis=1, keepdims=True)).T
+        b2 = np.column_stack([2 * (x * y - w * z), 1 - 2 * (x * x + z * z), 2 * (y * z + w * x)])
+        checks.check(
+            log.sample_times()[self.checked :],
+            D[:, FLIGHT_LOG.state][:, PLANT_STATE.position],
+            D[:, FLIGHT_LOG.reference][:, REFERENCE.position],
+            D[:, FLIGHT_LOG.command],
+            b2,
+            D[:, FLIGHT_LOG.pointing][:, :3],
+        )
+        self.checked += len(D)
+
+    def planner_state(self):
+        """The re-planner's state (replanner.PlannerState), None without one."""
+        planner = self.loop.replanner
+        return planner.planner_state(self.context) if planner is not None else None
+
+    def run(self, t_final=None, progress=None, checks=None):
+        """Fly to t_final (default: the trajectory's end plus the detours' delay) in chunks of
+        about 1 s; returns (log dict, wall time s). Stops with FlightError at the first sample
+        that breaks one of `checks` (default: NaN and divergence only) or when the re-planner
+        gives up. Ctrl-C is taken between chunks (interrupts.deferred_sigint)."""
+        checks = FlightChecks() if checks is None else checks
+        loop = self.loop
+        chunk = max(round(1.0 / loop.period), 1)
+        end = math.ceil((loop.t_final if t_final is None else t_final) / loop.period - 1e-9)
+        wall0 = time.perf_counter()
+        with deferred_sigint() as interrupted:
+            try:
+                while self.ticks < end:
+                    self.advance(min(self.ticks + chunk, end))
+                    interrupted()
+                    self.check(checks)
+                    t = self.context.get_time()
+                    state = self.planner_state()
+                    if state is not None:
+                        if state.mode == Mode.BLOCKED:
+                            raise FlightError(f"mission not completed: {state.blocked_reason}")
+                        if t_final is None:  # the detours' delay lengthens the flight
+                            t_end = loop.t_final + state.shift_s
+                            if state.mode not in (Mode.IDLE, Mode.RESUMED):  # on a detour
+                                t_end = max(t_end, t + 2.0)
+                            end = math.ceil(t_end / loop.period - 1e-9)
+                    if progress:
+                        progress(t, end * loop.period, time.perf_counter() - wall0)
+            except FlightError as e:
+                # The log up to the failure goes with the error, for the report.
+                e.log, e.wall_s = collect_log(loop, self.context), time.perf_counter() - wall0
+                raise
+        return collect_log(loop, self.context), time.perf_counter() - wall0
 
 
-def _check_chunk(loop, ctx, k0, checks):
-    """Check the samples logged since index k0; returns the next index."""
-    log = loop.loggers["flight"].FindLog(ctx)
-    D = log.data()[:, k0:].T
-    pointing = D[:, loop.rows["pointing"]]
-    quat = D[:, loop.rows["state"]][:, :4]
-    w, x, y, z = (quat / np.linalg.norm(quat, axis=1, keepdims=True)).T
-    b2 = np.column_stack([2 * (x * y - w * z), 1 - 2 * (x * x + z * z), 2 * (y * z + w * x)])
-    checks.check(
-        log.sample_times()[k0:],
-        D[:, loop.rows["state"]][:, 4:7],
-        D[:, loop.rows["reference"]][:, :3],
-        D[:, loop.rows["command"]],
-        b2,
-        pointing[:, :3],
-    )
-    return k0 + len(D)
+def simulate(loop: ClosedLoop, seed=0, t_final=None, initial_rotation=None,
+             initial_position=None, progress=None, checks=None, caching=True):  # fmt: skip
+    """A `Flight` of `loop` from its start, run to t_final (see `Flight.run`); returns
+    (log dict, wall time s)."""
+    flight = Flight(loop, seed, initial_rotation, initial_position, caching)
+    return flight.run(t_final, progress, checks)
+
+
+def _samples(log):
+    """(times, rows) of a VectorLog, each instant once: a Simulator started on a cloned
+    Context logs its first instant again."""
+    t = log.sample_times()
+    once = np.r_[True, np.diff(t) > 0.0]
+    return t[once], log.data().T[once]
 
 
 def collect_log(loop: ClosedLoop, ctx):
-    logs = {k: v.FindLog(ctx) for k, v in loop.loggers.items()}
-    t = logs["flight"].sample_times()
-    D = logs["flight"].data().T
-    X, ref, cmd, pnt, heading, rotors, imu = (
-        D[:, loop.rows[k]]
-        for k in ("state", "reference", "command", "pointing", "heading", "rotors", "imu")
-    )
-    quat = X[:, :4] / np.linalg.norm(X[:, :4], axis=1, keepdims=True)
+    """The flight's log (DESIGN.md `log.npz`) from the loggers in a simulation's context."""
+    logs = {k: _samples(v.FindLog(ctx)) for k, v in loop.loggers.items()}
+    t, D = logs["flight"]
+    X, ref, cmd, pnt, heading, rotors, imu = (D[:, row] for row in FLIGHT_LOG[:-1])
+    quat = X[:, PLANT_STATE.quaternion]
+    quat = quat / np.linalg.norm(quat, axis=1, keepdims=True)
     R = np.array([Quaternion(qq).rotation() for qq in quat])
     out = {
         "t": t,
-        "position": X[:, 4:7],
-        "velocity": X[:, 10:13],
+        "position": X[:, PLANT_STATE.position],
+        "velocity": X[:, PLANT_STATE.velocity],
         "quaternion_wxyz": quat,
         "attitude": R,
-        "angular_velocity_world": X[:, 7:10],
+        "angular_velocity_world": X[:, PLANT_STATE.angular_velocity_world],
         "b2": R[:, :, 1],
         "b3": R[:, :, 2],
     }
     out.update(
         {
-            "reference_position": ref[:, :3],
-            "reference_velocity": ref[:, 3:6],
-            "reference_acceleration": ref[:, 6:9],
+            "reference_position": ref[:, REFERENCE.position],
+            "reference_velocity": ref[:, REFERENCE.velocity],
+            "reference_acceleration": ref[:, REFERENCE.acceleration],
             "thrust": cmd[:, 0],
             "torque": cmd[:, 1:4],
             "rotor_thrust": rotors,
@@ -298,20 +341,21 @@ def collect_log(loop: ClosedLoop, ctx):
             "heading_rate_rad_s": heading[:, 1],
             "pointing_command": pnt[:, :3],
             "thrust_direction_command": pnt[:, 3:6],
-            "measured_b1": imu[:, 0:3],
-            "measured_b2": imu[:, 3:6],
-            "measured_gyro": imu[:, 6:9],
+            "measured_b1": imu[:, IMU.v1],
+            "measured_b2": imu[:, IMU.v2],
+            "measured_gyro": imu[:, IMU.gyro],
         }
     )
     if "replanner" in logs:
         # A sample at time t logs the status before that instant's update: the one set at
         # the last update before t, which the status log holds at its first sample >= t
         # (and the context, after its last sample).
-        rlog = logs["replanner"]
-        st = np.vstack([rlog.data().T, loop.replanner.status(ctx)])
-        st = st[np.searchsorted(rlog.sample_times(), t - 1e-9)]
-        out["replanner_active"] = np.isin(st[:, 0], (AVOIDING, MERGING))
-        out["replanner_mode"] = st[:, 0].astype(int)
-        out["replanner_obstacle"] = st[:, 1].astype(int)
-        out["replanner_time_shift_s"] = st[:, 2]
+        rt, rd = logs["replanner"]
+        st = np.vstack([rd, loop.replanner.planner_state(ctx).status()])
+        st = st[np.searchsorted(rt, t - 1e-9)]
+        mode = st[:, REPLANNER_STATUS.mode].astype(int)
+        out["replanner_active"] = np.isin(mode, (Mode.AVOIDING, Mode.MERGING))
+        out["replanner_mode"] = mode
+        out["replanner_obstacle"] = st[:, REPLANNER_STATUS.obstacle].astype(int)
+        out["replanner_time_shift_s"] = st[:, REPLANNER_STATUS.time_shift_s]
     return out

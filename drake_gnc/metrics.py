@@ -10,7 +10,6 @@ import numpy as np
 from scipy import ndimage
 
 from drake_gnc.coverage import coverage_fraction
-from drake_gnc.replanner import cylinders
 from drake_gnc.verdict import KINDS, TRANSIENT_S, Surroundings
 
 
@@ -55,7 +54,7 @@ def corridor_excursion_m(field, xy):
 def surroundings(plan):
     """What the airframe must keep clear of, for `plan` (verdict.Surroundings)."""
     m = plan.mission
-    return Surroundings(plan.field, cylinders(m, plan.field.terrain), m.vehicle.radius_m)
+    return Surroundings(plan.field, plan.obstacles(), m.vehicle.radius_m)
 
 
 def flight_metrics(plan, log, wall_s, seed, failure=None, around=None):

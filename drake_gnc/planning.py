@@ -42,6 +42,10 @@ class Plan:
     planning_margin_m: float  # kept inside the inflated free space by the coverage path
     trajectory_time_s: float
 
+    def obstacles(self):
+        """The mission's obstacles standing on the DEM's ground (config.Obstacle)."""
+        return [ob.standing_on(self.field.terrain) for ob in self.mission.obstacles]
+
     def pointing_target(self):
         """S_p (Sec. 3.4): the field polygon's centroid at ground height, or the mission's."""
         pt = self.mission.pointing_target
@@ -115,19 +119,19 @@ def plan_mission(mission: Mission) -> Plan:
         )
     dev, _ = corridor_deviation(D[:, :2], path.vertices)
     return Plan(
-        mission,
-        field,
-        path,
-        wps,
-        traj,
-        (S, Q, R),
-        x0,
-        t,
-        D[:, :12],
-        D[:, 12:],
-        dev,
-        margin,
-        t_solve,
+        mission=mission,
+        field=field,
+        path=path,
+        waypoints=wps,
+        trajectory=traj,
+        weights=(S, Q, R),
+        x0=x0,
+        samples_t=t,
+        samples_X=D[:, :12],
+        samples_U=D[:, 12:],
+        corridor_deviation_m=dev,
+        planning_margin_m=margin,
+        trajectory_time_s=t_solve,
     )
 
 

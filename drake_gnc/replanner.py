@@ -1,5 +1,6 @@
-"""Online re-planning around unmapped obstacles: the improved APF (paper Sec. 2.3.3, Eqs. 14-19,
-ERRATA 8-12) as a Drake system between the reference source and the controller.
+"""Online re-planning around unmapped obstacles: the improved APF (paper Sec. 2.3.3, Eqs.
+14-19) as a Drake system between the reference source and the controller. Our reasons where
+the paper is silent or misprinted are in docs/replanner.md (cited as [name]).
 
 How the particle of the paper becomes a reference the quadrotor can fly:
 - a *carrot* point moves through the improved potential field toward the target (the next
@@ -9,8 +10,8 @@ How the particle of the paper becomes a reference the quadrotor can fly:
   position..snap driven by crackle. Its impulse response is positive with unit area, so the
   reference's speed never exceeds the carrot's, and |a| <= 0.39 w max_speed: w is chosen from
   `max_accel`, which makes both limits hold by construction; position to snap are continuous;
-- the collinear local minimum (ERRATA 11) is escaped by tilting the repulsion toward an
-  escape axis chosen when the obstacle is sensed: up when the obstacle is low enough to fly
+- the collinear local minimum is escaped by tilting the repulsion toward an escape axis
+  chosen when the obstacle is sensed [escape]: up when the obstacle is low enough to fly
   over, else sideways toward the side of the corridor with room; the corridor's sides (the
   inflated vine rows) repel too, so the detour stays between the rows. An obstacle neither
   low enough nor with room beside it blocks the corridor: the reference stops and the flight
@@ -19,26 +20,48 @@ How the particle of the paper becomes a reference the quadrotor can fly:
   delay: its error from it decays by the filter's own dynamics, and once they agree to 1e-9
   in every derivative the reference hands back to it: no jump.
 
-The reference is planned 20 ms at a time and played by a C++ TrajectorySource, so the
-controller never waits on Python for it (see `Planner`).
-
-The math is in plain functions (`cylinder_distance`, `apf_velocity`, `ChainFilter`,
-`bernstein_matrix`); the Drake systems are `Planner` with its C++ correction source and
-Adder (`add_replanner`), and the ideal range sensor `RangeSensor` in front of them.
+The parts: the field (`cylinder_distance`, `apf_velocity`), the chain filter (`ChainFilter`),
+the episode's plan (`plan_episode`), and the mode machine: a pure `step(setup, state, ranges,
+t) -> state` on an immutable `PlannerState`, with `reference_at` giving the reference a state
+plays. The Drake systems are thin wrappers: `Replanner` keeps its `PlannerState` in the
+Context (abstract state) and `RangeSensor` gives it the ranges.
 """
 
 from __future__ import annotations
 
-import functools
+import dataclasses
+import enum
 import math
 from dataclasses import dataclass
 
 import numpy as np
+from pydrake.common.value import AbstractValue
+from pydrake.systems.framework import LeafSystem
 from scipy.linalg import expm
 
-from drake_gnc.riccati import SAME_TIME_S, PiecewiseReference, combine
+from drake_gnc.config import Obstacle
+from drake_gnc.coverage import segment_is_free
+from drake_gnc.reference import PiecewiseReference
+from drake_gnc.signals import PLANT_STATE, REFERENCE, REPLANNER_STATUS
 
-IDLE, AVOIDING, RESUMED, BLOCKED, MERGING = 0, 1, 2, 3, 4
+
+class Mode(enum.IntEnum):
+    """The re-planner's mode: in its state, in an episode's plan, and on its status port."""
+
+    IDLE = 0  # watching: the global trajectory passes
+    AVOIDING = 1  # the carrot moves through the field toward the next corner
+    RESUMED = 2  # the global trajectory, delayed by the detours
+    BLOCKED = 3  # stopped: no way past the obstacle, or the escape did not reach the corner
+    MERGING = 4  # the chain's error from the delayed global trajectory decays
+
+
+class Way(enum.Enum):
+    """How an episode passes its obstacle."""
+
+    OVER = "over"
+    BESIDE = "beside"
+
+
 _TANGENT = 2.0  # weight of the tangent in a "beside" episode's repulsion
 _MAX_EPISODE_S = 60.0
 _MERGE_TOL = 0.01  # m and m/s from rest at the corner before merging
@@ -48,21 +71,12 @@ _ACCEL_BOUND = 4**4 * math.exp(-4.0) / 12.0  # int |h'| = 2 max h for (s + w)^-5
 
 
 @dataclass(frozen=True)
-class Cylinder:
-    """A vertical cylinder standing on the ground (map frame, m)."""
-
-    x: float
-    y: float
-    radius: float
-    base: float  # ground height at its centre
-    top: float  # base + height
-
-
-@dataclass(frozen=True)
 class Episode:
-    """What the re-planner decided when an obstacle was sensed."""
+    """What the re-planner decided when an obstacle was sensed: to avoid it (AVOIDING, over or
+    beside it) or that it blocks the corridor (BLOCKED, with the reason)."""
 
-    mode: str  # "over", "beside" or "blocked"
+    mode: Mode  # AVOIDING or BLOCKED
+    way: Way | None  # None when blocked
     escape: tuple  # unit escape axis (map frame)
     walls: tuple  # ((point, inward normal), ...) of the corridor's sides, horizontal
     barrier: float  # m kept from obstacle surfaces: vehicle.radius + safety_radius + clearance
@@ -71,7 +85,7 @@ class Episode:
     sense: float = 1.0  # +1: round the obstacle counter-clockwise seen from above
 
 
-def cylinder_distance(p, c: Cylinder, infinite=False):
+def cylinder_distance(p, c: Obstacle, infinite=False):
     """Distance from p to the cylinder's surface and the unit direction away from its nearest
     point (`infinite`: the cylinder taken as infinitely tall, distance horizontal)."""
     dx, dy = p[0] - c.x, p[1] - c.y
@@ -123,7 +137,7 @@ def apf_velocity(p, target, obstacles, episode: Episode, cfg):
     keeps the carrot at least that far from it."""
     k_att, k_rep, n, d_o = cfg.k_att, cfg.k_rep, cfg.n, cfg.d_o_m
     F = [k_att * (target[i] - p[i]) for i in range(3)]  # Eq. 15
-    beside = episode.mode == "beside"
+    beside = episode.way is Way.BESIDE
     e = episode.escape
     for c in obstacles:
         rho, grad = cylinder_distance(p, c, infinite=beside)
@@ -221,7 +235,7 @@ def corridor_walls(field, point, direction, span=3.0, step=0.05):
     return out[0], out[1], n
 
 
-def plan_episode(field, obstacle: Cylinder, ref_p, direction, ceiling, cfg, barrier) -> Episode:
+def plan_episode(field, obstacle: Obstacle, ref_p, direction, ceiling, cfg, barrier) -> Episode:
     """Choose how to pass the sensed obstacle: over it (when its top plus the barrier is
     under the ceiling), beside it (when the corridor, inflated already by the airframe's and
     the safety radius, leaves `barrier` beside it), or report it blocking."""
@@ -241,7 +255,7 @@ def plan_episode(field, obstacle: Cylinder, ref_p, direction, ceiling, cfg, barr
     if reach <= 0.0:
         reach = cfg.wall_influence_m
     if obstacle.top + barrier <= ceiling:
-        return Episode("over", (0.0, 0.0, 1.0), walls, barrier, reach)
+        return Episode(Mode.AVOIDING, Way.OVER, (0.0, 0.0, 1.0), walls, barrier, reach)
     s_c = (c[0] - foot[0]) * n[0] + (c[1] - foot[1]) * n[1]  # obstacle's lateral offset
     room_plus = w_plus - (s_c + obstacle.radius)
     room_minus = (s_c - obstacle.radius) + w_minus
@@ -251,9 +265,12 @@ def plan_episode(field, obstacle: Cylinder, ref_p, direction, ceiling, cfg, barr
     if room >= barrier + 0.05:
         e = (sign * n[0], sign * n[1])
         sense = 1.0 if (-e[1] * direction[0] + e[0] * direction[1]) >= 0 else -1.0  # (z x e).d
-        return Episode("beside", (e[0], e[1], 0.0), walls, barrier, reach, sense=sense)
+        return Episode(
+            Mode.AVOIDING, Way.BESIDE, (e[0], e[1], 0.0), walls, barrier, reach, sense=sense
+        )
     return Episode(
-        "blocked",
+        Mode.BLOCKED,
+        None,
         (0.0, 0.0, 0.0),
         walls,
         barrier,
@@ -278,364 +295,340 @@ def run_particle(start, target, obstacles, episode, cfg, dt=0.002, t_max=60.0):
     return np.array(path)
 
 
-@functools.lru_cache(maxsize=8)
-def bernstein_matrix(n, length):
-    """W such that (coefficients of a degree n - 1 polynomial in local time, over `length`)
-    @ W = its Bezier control points: b_i = sum_{m <= i} binom(i, m) / binom(n - 1, m) L^m a_m."""
-    W = np.zeros((n, n))
-    for m in range(n):
-        for i in range(m, n):
-            W[m, i] = math.comb(i, m) / math.comb(n - 1, m) * length**m
-    return W
+@dataclass(frozen=True)
+class ReplannerSetup:
+    """What the re-planner knows before the flight (fixed for a diagram, shared by its
+    simulations): the obstacles it may sense, the field, the global reference and its
+    corners, its configuration and its period."""
+
+    obstacles: tuple  # Obstacle, standing on the ground
+    field: object  # terrain.Field: the corridors (inflated) and the rows' sight lines
+    cfg: object  # config.ReplannerConfig
+    global_reference: PiecewiseReference
+    corner_times: np.ndarray  # s: the global trajectory's corners, where episodes aim
+    ceilings: tuple  # m, per obstacle: the highest a detour over it may fly
+    barrier: float  # m kept from obstacle surfaces: vehicle.radius + safety_radius + clearance
+    chain: ChainFilter  # over one period
+    period_s: float  # s between updates
+    ahead: tuple  # the global path sampled every _AHEAD_DT_S: (times, positions, arc length)
+
+    @classmethod
+    def build(cls, obstacles, field, trajectory, corner_times, altitude_agl_m, barrier, cfg,
+              period_s):  # fmt: skip
+        """From the obstacles on the ground, the field, the global trajectory
+        (riccati.MinSnapTrajectory) and its corners' times, the flight's height above the
+        ground (m) and the barrier (m)."""
+        ts = np.arange(0.0, trajectory.t_final + _AHEAD_DT_S, _AHEAD_DT_S)
+        p = trajectory.derivatives(ts)[:, :3]
+        s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(p, axis=0), axis=1))])
+        return cls(
+            tuple(obstacles),
+            field,
+            cfg,
+            PiecewiseReference.from_trajectory(trajectory),
+            np.asarray(corner_times, float),
+            tuple(c.base + altitude_agl_m + cfg.max_climb_m for c in obstacles),
+            float(barrier),
+            ChainFilter(cfg.max_speed_m_s, cfg.max_accel_m_s2, period_s),
+            float(period_s),
+            (ts, p, s),
+        )
 
 
-def _make_planner():
-    from pydrake.systems.framework import LeafSystem
-    from pydrake.trajectories import BezierCurve, CompositeTrajectory
-
-    from drake_gnc.coverage import segment_is_free
-
-    class Planner(LeafSystem):
-        """The re-planner's Python half (Sec. 2.3.3): it plans the correction that the
-        re-planner's own C++ TrajectorySource plays (see `add_replanner`).
-
-        Input: `ranges` (N): sensed distances to the obstacles' surfaces (m). Output `status`
-        (5, held, a C++ state port): mode (0 idle, 1 avoiding, 2 resumed with a time shift,
-        3 blocked, 4 merging back onto the shifted global trajectory), index of the obstacle
-        of the last episode (-1 none), the time shift (s), the episode count, the episode's
-        start time (s).
-
-        It samples the ranges and updates every `period`, a whole number of control ticks
-        (on their instants: no extra simulator steps). Until an obstacle is sensed the
-        correction is zero. During an episode each update plans the next segment of the
-        detour (the carrot moved by the field, the chain filter's exact response), and the
-        correction source gets the segment playing now and the new one, as Bezier curves
-        (`TrajectorySource.UpdateTrajectory`). A segment starts half a tick after its update,
-        so nothing evaluated up to now changes. After a merge the correction is the global
-        trajectory delayed by the detours minus the global trajectory.
-
-        The running episode's plan (its mode, escape axis, corridor sides, the obstacles it
-        repels from) and the correction's trajectory are kept on the systems, set when an
-        episode starts and reset when a simulation starts: one simulation at a time per
-        diagram, as `simulate` runs them."""
-
-        def __init__(self, plan, obstacles, cfg, correction, period, tick):
-            super().__init__()
-            self.set_name("replanner")
-            self.cfg, self.correction = cfg, correction
-            self.period, self.tick = period, tick  # s: between updates; the control tick
-            self.obstacles = list(obstacles)
-            self.field = plan.field
-            self.filter = ChainFilter(cfg.max_speed_m_s, cfg.max_accel_m_s2, period)
-            w = plan.waypoints
-            self.corner_t = w.t[w.corner.astype(bool)]
-            self.global_reference = PiecewiseReference.from_trajectory(plan.trajectory)
-            self._global_pp = self.global_reference.to_drake()
-            zero = zero_correction(self.global_reference.breaks[-1])
-            self._zero = (zero, zero.to_drake())
-            # What the correction source plays: contiguous (PiecewiseReference, Drake
-            # trajectory) pieces, and their composite.
-            self._pieces, self._traj = [self._zero], self._zero[1]
-            self._delayed_by = (0.0, self.global_reference)
-            alt = plan.mission.altitude_agl_m
-            self.ceilings = [c.base + alt + cfg.max_climb_m for c in self.obstacles]
-            m = plan.mission
-            self.barrier = m.vehicle.radius_m + m.safety_radius_m + cfg.clearance_m
-            # The global path sampled every 50 ms with its arc length: what lies ahead.
-            ts = np.arange(0.0, plan.trajectory.t_final + _AHEAD_DT_S, _AHEAD_DT_S)
-            self._ahead_t = ts
-            self._ahead_p = plan.trajectory.derivatives(ts)[:, :3]
-            steps = np.linalg.norm(np.diff(self._ahead_p, axis=0), axis=1)
-            self._ahead_s = np.concatenate([[0.0], np.cumsum(steps)])
-            self.episode = None
-            self.in_corridor = []  # obstacles the episode's field repels from
-            self.blocked_reason = ""
-            n = len(self.obstacles)
-            self._ranges = self.DeclareVectorInputPort("ranges", n)
-            self._status = self.DeclareDiscreteState([IDLE, -1.0, 0.0, 0.0, 0.0])
-            # chain state where the next segment starts, or its error from the delayed
-            # global trajectory when merging (15), carrot (3), target (3), target's global
-            # time (1), the next segment's start (1), armed (n)
-            self._int = self.DeclareDiscreteState(np.concatenate([np.zeros(23), np.ones(n)]))
-            self.DeclareInitializationDiscreteUpdateEvent(self._initialise)
-            self.DeclarePeriodicDiscreteUpdateEvent(period, 0.0, self._update)
-            self.DeclareStateOutputPort("status", self._status)
-
-        def status(self, root_context):
-            """The status (see above) in a simulation's root context."""
-            ctx = self.GetMyContextFromRoot(root_context)
-            return ctx.get_discrete_state(self._status).get_value().copy()
-
-        def _initialise(self, context, state):
-            if len(self._pieces) != 1 or self._pieces[0] is not self._zero:
-                self._play([self._zero])
-            self.episode, self.in_corridor, self.blocked_reason = None, [], ""
-
-        def _play(self, pieces):
-            """Make the correction source play `pieces`: (PiecewiseReference, its Drake
-            trajectory) pairs, contiguous in time."""
-            self._pieces = pieces
-            trajs = [traj for _, traj in pieces]
-            self._traj = trajs[0] if len(trajs) == 1 else CompositeTrajectory(trajs)
-            self.correction.UpdateTrajectory(self._traj)
-
-        def _delayed(self, shift):
-            """The global trajectory delayed by `shift` (kept while the shift holds)."""
-            if self._delayed_by[0] != shift:
-                self._delayed_by = (shift, self.global_reference.shifted(shift))
-            return self._delayed_by[1]
-
-        def _reference_at(self, t):
-            """The tracked reference's 15 numbers at t: global + correction, as the Adder."""
-            g = self._global_pp.value(t)[:, 0].tolist()
-            c = self._traj.value(t)[:, 0].tolist()
-            return [a + b for a, b in zip(g, c, strict=True)]
-
-        def _update(self, context, state):
-            st = context.get_discrete_state(self._status).get_value().tolist()
-            x = context.get_discrete_state(self._int).get_value().tolist()
-            t = context.get_time()
-            mode = self._watch(context, st, x, int(st[0]), t)
-            if mode in (AVOIDING, BLOCKED, MERGING):
-                mode = self._next_segment(st, x, mode, t)
-            elif mode == RESUMED and self._traj.end_time() < t + 2.0 * self.period:
-                self._play(
-                    [*self._playing_until(t), self._resumed_piece(st[2], self._traj.end_time())]
-                )
-            st[0] = mode
-            state.get_mutable_vector(self._int).SetFromVector(x)
-            state.get_mutable_vector(self._status).SetFromVector(st)
-
-        def _watch(self, context, st, x, mode, t):
-            """Start (or join) an episode for an obstacle sensed in sight. Returns the mode.
-
-            While avoiding, every obstacle sensed in sight joins the episode's field. At any
-            other time (watching, merging, resumed) an obstacle sensed in sight starts an
-            episode when it stands within the barrier of the path ahead: the global trajectory
-            (delayed by the detours) over the next 2 d_det of its length. So no obstacle that
-            is in range and in the way is ever ignored: not after a merge, not on the leg
-            after a corner, not the one an episode has just passed (armed is cleared only
-            for the running episode's own obstacles)."""
-            r = self._ranges.Eval(context).tolist()
-            d_det, n = self.cfg.d_det_m, len(self.obstacles)
-            armed = x[23 : 23 + n] if mode == AVOIDING else [1.0] * n
-            hits = [i for i in range(n) if armed[i] and r[i] <= d_det]
-            if hits:  # one behind a vine row, in the next corridor, is no threat
-                now = self._reference_at(t)
-                hits = [i for i in hits if self._in_sight(now[0:2], i)]
-            if hits and mode not in (AVOIDING, BLOCKED):
-                ahead = self._path_ahead(t - st[2], 2.0 * d_det)
-                hits = [i for i in hits if self._threatens(i, ahead)]
-            if mode == AVOIDING:  # a second obstacle joins the running episode
-                for i in hits:
-                    armed[i] = 0.0
-                    if i not in self.in_corridor:
-                        self.in_corridor.append(i)
-            elif hits and mode != BLOCKED:
-                i = min(hits, key=lambda k: r[k])
-                if mode != MERGING:  # not streaming yet: the first segment half a tick on
-                    x[22] = t + 0.5 * self.tick
-                # The chain starts from the reference where the next segment starts.
-                mode = self._start(x, st, armed, i, self._reference_at(x[22]), t)
-            x[23 : 23 + n] = armed
-            return mode
-
-        def _next_segment(self, st, x, mode, t):
-            """Give the correction source the next period. Returns the mode."""
-            cfg, L, t0 = self.cfg, self.period, x[22]
-            carrot, target = x[15:18], x[18:21]
-            if (
-                mode == AVOIDING
-                and math.dist(carrot, target) < 1e-3
-                and math.dist(x[0:3], target) < _MERGE_TOL
-                and math.sqrt(x[3] ** 2 + x[4] ** 2 + x[5] ** 2) < _MERGE_TOL
-            ):
-                # The chain has come (nearly) to rest at the corner, where the global
-                # trajectory stops too: merge from there, so the error to take out is small.
-                # From here the chain is kept as its error from the delayed global trajectory.
-                mode, st[2] = MERGING, t0 - x[21]
-                g = self._global_pp.value(x[21])[:, 0].tolist()
-                x[0:15] = [a - b for a, b in zip(x[0:15], g, strict=True)]
-            if mode in (AVOIDING, MERGING) and t - st[4] > _MAX_EPISODE_S:
-                if mode == MERGING:  # back to the chain itself
-                    g = self._delayed(st[2]).values(t0)
-                    x[0:15] = [a + b for a, b in zip(x[0:15], g, strict=True)]
-                mode, carrot = BLOCKED, x[0:3]  # a local minimum the escape did not break
-                self.blocked_reason = (
-                    f"the re-planner did not reach the corner at ({target[0]:.2f}, "
-                    f"{target[1]:.2f}) m within {_MAX_EPISODE_S:.0f} s of sensing "
-                    f"obstacle {int(st[1])}: stuck near ({x[0]:.2f}, {x[1]:.2f}) m"
-                )
-            glob = (-1.0, self.global_reference)
-            if mode == MERGING and max(abs(e) for e in x[0:15]) < 1e-9:
-                # Merged, with no jump: from here on the delayed global trajectory, handed
-                # to the source an interval at a time.
-                self._play([*self._playing_until(t, t0), self._resumed_piece(st[2], t0)])
-                x[0:15] = [0.0] * 15
-                return RESUMED
-            if mode == MERGING:
-                # Onto the delayed global trajectory: the chain's error from it decays by the
-                # filter's own dynamics (a carrot leading the trajectory by the filter's
-                # inverse would do the same).
-                coeffs, end = self.filter.segment(x[0:15])
-                terms = ((1.0, self._delayed(st[2])), glob)
-            else:
-                v = (0.0, 0.0, 0.0)
-                if mode == AVOIDING:
-                    known = [self.obstacles[k] for k in self.in_corridor]
-                    v = apf_velocity(carrot, target, known, self.episode, cfg)
-                coeffs, end = self.filter.segment(x[0:15], carrot, v)
-                x[15:18] = [carrot[i] + L * v[i] for i in range(3)]
-                terms = (glob,)
-            x[0:15], x[22] = end.tolist(), t0 + L
-            chain = PiecewiseReference(np.array([t0, t0 + L]), coeffs[None])
-            segment = combine(((1.0, chain), *terms), t0, t0 + L)
-            curves = []
-            for k, (a, b) in enumerate(zip(segment.breaks[:-1], segment.breaks[1:], strict=True)):
-                c = segment.coeffs[k]
-                piece = PiecewiseReference(segment.breaks[k : k + 2], segment.coeffs[k : k + 1])
-                curves.append((piece, BezierCurve(a, b, c @ bernstein_matrix(c.shape[1], b - a))))
-            self._play([*self._playing_until(t, t0), *curves])
-            return mode
-
-        def _playing_until(self, t, t0=None):
-            """The correction's pieces playing from now (t) on, cut at t0 if given: each kept
-            with its start and polynomials, so nothing evaluated up to now changes."""
-            out = []
-            for ref, traj in self._pieces:
-                if traj.end_time() <= t:
-                    continue
-                if t0 is not None and traj.start_time() >= t0 - SAME_TIME_S:
-                    break
-                if t0 is not None and traj.end_time() > t0 + SAME_TIME_S:
-                    ref = ref.window(t, t0)
-                    traj = ref.to_drake()
-                out.append((ref, traj))
-            return out
-
-        def _resumed_piece(self, shift, start):
-            """The correction from `start` to the next break of the delayed or the global
-            trajectory: the delayed global trajectory minus the global one (zero, held, once
-            both have ended)."""
-            delayed, glob = self._delayed(shift), self.global_reference
-            later = [b for r in (delayed, glob) for b in r.breaks if b > start + SAME_TIME_S]
-            ref = combine(((1.0, delayed), (-1.0, glob)), start, min(later, default=start + 1e6))
-            return ref, ref.to_drake()
-
-        def _path_ahead(self, t_global, length):
-            """Samples (K, 3) of the global path from global time t_global over `length` m."""
-            k0 = min(int(np.searchsorted(self._ahead_t, t_global)), len(self._ahead_t) - 1)
-            k1 = int(np.searchsorted(self._ahead_s, self._ahead_s[k0] + length, "right"))
-            return self._ahead_p[k0 : max(k1, k0 + 1)]
-
-        def _threatens(self, i, path):
-            """Whether the path passes within the barrier of obstacle i."""
-            c = self.obstacles[i]
-            return min(cylinder_distance(p, c)[0] for p in path) < self.barrier
-
-        def _in_sight(self, xy, i):
-            c = self.obstacles[i]
-            d = math.hypot(c.x - xy[0], c.y - xy[1])
-            if d <= c.radius:
-                return True
-            k = 1.0 - c.radius / d  # up to the obstacle's surface
-            end = (xy[0] + k * (c.x - xy[0]), xy[1] + k * (c.y - xy[1]))
-            return segment_is_free(self.field.grid, xy, end)
-
-        def _start(self, x, st, armed, i, chain, t):
-            """A new episode for obstacle i sensed at t, the chain starting at `chain`."""
-            n = len(self.obstacles)
-            armed[i] = 0.0
-            t_glob = t - st[2]
-            k = int(np.searchsorted(self.corner_t, t_glob + 1e-6))
-            k = min(k, len(self.corner_t) - 1)
-            # Where the global trajectory is at that corner (at rest: ERRATA 7).
-            target = self._global_pp.value(float(self.corner_t[k]))[0:3, 0].tolist()
-            p = chain[0:3]
-            # The corridor runs toward the target corner (the velocity turns at corners).
-            h = math.hypot(target[0] - p[0], target[1] - p[1])
-            d = ((target[0] - p[0]) / h, (target[1] - p[1]) / h) if h > 1e-6 else (1.0, 0.0)
-            self.in_corridor = [k for k in range(n) if k == i or self._in_sight(p[0:2], k)]
-            c = self.obstacles[i]
-            self.episode = plan_episode(
-                self.field, c, p, d, self.ceilings[i], self.cfg, self.barrier
-            )
-            if self.episode.mode == "blocked":
-                self.blocked_reason = (
-                    f"obstacle {i} at ({c.x:.2f}, {c.y:.2f}) m blocks the corridor: "
-                    f"{self.episode.reason}; sensed at t = {t:.2f} s with the vehicle at "
-                    f"({p[0]:.2f}, {p[1]:.2f}, {p[2]:.2f}) m"
-                )
-                carrot, mode = list(p), BLOCKED  # stop: the chain brakes onto here
-            else:
-                carrot, mode = self.filter.carrot_for(chain), AVOIDING
-            x[0:15], x[15:18], x[18:21], x[21] = chain, carrot, target, self.corner_t[k]
-            st[1], st[3], st[4] = float(i), st[3] + 1.0, t
-            return mode
-
-    return Planner
+_ZERO_CHAIN = (0.0,) * REFERENCE.size
 
 
-def RangeSensor(obstacles):  # noqa: N802
+@dataclass(frozen=True)
+class PlannerState:
+    """The re-planner's state between two updates (immutable: `step` returns a new one).
+
+    While AVOIDING, BLOCKED or MERGING it plays one segment from `segment_start` to the next
+    update: `coeffs` (15, n) in local time, the chain itself or (MERGING) its error from the
+    delayed global trajectory; `chain_end` and `carrot_end` are where the next segment
+    starts."""
+
+    mode: Mode = Mode.IDLE
+    armed: tuple = ()  # per obstacle: may it still start or join an episode
+    shift_s: float = 0.0  # the detours' delay of the global trajectory
+    obstacle: int = -1  # of the last episode
+    episodes: int = 0
+    episode_start_s: float = 0.0
+    episode: Episode | None = None
+    in_corridor: tuple = ()  # the obstacles the episode's field repels from
+    target: tuple = (0.0, 0.0, 0.0)  # the corner the episode aims at (m)
+    target_time_s: float = 0.0  # its time on the global trajectory
+    segment_start_s: float = 0.0
+    coeffs: np.ndarray | None = None
+    chain_end: tuple = _ZERO_CHAIN
+    carrot_end: tuple = (0.0, 0.0, 0.0)
+    blocked_reason: str = ""
+
+    def __deepcopy__(self, memo):
+        return self  # immutable: a cloned Context may share it
+
+    def status(self):
+        """The status port's values (signals.REPLANNER_STATUS)."""
+        out = np.zeros(REPLANNER_STATUS.size)
+        out[REPLANNER_STATUS.mode] = self.mode
+        out[REPLANNER_STATUS.obstacle] = self.obstacle
+        out[REPLANNER_STATUS.time_shift_s] = self.shift_s
+        out[REPLANNER_STATUS.episodes] = self.episodes
+        out[REPLANNER_STATUS.episode_start_s] = self.episode_start_s
+        return out
+
+
+def initial_state(setup: ReplannerSetup) -> PlannerState:
+    return PlannerState(armed=(True,) * len(setup.obstacles))
+
+
+def reference_at(setup: ReplannerSetup, s: PlannerState, t):
+    """The reference (signals.REFERENCE) that state s plays at time t."""
+    if s.mode == Mode.IDLE:
+        return setup.global_reference.values(t)
+    if s.mode == Mode.RESUMED:
+        return setup.global_reference.values(t - s.shift_s)
+    value = s.coeffs @ (t - s.segment_start_s) ** np.arange(s.coeffs.shape[1])
+    if s.mode == Mode.MERGING:
+        value = value + setup.global_reference.values(t - s.shift_s)
+    return value
+
+
+def step(setup: ReplannerSetup, s: PlannerState, ranges, t) -> PlannerState:
+    """One update at time t, with the ranges sensed then (m, per obstacle): start or join an
+    episode for an obstacle in the way, then plan the segment the state plays until the next
+    update."""
+    s = _watch(setup, s, list(ranges), t)
+    if s.mode in (Mode.AVOIDING, Mode.BLOCKED, Mode.MERGING):
+        s = _next_segment(setup, s, t)
+    return s
+
+
+def _watch(setup, s, ranges, t):
+    """Start (or join) an episode for an obstacle sensed in sight.
+
+    While avoiding, every obstacle sensed in sight joins the episode's field. At any other
+    time (watching, merging, resumed) an obstacle sensed in sight starts an episode when it
+    stands within the barrier of the path ahead: the global trajectory (delayed by the
+    detours) over the next 2 d_det of its length. So no obstacle that is in range and in the
+    way is ever ignored: not after a merge, not on the leg after a corner, not the one an
+    episode has just passed (only the running episode's own obstacles are disarmed)."""
+    n, d_det = len(setup.obstacles), setup.cfg.d_det_m
+    armed = list(s.armed) if s.mode == Mode.AVOIDING else [True] * n
+    hits = [i for i in range(n) if armed[i] and ranges[i] <= d_det]
+    if hits:  # one behind a vine row, in the next corridor, is no threat
+        now = reference_at(setup, s, t)
+        hits = [i for i in hits if _in_sight(setup, now[0:2], i)]
+    if hits and s.mode not in (Mode.AVOIDING, Mode.BLOCKED):
+        ahead = _path_ahead(setup, t - s.shift_s, 2.0 * d_det)
+        hits = [i for i in hits if _threatens(setup, i, ahead)]
+    if s.mode == Mode.AVOIDING:  # a second obstacle joins the running episode
+        joined = [*s.in_corridor, *(i for i in hits if i not in s.in_corridor)]
+        for i in hits:
+            armed[i] = False
+        return dataclasses.replace(s, armed=tuple(armed), in_corridor=tuple(joined))
+    s = dataclasses.replace(s, armed=tuple(armed))
+    if hits and s.mode != Mode.BLOCKED:
+        i = min(hits, key=lambda k: ranges[k])
+        return _start(setup, s, i, reference_at(setup, s, t), t)
+    return s
+
+
+def _start(setup, s, i, chain, t):
+    """A new episode for obstacle i sensed at t, the chain starting at `chain` (the reference
+    playing then)."""
+    armed = list(s.armed)
+    armed[i] = False
+    corners = setup.corner_times
+    k = min(int(np.searchsorted(corners, t - s.shift_s + 1e-6)), len(corners) - 1)
+    # Where the global trajectory is at that corner (at rest [corners]).
+    target = tuple(setup.global_reference.values(corners[k])[0:3].tolist())
+    p = chain[0:3].tolist()
+    # The corridor runs toward the target corner (the velocity turns at corners).
+    h = math.hypot(target[0] - p[0], target[1] - p[1])
+    d = ((target[0] - p[0]) / h, (target[1] - p[1]) / h) if h > 1e-6 else (1.0, 0.0)
+    c = setup.obstacles[i]
+    episode = plan_episode(setup.field, c, p, d, setup.ceilings[i], setup.cfg, setup.barrier)
+    if episode.mode == Mode.BLOCKED:
+        reason = (
+            f"obstacle {i} at ({c.x:.2f}, {c.y:.2f}) m blocks the corridor: "
+            f"{episode.reason}; sensed at t = {t:.2f} s with the vehicle at "
+            f"({p[0]:.2f}, {p[1]:.2f}, {p[2]:.2f}) m"
+        )
+        carrot = tuple(p)  # stop: the chain brakes onto here
+    else:
+        reason, carrot = "", tuple(setup.chain.carrot_for(chain))
+    return dataclasses.replace(
+        s,
+        mode=episode.mode,
+        armed=tuple(armed),
+        obstacle=i,
+        episodes=s.episodes + 1,
+        episode_start_s=t,
+        episode=episode,
+        in_corridor=tuple(j for j in range(len(armed)) if j == i or _in_sight(setup, p[0:2], j)),
+        target=target,
+        target_time_s=float(corners[k]),
+        chain_end=tuple(chain.tolist()),
+        carrot_end=carrot,
+        blocked_reason=reason,
+    )
+
+
+def _next_segment(setup, s, t):
+    """The segment from t to the next update, from where the last one ended."""
+    g = setup.global_reference
+    mode, shift, reason = s.mode, s.shift_s, s.blocked_reason
+    z, carrot, target = np.array(s.chain_end), s.carrot_end, s.target
+    if (
+        mode == Mode.AVOIDING
+        and math.dist(carrot, target) < 1e-3
+        and math.dist(z[0:3], target) < _MERGE_TOL
+        and np.linalg.norm(z[3:6]) < _MERGE_TOL
+    ):
+        # The chain has come (nearly) to rest at the corner, where the global trajectory
+        # stops too: merge from there, so the error to take out is small. From here the chain
+        # is kept as its error from the delayed global trajectory.
+        mode, shift = Mode.MERGING, t - s.target_time_s
+        z = z - g.values(s.target_time_s)
+    if mode in (Mode.AVOIDING, Mode.MERGING) and t - s.episode_start_s > _MAX_EPISODE_S:
+        if mode == Mode.MERGING:  # back to the chain itself
+            z = z + g.values(t - shift)
+        mode, carrot = Mode.BLOCKED, tuple(z[0:3].tolist())  # a minimum the escape didn't break
+        reason = (
+            f"the re-planner did not reach the corner at ({target[0]:.2f}, {target[1]:.2f}) m"
+            f" within {_MAX_EPISODE_S:.0f} s of sensing obstacle {s.obstacle}: stuck near"
+            f" ({z[0]:.2f}, {z[1]:.2f}) m"
+        )
+    if mode == Mode.MERGING and np.abs(z).max() < 1e-9:
+        # Merged, with no jump: from here on the delayed global trajectory.
+        return dataclasses.replace(s, mode=Mode.RESUMED, shift_s=shift, coeffs=None,
+                                   chain_end=_ZERO_CHAIN)  # fmt: skip
+    if mode == Mode.MERGING:
+        # Onto the delayed global trajectory: the chain's error from it decays by the
+        # filter's own dynamics.
+        coeffs, end = setup.chain.segment(z)
+    else:
+        v = (0.0, 0.0, 0.0)
+        if mode == Mode.AVOIDING:
+            known = [setup.obstacles[k] for k in s.in_corridor]
+            v = apf_velocity(carrot, target, known, s.episode, setup.cfg)
+        coeffs, end = setup.chain.segment(z, carrot, v)
+        carrot = tuple(carrot[i] + setup.period_s * v[i] for i in range(3))
+    coeffs.setflags(write=False)
+    return dataclasses.replace(
+        s,
+        mode=mode,
+        shift_s=shift,
+        segment_start_s=t,
+        coeffs=coeffs,
+        chain_end=tuple(end.tolist()),
+        carrot_end=carrot,
+        blocked_reason=reason,
+    )
+
+
+def _path_ahead(setup, t_global, length):
+    """Samples (K, 3) of the global path from global time t_global over `length` m."""
+    ts, p, s = setup.ahead
+    k0 = min(int(np.searchsorted(ts, t_global)), len(ts) - 1)
+    k1 = int(np.searchsorted(s, s[k0] + length, "right"))
+    return p[k0 : max(k1, k0 + 1)]
+
+
+def _threatens(setup, i, path):
+    """Whether the path passes within the barrier of obstacle i."""
+    c = setup.obstacles[i]
+    return min(cylinder_distance(q, c)[0] for q in path) < setup.barrier
+
+
+def _in_sight(setup, xy, i):
+    c = setup.obstacles[i]
+    d = math.hypot(c.x - xy[0], c.y - xy[1])
+    if d <= c.radius:
+        return True
+    k = 1.0 - c.radius / d  # up to the obstacle's surface
+    end = (xy[0] + k * (c.x - xy[0]), xy[1] + k * (c.y - xy[1]))
+    return segment_is_free(setup.field.grid, xy, end)
+
+
+class Replanner(LeafSystem):
+    """The re-planner (Sec. 2.3.3) between the global reference and the controller.
+
+    Inputs: `ranges` (N): sensed distances to the obstacles' surfaces (m);
+    `global_reference` (signals.REFERENCE): the global trajectory (m, s, map frame).
+    Outputs: `reference` (signals.REFERENCE): the reference the controller tracks, the
+    global one passed through while nothing is in the way; `status`
+    (signals.REPLANNER_STATUS).
+
+    Its `PlannerState` is the Context's abstract state, updated every `setup.period_s` (a
+    whole number of control ticks, on their instants) by `step`: the diagram can run several
+    simulations, and a cloned Context continues as the original would."""
+
+    def __init__(self, setup: ReplannerSetup):
+        super().__init__()
+        self.set_name("replanner")
+        self.setup = setup
+        self._ranges = self.DeclareVectorInputPort("ranges", len(setup.obstacles))
+        self._global = self.DeclareVectorInputPort("global_reference", REFERENCE.size)
+        self._state = self.DeclareAbstractState(AbstractValue.Make(initial_state(setup)))
+        self.DeclarePeriodicUnrestrictedUpdateEvent(setup.period_s, 0.0, self._update)
+        state_ticket = self.abstract_state_ticket(self._state)
+        self.DeclareVectorOutputPort(
+            "reference",
+            REFERENCE.size,
+            self._reference,
+            prerequisites_of_calc={
+                self.time_ticket(),
+                state_ticket,
+                self.input_port_ticket(self._global.get_index()),
+            },
+        )
+        self.DeclareVectorOutputPort(
+            "status",
+            REPLANNER_STATUS.size,
+            lambda context, out: out.SetFromVector(self._get(context).status()),
+            prerequisites_of_calc={state_ticket},
+        )
+
+    def planner_state(self, root_context) -> PlannerState:
+        """The state in a simulation's root context."""
+        return self._get(self.GetMyContextFromRoot(root_context))
+
+    def _get(self, context):
+        return context.get_abstract_state(self._state).get_value()
+
+    def _update(self, context, state):
+        new = step(self.setup, self._get(context), self._ranges.Eval(context), context.get_time())
+        state.get_mutable_abstract_state(self._state).set_value(new)
+
+    def _reference(self, context, out):
+        s = self._get(context)
+        if s.mode == Mode.IDLE:  # the global reference, bit for bit
+            out.SetFromVector(self._global.Eval(context))
+        else:
+            out.SetFromVector(reference_at(self.setup, s, context.get_time()))
+
+
+class RangeSensor(LeafSystem):
     """Ideal ranges to the obstacles (the paper's assumption), computed when read: the
-    re-planner samples them (pydrake imported lazily: the math above needs none).
+    re-planner samples them.
 
-    Input `plant_state` (13, as the plant's). Output `ranges` (N): distance from the
+    Input `plant_state` (signals.PLANT_STATE). Output `ranges` (N): distance from the
     vehicle's centre to each obstacle's surface (m). A noisy range sensor can replace it."""
-    from pydrake.systems.framework import LeafSystem
 
-    class _RangeSensor(LeafSystem):
-        def __init__(self):
-            super().__init__()
-            self.set_name("range_sensor")
-            self._state = self.DeclareVectorInputPort("plant_state", 13)
-            # Only the plant's state: no other change has to reach it.
-            self.DeclareVectorOutputPort(
-                "ranges",
-                len(obstacles),
-                self._ranges,
-                prerequisites_of_calc={self.input_port_ticket(self._state.get_index())},
-            )
+    def __init__(self, obstacles):
+        super().__init__()
+        self.set_name("range_sensor")
+        self.obstacles = tuple(obstacles)
+        self._state = self.DeclareVectorInputPort("plant_state", PLANT_STATE.size)
+        # Only the plant's state: no other change has to reach it.
+        self.DeclareVectorOutputPort(
+            "ranges",
+            len(self.obstacles),
+            self._ranges,
+            prerequisites_of_calc={self.input_port_ticket(self._state.get_index())},
+        )
 
-        def _ranges(self, context, out):
-            s = self._state.Eval(context).tolist()
-            p = (s[4], s[5], s[6])
-            out.SetFromVector([cylinder_distance(p, c)[0] for c in obstacles])
-
-    return _RangeSensor()
-
-
-def add_replanner(builder, plan, obstacles, cfg, period, tick):
-    """Add the re-planner between the reference source and the controller to a DiagramBuilder:
-    the planner (LeafSystem `replanner`), the correction it plans (a C++ TrajectorySource,
-    zero while nothing is sensed) and a C++ Adder of the global reference and the correction
-    (so the global reference passes bit for bit until an obstacle is sensed). All in the same
-    diagram: an exported port of a sub-diagram costs more on every tick.
-
-    Returns (planner, global_reference, reference): the planner (its input `ranges` and
-    output `status`, see `Planner`), the input port for the global trajectory's position,
-    velocity, acceleration, jerk, snap (15: m, s, map frame) and the output port of the
-    reference the controller tracks (15, same units)."""
-    from pydrake.systems.primitives import Adder, TrajectorySource
-
-    correction = builder.AddSystem(TrajectorySource(zero_correction(1.0).to_drake()))
-    correction.set_name("replanner_correction")
-    planner = builder.AddSystem(_make_planner()(plan, obstacles, cfg, correction, period, tick))
-    add = builder.AddSystem(Adder(2, 15))
-    add.set_name("replanned_reference")
-    builder.Connect(correction.get_output_port(), add.get_input_port(1))
-    return planner, add.get_input_port(0), add.get_output_port()
-
-
-def zero_correction(t_end):
-    """No correction, from 0 to t_end s (held at zero after)."""
-    return PiecewiseReference(np.array([0.0, float(t_end)]), np.zeros((1, 15, 1)))
-
-
-def cylinders(mission, terrain):
-    """The mission's obstacles as cylinders standing on the DEM's ground."""
-    out = []
-    for ob in mission.obstacles:
-        base = float(terrain.height(ob.x, ob.y))
-        out.append(Cylinder(ob.x, ob.y, ob.radius, base, base + ob.height))
-    return out
+    def _ranges(self, context, out):
+        p = self._state.Eval(context)[PLANT_STATE.position].tolist()
+        out.SetFromVector([cylinder_distance(p, c)[0] for c in self.obstacles])

@@ -24,7 +24,6 @@ from pydrake.systems.framework import DiagramBuilder
 from scipy import ndimage
 
 from drake_gnc.plant import add_rigid_body
-from drake_gnc.replanner import cylinders
 
 VINE_HEIGHT_M = 1.6  # drawn height of the canopy (the map is 2D)
 TERRAIN_RGBA = Rgba(0.55, 0.75, 0.35, 1.0)  # the browser test looks for this green
@@ -100,7 +99,7 @@ def _static_scene(meshcat, plan, log):
     V, F = vine_mesh(field)
     if V.shape[1]:
         meshcat.SetTriangleMesh("/field/vines", V, F, VINE_RGBA)
-    for k, c in enumerate(cylinders(plan.mission, field.terrain)):
+    for k, c in enumerate(plan.obstacles()):
         meshcat.SetObject(
             f"/field/obstacles/{k}", Cylinder(c.radius, c.top - c.base), Rgba(0.8, 0.4, 0.1, 1)
         )

@@ -24,8 +24,6 @@ lambda = P x + eta at every way-point. The work is linear in the number of way-p
 
 from __future__ import annotations
 
-import functools
-import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -247,122 +245,6 @@ def sample_times(traj: MinSnapTrajectory, rate_hz=100.0):
     return np.unique(np.round(np.concatenate([t, traj.t_wp, [traj.t_final]]), 12))
 
 
-SAME_TIME_S = 1e-9  # s: breaks closer than this are one (rounding of tick times)
-
-
-@dataclass(frozen=True)
-class PiecewiseReference:
-    """The reference the controller tracks, 15 rows (position, velocity, acceleration, jerk,
-    snap; m, s, map frame), as one polynomial per interval in local time:
-    coeffs[k, r, m] is the coefficient of (t - breaks[k])^m in row r."""
-
-    breaks: np.ndarray  # (K + 1,) s, increasing
-    coeffs: np.ndarray  # (K, 15, n)
-
-    @classmethod
-    def from_trajectory(cls, traj: MinSnapTrajectory):
-        c = traj.taylor_coefficients()  # (K, n, 3), position
-        K, n, _ = c.shape
-        out = np.zeros((K, 15, n))
-        for d in range(5):
-            for m in range(n - d):
-                f = math.factorial(m + d) / math.factorial(m)
-                out[:, 3 * d : 3 * d + 3, m] = c[:, m + d, :] * f
-        return cls(np.asarray(traj.knots, float).copy(), out)
-
-    def shifted(self, s):
-        """The same reference s seconds later."""
-        return PiecewiseReference(self.breaks + s, self.coeffs)
-
-    def values(self, t):
-        """The 15 values at t, held beyond the ends (as Drake's PiecewisePolynomial does)."""
-        k, tau = self._locate(t)
-        return self.coeffs[k] @ tau ** np.arange(self.coeffs.shape[2])
-
-    def local(self, t):
-        """The polynomials playing from t on, re-expanded about t: (15, n) in (time - t); at a
-        break, the interval it starts; outside the span, the end's values held."""
-        if t >= self.breaks[-1] - SAME_TIME_S:
-            return self._held(self.breaks[-1])
-        if t < self.breaks[0] - SAME_TIME_S:
-            return self._held(self.breaks[0])
-        k, tau = self._locate(t, ahead=SAME_TIME_S)
-        return _taylor_shift(self.coeffs[k], tau)
-
-    def _locate(self, t, ahead=0.0):
-        """(interval, local time) at t, the interval chosen at t + ahead."""
-        t = min(max(float(t), float(self.breaks[0])), float(self.breaks[-1]))
-        k = int(np.searchsorted(self.breaks, t + ahead, side="right")) - 1
-        k = min(max(k, 0), len(self.coeffs) - 1)
-        return k, t - float(self.breaks[k])
-
-    def window(self, since, until):
-        """The intervals playing from `since` to `until`, the last cut at `until`: each kept
-        with its start and polynomial, so its values are this one's to the bit."""
-        first, _ = self._locate(since)
-        last = int(np.searchsorted(self.breaks, until - SAME_TIME_S, side="right"))
-        breaks = [*self.breaks[first:last], until]
-        coeffs = [*self.coeffs[first : min(last, len(self.coeffs))]]
-        if last > len(self.coeffs):  # ended before `until`: held up to it
-            coeffs.append(self._held(self.breaks[-1]))
-        return PiecewiseReference(np.array(breaks), np.array(coeffs))
-
-    def _held(self, t):
-        """One interval's coefficients holding the values at t."""
-        held = np.zeros_like(self.coeffs[0])
-        held[:, 0] = self.values(t)
-        return held
-
-    def to_drake(self):
-        """As Drake's PiecewisePolynomial (15x1); each row without its zero top terms."""
-        from pydrake.polynomial import Polynomial
-        from pydrake.trajectories import PiecewisePolynomial
-
-        n = self.coeffs.shape[2]
-        # Each row's length up to its last nonzero coefficient (at least one).
-        lengths = np.maximum(n - np.argmax(self.coeffs[:, :, ::-1] != 0.0, axis=2), 1)
-        lengths[~np.any(self.coeffs != 0.0, axis=2)] = 1
-        polys = [
-            np.array([[Polynomial(c[r, :m])] for r, m in enumerate(ms)], dtype=object)
-            for c, ms in zip(self.coeffs, lengths.tolist(), strict=True)
-        ]
-        return PiecewisePolynomial(polys, list(map(float, self.breaks)))
-
-
-def combine(terms, t_from, t_to):
-    """sum(sign * reference) over [t_from, t_to] for terms ((sign, PiecewiseReference), ...):
-    one interval wherever every term is a single polynomial (each held outside its span)."""
-    cuts = []
-    for _, r in terms:  # the breaks strictly inside
-        lo = np.searchsorted(r.breaks, t_from + SAME_TIME_S, side="right")
-        hi = np.searchsorted(r.breaks, t_to - SAME_TIME_S, side="left")
-        cuts.extend(r.breaks[lo:hi].tolist())
-    starts = [t_from, *sorted(set(cuts))] if cuts else [t_from]
-    local = [[(sign, r.local(t)) for sign, r in terms] for t in starts]
-    coeffs = np.zeros((len(starts), 15, max(c.shape[1] for lt in local for _, c in lt)))
-    for k, lt in enumerate(local):
-        for sign, c in lt:
-            coeffs[k, :, : c.shape[1]] += sign * c
-    return PiecewiseReference(np.array([*starts, t_to]), coeffs)
-
-
-def _taylor_shift(c, tau0):
-    """Coefficients (rows, n) of the same polynomials re-expanded about tau0:
-    c'_m = sum_{j >= m} binom(j, m) tau0^(j - m) c_j."""
-    if tau0 == 0.0:
-        return c
-    B, E = _binomials(c.shape[1])
-    return c @ (B * float(tau0) ** E)
-
-
-@functools.lru_cache(maxsize=8)
-def _binomials(n):
-    """B[j, m] = binom(j, m) and the exponents E[j, m] = j - m where j >= m (B = 0 below)."""
-    j = np.arange(n)
-    B = np.array([[math.comb(a, b) for b in range(n)] for a in range(n)], float)
-    return B, np.maximum(j[:, None] - j, 0)
-
-
 def corridor_deviation(positions_xy, path_vertices_xy):
     """Largest horizontal distance of the trajectory samples from the coverage polyline, m."""
     p = np.asarray(positions_xy, float)[:, :2]
@@ -374,20 +256,3 @@ def corridor_deviation(positions_xy, path_vertices_xy):
         s = np.clip(((p - a) @ d) / L2, 0.0, 1.0) if L2 > 0 else np.zeros(len(p))
         best = np.minimum(best, np.linalg.norm(p - (a + s[:, None] * d), axis=1))
     return float(best.max()), best
-
-
-def make_reference_source(reference):
-    """Drake's C++ TrajectorySource over the exact polynomials of `reference` (a
-    PiecewiseReference, or a MinSnapTrajectory to take one from).
-
-    Output port `y0` (15): reference position (m), velocity (m/s), acceleration (m/s^2),
-    jerk (m/s^3) and snap (m/s^4), map frame, at the context's time; held at its last values
-    past the last way-point (the flight ends there). One 15-row polynomial per interval:
-    cheaper to evaluate than a trajectory and its four derivative trajectories."""
-    from pydrake.systems.primitives import TrajectorySource
-
-    if isinstance(reference, MinSnapTrajectory):
-        reference = PiecewiseReference.from_trajectory(reference)
-    src = TrajectorySource(reference.to_drake())
-    src.set_name("reference")
-    return src

@@ -93,7 +93,7 @@ KINDS = {
 
 def obstacle_clearance_m(cylinders, position):
     """Distance from each position (K, 3) to the nearest obstacle's surface (cylinders as
-    replanner.Cylinder), m; None without obstacles."""
+    config.Obstacle), m; None without obstacles."""
     if not cylinders:
         return None
     return np.array([min(cylinder_distance(p, c)[0] for c in cylinders) for p in position])

@@ -9,23 +9,19 @@ import numpy as np
 import pytest
 from scipy.linalg import expm
 
-from drake_gnc.config import ReplannerConfig, load_mission
-from drake_gnc.diagram import build_closed_loop, simulate
+from drake_gnc.config import Obstacle, ReplannerConfig, load_mission
+from drake_gnc.diagram import Flight, build_closed_loop, collect_log, simulate
 from drake_gnc.errors import FlightError
 from drake_gnc.flight import fly
 from drake_gnc.metrics import corridor_excursion_m
 from drake_gnc.planning import plan_mission
 from drake_gnc.replanner import (
-    AVOIDING,
-    MERGING,
-    RESUMED,
     ChainFilter,
-    Cylinder,
+    Mode,
     RangeSensor,
+    Way,
     apf_velocity,
-    bernstein_matrix,
     cylinder_distance,
-    cylinders,
     plan_episode,
     run_particle,
 )
@@ -80,7 +76,7 @@ def _outside(p, c):
 
 
 def test_cylinder_distance_against_brute_force():
-    c = Cylinder(1.0, 2.0, 0.5, 0.0, 3.0)
+    c = Obstacle(1.0, 2.0, 0.5, 3.0)
     surface = _surface(c)
     rng = np.random.default_rng(0)
     for _ in range(40):
@@ -97,7 +93,7 @@ def test_cylinder_distance_against_brute_force():
 
 def test_range_sensor_is_the_distance_to_each_surface():
     """The range sensor system, fed a whole plant state, against the sampled surfaces."""
-    cs = [Cylinder(8.0, 1.25, 0.2, 0.0, 1.5), Cylinder(12.0, 4.1, 0.15, 0.3, 4.0)]
+    cs = [Obstacle(8.0, 1.25, 0.2, 1.5), Obstacle(12.0, 4.1, 0.15, 3.7, base=0.3)]
     surfaces = [_surface(c) for c in cs]
     sensor = RangeSensor(cs)
     ctx = sensor.CreateDefaultContext()
@@ -114,20 +110,20 @@ def test_range_sensor_is_the_distance_to_each_surface():
 
 
 @pytest.mark.parametrize(
-    "obstacle,mode",
+    "obstacle,way",
     [
-        (Cylinder(8.0, 1.25, 0.2, 0.0, 1.5), "over"),  # dead centre: the collinear minimum
+        (Obstacle(8.0, 1.25, 0.2, 1.5), Way.OVER),  # dead centre: the collinear minimum
         # Too tall, against either row: the airframe (0.87 m across) passes on the far side.
-        (Cylinder(8.0, 2.05, 0.1, 0.0, 5.0), "beside"),
-        (Cylinder(8.0, 0.45, 0.1, 0.0, 5.0), "beside"),
+        (Obstacle(8.0, 2.05, 0.1, 5.0), Way.BESIDE),
+        (Obstacle(8.0, 0.45, 0.1, 5.0), Way.BESIDE),
     ],
 )
-def test_particle_passes_cylinders_in_the_flat_field(flat_plan, obstacle, mode):
+def test_particle_passes_cylinders_in_the_flat_field(flat_plan, obstacle, way):
     """The paper's test: the re-planner's field alone moves a point around the cylinder."""
     cfg = ReplannerConfig()
     start, target = (5.0, 1.25, 2.0), (17.9, 1.25, 2.0)
     ep = plan_episode(flat_plan.field, obstacle, start, (1.0, 0.0), 3.5, cfg, BARRIER)
-    assert ep.mode == mode
+    assert ep.mode == Mode.AVOIDING and ep.way == way
     path = run_particle(start, target, [obstacle], ep, cfg)
     assert np.linalg.norm(path[-1] - target) < 1e-3  # reached, no stall
     clear = obstacle_clearance_m([obstacle], path)
@@ -135,15 +131,15 @@ def test_particle_passes_cylinders_in_the_flat_field(flat_plan, obstacle, mode):
     assert corridor_excursion_m(flat_plan.field, path[:, :2]).max() == 0.0
     speed = np.linalg.norm(np.diff(path, axis=0), axis=1) / 0.002
     assert speed.max() <= cfg.max_speed_m_s + 1e-9
-    if mode == "over":
+    if way == Way.OVER:
         assert path[:, 2].max() > obstacle.top + BARRIER - 0.01
 
 
 def test_blocked_corridor_is_reported_not_crashed(flat_plan):
     cfg = ReplannerConfig()
-    wide = Cylinder(8.0, 1.25, 0.5, 0.0, 5.0)
+    wide = Obstacle(8.0, 1.25, 0.5, 5.0)
     ep = plan_episode(flat_plan.field, wide, (5.0, 1.25, 2.0), (1.0, 0.0), 3.5, cfg, BARRIER)
-    assert ep.mode == "blocked" and "no room beside it" in ep.reason
+    assert ep.mode == Mode.BLOCKED and ep.way is None and "no room beside it" in ep.reason
 
 
 @pytest.fixture(scope="module")
@@ -170,9 +166,7 @@ def test_closed_loop_three_cylinders(three_cylinders):
         assert np.mean(d < 0.3) > 0.8
     # Every obstacle was passed at its barrier (one may join a running episode), in more than
     # one episode, and the flight took longer.
-    from drake_gnc.replanner import cylinder_distance
-
-    for c in cylinders(plan.mission, plan.field.terrain):
+    for c in plan.obstacles():
         clear = min(cylinder_distance(p, c)[0] for p in log["position"][::5])
         assert clear >= BARRIER - 0.05
     assert len(set(np.unique(log["replanner_obstacle"])) - {-1}) >= 2
@@ -191,7 +185,7 @@ def test_closed_loop_three_cylinders(three_cylinders):
     # leaves corners faster than cruise) has died out, two filter lags after the start, and
     # never above the global trajectory's own peak.
     cfg = plan.mission.replanner
-    avoiding = log["replanner_mode"] == AVOIDING
+    avoiding = log["replanner_mode"] == Mode.AVOIDING
     speed = np.linalg.norm(log["reference_velocity"], axis=1)
     accel = np.linalg.norm(log["reference_acceleration"], axis=1)
     assert accel[avoiding].max() <= cfg.max_accel_m_s2
@@ -255,12 +249,12 @@ def test_blocking_obstacle_raises_flight_error_in_simulate(tmp_path):
 def test_apf_target_is_the_minimum(flat_plan):
     """At the target the field vanishes (the improved repulsion's d^n factor)."""
     cfg = dataclasses.replace(ReplannerConfig(), d_o_m=3.0)
-    c = Cylinder(8.0, 1.25, 0.2, 0.0, 1.5)
+    c = Obstacle(8.0, 1.25, 0.2, 1.5)
     ep = plan_episode(flat_plan.field, c, (5.0, 1.25, 2.0), (1.0, 0.0), 3.5, cfg, BARRIER)
     target = (9.2, 1.25, 2.0)  # inside the obstacle's influence
     v = apf_velocity(target, target, [c], ep, cfg)
     assert np.linalg.norm(v) < 1e-12
-    assert cylinders(load_mission(FLAT / "mission.yaml"), flat_plan.field.terrain) == []
+    assert flat_plan.obstacles() == []
 
 
 def test_chain_segment_is_the_filters_exact_response():
@@ -290,43 +284,99 @@ def test_chain_segment_is_the_filters_exact_response():
     np.testing.assert_allclose(d[:12, : coeffs.shape[1] - 2], coeffs[3:, : coeffs.shape[1] - 2])
 
 
-def test_bezier_control_points_give_the_polynomial():
-    from pydrake.trajectories import BezierCurve
-
-    rng = np.random.default_rng(1)
-    n, L, t0 = 14, 0.02, 3.1
-    coeffs = rng.normal(size=(15, n))
-    curve = BezierCurve(t0, t0 + L, coeffs @ bernstein_matrix(n, L))
-    for tau in np.linspace(0.0, L, 7):
-        np.testing.assert_allclose(
-            curve.value(t0 + tau)[:, 0], coeffs @ tau ** np.arange(n), rtol=1e-12, atol=1e-12
-        )
-
-
 def test_replanning_does_not_depend_on_drakes_cache(tmp_path):
-    """The re-planner hands its correction source new trajectories during the simulation, each
-    changing only what comes after the current tick: the flight (through an episode's start,
-    merge and hand-back) is the same, to the bit, with Drake's caching disabled; and the same
-    diagram simulated again starts from the global trajectory again."""
+    """The re-planner's output is computed from its state and the time: the flight (through an
+    episode's start, merge and hand-back) is the same, to the bit, with Drake's caching
+    disabled; and the same diagram simulated again starts from the global trajectory again."""
     plan = plan_mission(load_mission(scenario(tmp_path, THREE)))
     loop = build_closed_loop(plan)
     logs = [simulate(loop, seed=0, t_final=66.0, caching=c)[0] for c in (True, False)]
     modes = logs[0]["replanner_mode"]
-    assert {AVOIDING, MERGING, RESUMED} <= set(modes.tolist())
+    assert {Mode.AVOIDING, Mode.MERGING, Mode.RESUMED} <= set(modes.tolist())
     for key in ("position", "reference_position", "reference_acceleration", "thrust"):
         np.testing.assert_array_equal(logs[0][key], logs[1][key])
 
 
-def test_status_logged_at_the_planners_rate_reads_as_every_sample(tmp_path, monkeypatch):
-    """The re-planner's status is logged at its own 50 Hz and read out at the controller's
-    samples: the same as a status log taken at every sample (ending between two updates)."""
-    from drake_gnc import diagram
+def _same_flight(a, b):
+    for key in ("position", "quaternion_wxyz", "reference_position", "thrust", "replanner_mode"):
+        np.testing.assert_array_equal(a[key], b[key])
 
+
+def test_one_diagram_runs_two_flights_side_by_side_and_a_clone_continues(tmp_path):
+    """All per-simulation state is in the Context: two flights of one diagram (seeds 0 and 1)
+    advanced alternately, chunk by chunk, are each the same to the bit as the flight simulated
+    alone; a Context cloned during an episode continues as the original does."""
     plan = plan_mission(load_mission(scenario(tmp_path, THREE)))
-    log, _ = simulate(build_closed_loop(plan), seed=0, t_final=36.01)
-    logger = diagram._logger
-    monkeypatch.setattr(diagram, "_logger", lambda b, n, port, _: logger(b, n, port, 0.002))
-    every, _ = simulate(build_closed_loop(plan), seed=0, t_final=36.01)
-    assert {0, 1} <= set(log["replanner_mode"].tolist())  # an episode started
-    for key in ("replanner_mode", "replanner_obstacle", "replanner_time_shift_s"):
-        np.testing.assert_array_equal(log[key], every[key])
+    loop = build_closed_loop(plan)
+    T = 45.0
+    alone = [simulate(loop, seed=s, t_final=T)[0] for s in (0, 1)]
+    assert Mode.AVOIDING in set(alone[0]["replanner_mode"].tolist())
+    flights = [Flight(loop, seed=s) for s in (0, 1)]
+    end = round(T / loop.period)
+    for m in range(0, end + 1, 173):  # chunks that don't fall on the re-planner's updates
+        for f in flights:
+            f.advance(min(m, end))
+    for f in flights:
+        f.advance(end)
+    for f, a in zip(flights, alone, strict=True):
+        _same_flight(collect_log(loop, f.context), a)
+    # Cloned in the middle of the first episode, and both continued.
+    original = Flight(loop, seed=0)
+    start = np.flatnonzero(alone[0]["replanner_mode"] == Mode.AVOIDING)[0]
+    original.advance(start + 300)
+    assert original.planner_state().mode == Mode.AVOIDING
+    clone = original.clone()
+    for f in (original, clone):
+        f.advance(end)
+        _same_flight(collect_log(loop, f.context), alone[0])
+
+
+def test_status_read_at_every_sample_is_the_state_before_that_update(tmp_path):
+    """The re-planner's status is logged at its own 50 Hz and read out at the controller's
+    samples: at each sample, the state the re-planner had just before that instant's update
+    (advancing to a tick stops before its updates)."""
+    plan = plan_mission(load_mission(scenario(tmp_path, THREE)))
+    loop = build_closed_loop(plan)
+    flight = Flight(loop, seed=0)
+    end = round(36.01 / loop.period)
+    modes, shifts = [], []
+    for m in range(end + 1):
+        flight.advance(m)
+        state = flight.planner_state()
+        modes.append(int(state.mode))
+        shifts.append(state.shift_s)
+    log = collect_log(loop, flight.context)
+    assert {0, 1} <= set(modes)  # an episode started
+    np.testing.assert_array_equal(log["replanner_mode"], modes)
+    np.testing.assert_array_equal(log["replanner_time_shift_s"], shifts)
+
+
+def test_step_is_pure_and_needs_no_drake(flat_plan):
+    """The mode machine alone, on numbers: an obstacle sensed ahead starts an episode; the
+    state given to `step` is left as it was; the same state and ranges give the same result;
+    the reference it plays starts where the global one is and stays continuous."""
+    from drake_gnc.replanner import ReplannerSetup, initial_state, reference_at, step
+
+    plan, cfg = flat_plan, ReplannerConfig()
+    ob = Obstacle(8.0, 1.25, 0.2, 1.5)
+    w = plan.waypoints
+    setup = ReplannerSetup.build(
+        [ob], plan.field, plan.trajectory, w.t[w.corner.astype(bool)], 2.0, BARRIER, cfg, 0.02
+    )
+    s0 = initial_state(setup)
+    g = setup.global_reference
+    t = next(t for t in np.arange(0.0, 60.0, 0.02) if math.dist(g.values(t)[:2], (8.0, 1.25)) < 2.0)
+    ranges = [cylinder_distance(g.values(t)[:3], ob)[0]]
+    s1 = step(setup, s0, ranges, t)
+    assert s0 == initial_state(setup)
+    assert s1.mode == Mode.AVOIDING and s1.episode.way == Way.OVER and s1.episodes == 1
+    assert step(setup, s0, ranges, t).chain_end == s1.chain_end
+    np.testing.assert_allclose(reference_at(setup, s1, t), g.values(t), atol=1e-12)
+    s, prev = s1, reference_at(setup, s1, t)
+    for k in range(1, 200):
+        tk = t + 0.02 * k
+        here = reference_at(setup, s, tk)  # the end of the segment playing
+        s = step(setup, s, [cylinder_distance(here[:3], ob)[0]], tk)
+        np.testing.assert_allclose(reference_at(setup, s, tk), here, atol=1e-9)
+        assert np.linalg.norm(here[:3] - prev[:3]) < 0.02 * 1.01 * cfg.max_speed_m_s + 1e-9
+        prev = here

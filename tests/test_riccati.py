@@ -6,13 +6,8 @@ from reference_minsnap import kkt_min_snap, sweep_ode, zoh_min_snap
 
 from drake_gnc.config import load_mission
 from drake_gnc.planning import plan_mission
-from drake_gnc.riccati import (
-    PiecewiseReference,
-    combine,
-    default_weights,
-    make_reference_source,
-    solve_min_snap,
-)
+from drake_gnc.reference import PiecewiseReference, make_reference_source
+from drake_gnc.riccati import default_weights, solve_min_snap
 
 ROOT = __import__("pathlib").Path(__file__).resolve().parents[1]
 DEFAULT_W = (1e4, 1e3, 10.0)
@@ -200,33 +195,11 @@ def test_piecewise_reference_plays_the_trajectory():
     np.testing.assert_allclose([pp.value(t)[:, 0] for t in ts], expect, rtol=1e-9, atol=1e-9)
 
 
-def test_reference_window_keeps_the_bits_and_combine_the_values():
+def test_reference_is_held_beyond_its_ends_as_drake_holds_it():
+    """Before the start and past the end: the end values, held, as Drake's
+    PiecewisePolynomial (and so the reference source) holds them."""
     tr, ref = _reference(5)
     pp = ref.to_drake()
-    rng = np.random.default_rng(3)
-    s = 3.7
-    delayed = ref.shifted(s)
-    for _ in range(6):
-        a, b = np.sort(rng.uniform(0, tr.t_final, 2))
-        win = ref.window(a, b).to_drake()
-        for t in np.linspace(a, b, 17)[:-1]:
-            assert (win.value(t) == pp.value(t)).all()  # what the source played is unchanged
-        assert win.end_time() == b
-        # The delayed reference minus the reference, over a stretch that holds breaks of
-        # both and runs past their ends, against the two evaluated apart.
-        diff = combine(((1.0, delayed), (-1.0, ref)), a, tr.t_final + s + 2.0)
-        assert diff.breaks[0] == a
-        ts = np.linspace(a, tr.t_final + s + 2.0, 29)
-        np.testing.assert_allclose(
-            [diff.values(t) for t in ts],
-            [delayed.values(t) - ref.values(t) for t in ts],
-            rtol=1e-11,
-            atol=1e-9,
-        )
-    ts = np.linspace(0.0, tr.t_final, 11)
-    np.testing.assert_allclose([delayed.values(t + s) for t in ts], [ref.values(t) for t in ts])
-    # Past the end: the final values, held (as Drake's PiecewisePolynomial holds them).
-    np.testing.assert_allclose(
-        ref.values(tr.t_final + 2.5), pp.value(tr.t_final + 9)[:, 0], atol=1e-12
-    )
-    np.testing.assert_array_equal(ref.local(tr.t_final + 1.0)[:, 1:], 0.0)
+    for t, held in ((tr.t_final + 2.5, tr.t_final + 9.0), (-1.0, -3.0)):
+        np.testing.assert_allclose(ref.values(t), pp.value(held)[:, 0], atol=1e-12)
+    np.testing.assert_array_equal(ref.values(tr.t_final + 1.0), ref.values(tr.t_final + 7.0))

@@ -18,7 +18,7 @@ from hypothesis import strategies as st
 from processes import start_fly
 
 from drake_gnc import cli
-from drake_gnc.config import load_mission
+from drake_gnc.config import Obstacle, load_mission
 from drake_gnc.controller import (
     allocate,
     bearing,
@@ -31,7 +31,6 @@ from drake_gnc.errors import FlightError
 from drake_gnc.flight import fly
 from drake_gnc.metrics import corridor_excursion_m, surroundings
 from drake_gnc.planning import plan_mission
-from drake_gnc.replanner import Cylinder
 from drake_gnc.stability import hover_trajectory
 from drake_gnc.terrain import OccupancyGrid
 from drake_gnc.verdict import FlightChecks, Surroundings
@@ -182,7 +181,7 @@ def test_surroundings_against_brute_force():
 
     field = Field()
     field.grid, field.terrain = grid, Plane()
-    c = Cylinder(0.5, 3.0, 0.3, 0.0, 1.0)
+    c = Obstacle(0.5, 3.0, 0.3, 1.0)
     sur = Surroundings(field, [c], 0.435)
     i, j = np.nonzero(~free)
     edge = np.linspace(-0.05, 0.05, 21)
@@ -235,7 +234,7 @@ def test_flight_into_an_obstacle_ends_as_a_collision(flat_plan):
     """An obstacle on the path that no re-planner sees (the checks know it; the diagram,
     built from the plan without obstacles, does not)."""
     w = flat_plan.waypoints.position
-    obstacle = Cylinder(w[0, 0] + 3.0, w[0, 1], 0.2, 0.0, 3.0)
+    obstacle = Obstacle(w[0, 0] + 3.0, w[0, 1], 0.2, 3.0)
     sur = Surroundings(flat_plan.field, [obstacle], flat_plan.mission.vehicle.radius_m)
     loop = build_closed_loop(flat_plan)
     checks = FlightChecks.for_flight(flat_plan, loop.mixer, sur)

@@ -1,0 +1,77 @@
+"""The reference the controller tracks, as one 15-row polynomial per interval (position to
+snap), and the Drake source that plays it.
+
+The Riccati generator (`riccati.MinSnapTrajectory`) gives the global trajectory; here it is
+re-expanded per interval in local time, which is what Drake's `PiecewisePolynomial` plays and
+what the re-planner evaluates (`PiecewiseReference.values`).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from pydrake.polynomial import Polynomial
+from pydrake.systems.primitives import TrajectorySource
+from pydrake.trajectories import PiecewisePolynomial
+
+from drake_gnc.riccati import MinSnapTrajectory
+from drake_gnc.signals import REFERENCE
+
+
+@dataclass(frozen=True)
+class PiecewiseReference:
+    """The reference the controller tracks, 15 rows (position, velocity, acceleration, jerk,
+    snap; m, s, map frame), as one polynomial per interval in local time:
+    coeffs[k, r, m] is the coefficient of (t - breaks[k])^m in row r."""
+
+    breaks: np.ndarray  # (K + 1,) s, increasing
+    coeffs: np.ndarray  # (K, 15, n)
+
+    @classmethod
+    def from_trajectory(cls, traj: MinSnapTrajectory):
+        c = traj.taylor_coefficients()  # (K, n, 3), position
+        K, n, _ = c.shape
+        out = np.zeros((K, REFERENCE.size, n))
+        for d in range(5):
+            for m in range(n - d):
+                f = math.factorial(m + d) / math.factorial(m)
+                out[:, 3 * d : 3 * d + 3, m] = c[:, m + d, :] * f
+        return cls(np.asarray(traj.knots, float).copy(), out)
+
+    def values(self, t):
+        """The 15 values at t (signals.REFERENCE), held beyond the ends (as Drake's
+        PiecewisePolynomial does)."""
+        t = min(max(float(t), float(self.breaks[0])), float(self.breaks[-1]))
+        k = int(np.searchsorted(self.breaks, t, side="right")) - 1
+        k = min(max(k, 0), len(self.coeffs) - 1)
+        return self.coeffs[k] @ (t - float(self.breaks[k])) ** np.arange(self.coeffs.shape[2])
+
+    def to_drake(self):
+        """As Drake's PiecewisePolynomial (15x1); each row without its zero top terms."""
+        n = self.coeffs.shape[2]
+        # Each row's length up to its last nonzero coefficient (at least one).
+        lengths = np.maximum(n - np.argmax(self.coeffs[:, :, ::-1] != 0.0, axis=2), 1)
+        lengths[~np.any(self.coeffs != 0.0, axis=2)] = 1
+        polys = [
+            np.array([[Polynomial(c[r, :m])] for r, m in enumerate(ms)], dtype=object)
+            for c, ms in zip(self.coeffs, lengths.tolist(), strict=True)
+        ]
+        return PiecewisePolynomial(polys, list(map(float, self.breaks)))
+
+
+def make_reference_source(reference):
+    """Drake's C++ TrajectorySource over the exact polynomials of `reference` (a
+    PiecewiseReference, or a MinSnapTrajectory to take one from).
+
+    Output port `y0` (signals.REFERENCE): reference position (m), velocity (m/s),
+    acceleration (m/s^2), jerk (m/s^3) and snap (m/s^4), map frame, at the context's time;
+    held at its last values past the last way-point (the flight ends there). One 15-row
+    polynomial per interval: cheaper to evaluate than a trajectory and its four derivative
+    trajectories."""
+    if isinstance(reference, MinSnapTrajectory):
+        reference = PiecewiseReference.from_trajectory(reference)
+    src = TrajectorySource(reference.to_drake())
+    src.set_name("reference")
+    return src
