@@ -117,31 +117,42 @@ def bench_flight():
     mission = ROOT / "maps" / "flat_rectangle" / "mission.yaml"
     plan = plan_mission(load_mission(mission))
     T = plan.trajectory.t_final
-    print(f"\nClosed-loop flight, flat_rectangle, {T:.0f} s simulated, RK2 at 2 ms (best of 2)")
-    print(f"{'system':>44} {'wall s':>8} {'RTF':>8}")
-    for use_filter in (True, False):
-        loop = build_closed_loop(plan, use_filter=use_filter)
-        wall = min(simulate(loop, seed=0)[1] for _ in range(2))
-        name = "drake_gnc, Mahony filter (default)" if use_filter else "drake_gnc, raw vectors"
-        print(f"{name:>44} {wall:>8.2f} {T / wall:>8.1f}", flush=True)
     b = DiagramBuilder()
     quad = b.AddSystem(QuadrotorPlant())
     lqr = b.AddSystem(StabilizingLQRController(quad, [0.0, 0.0, 1.0]))
     b.Connect(quad.get_output_port(0), lqr.get_input_port(0))
     b.Connect(lqr.get_output_port(0), quad.get_input_port(0))
     d = b.Build()
-    best = np.inf
-    for _ in range(3):
+
+    def reference():
         sim = Simulator(d)
         ResetIntegratorFromFlags(sim, "runge_kutta2", 0.002)
         sim.get_mutable_integrator().set_fixed_step_mode(True)
-        ctx = sim.get_mutable_context()
-        ctx.SetContinuousState(np.r_[0.5, -0.5, 1.5, np.zeros(9)])
+        sim.get_mutable_context().SetContinuousState(np.r_[0.5, -0.5, 1.5, np.zeros(9)])
         sim.Initialize()
         t0 = time.perf_counter()
         sim.AdvanceTo(T)
-        best = min(best, time.perf_counter() - t0)
-    print(f"{'Drake C++ QuadrotorPlant + StabilizingLQR':>44} {best:>8.2f} {T / best:>8.1f}")
+        return time.perf_counter() - t0
+
+    loops = {f: build_closed_loop(plan, use_filter=f) for f in (True, False)}
+    for lp in loops.values():
+        simulate(lp, seed=0, t_final=0.1)  # numba's compiled code loaded
+    best = {"ref": np.inf, True: np.inf, False: np.inf}
+    for _ in range(3):  # interleaved: this machine's speed drifts
+        for f, lp in loops.items():
+            best[f] = min(best[f], simulate(lp, seed=0)[1])
+        best["ref"] = min(best["ref"], reference())
+    print(f"\nClosed-loop flight, flat_rectangle, {T:.0f} s simulated, RK2 at 2 ms (best of 3,")
+    print("interleaved)")
+    print(f"{'system':>44} {'wall s':>8} {'RTF':>8} {'x C++':>7}")
+    for key, name in (
+        (True, "drake_gnc, Mahony filter (default)"),
+        (False, "drake_gnc, raw vectors"),
+        ("ref", "Drake C++ QuadrotorPlant + StabilizingLQR"),
+    ):
+        w = best[key]
+        print(f"{name:>44} {w:>8.2f} {T / w:>8.1f} {w / best['ref']:>7.1f}", flush=True)
+    bench_tick_budget(plan)
     with tempfile.TemporaryDirectory() as tmp:
         res = fly(mission, Path(tmp) / "out")
         m = res.metrics
@@ -149,6 +160,66 @@ def bench_flight():
             f"fly: RTF {m['realtime_factor']:.1f}, replay.html {res.replay_bytes / 1e6:.2f} MB, "
             f"report + replay + diagram built in {res.report_time_s:.2f} s"
         )
+
+
+def bench_tick_budget(plan, T=30.0):
+    """Where a control tick's time goes in the default flight: the Python of the controller's
+    and the IMU's events (timed around their callbacks, in a fresh diagram), the compiled
+    controller math alone (on the inputs of the flight's last tick), and the rest: Drake's C++
+    (two RK2 stages of the plant, the events, the caches, the logger)."""
+    from drake_gnc import controller, sensors
+    from drake_gnc.diagram import Flight, build_closed_loop
+
+    spent = {"controller": 0.0, "imu": 0.0}
+    originals = (controller.GeometricController._update, sensors.Imu._sample)
+
+    def timed(key, f):
+        def wrapper(self, context, state):
+            t0 = time.perf_counter()
+            f(self, context, state)
+            spent[key] += time.perf_counter() - t0
+
+        return wrapper
+
+    controller.GeometricController._update = timed("controller", originals[0])
+    sensors.Imu._sample = timed("imu", originals[1])
+    try:
+        loop = build_closed_loop(plan)
+        Flight(loop).run(0.1)
+        spent.update(controller=0.0, imu=0.0)
+        flight = Flight(loop)
+        wall = flight.run(T)[1]
+    finally:
+        controller.GeometricController._update, sensors.Imu._sample = originals
+    ticks = T / loop.period
+    law = loop.controller
+    ctx = law.GetMyContextFromRoot(flight.context)
+    args = (
+        law._gains,
+        ctx.get_discrete_state(0).get_value().copy(),
+        law.GetInputPort("imu").Eval(ctx),
+        law.GetInputPort("position_velocity").Eval(ctx),
+        law.GetInputPort("reference").Eval(ctx),
+        T,
+        loop.period,
+    )
+    n = 20000
+    t0 = time.perf_counter()
+    for _ in range(n):
+        controller.controller_tick(*args)
+    math_us = (time.perf_counter() - t0) / n * 1e6
+    us = {k: v / ticks * 1e6 for k, v in spent.items()}
+    total = wall / ticks * 1e6
+    print(f"\nOne control tick of the default flight ({T:.0f} s, {total:.1f} us a tick)")
+    print(f"{'part':>52} {'us':>6}")
+    rows = (
+        ("controller: compiled math and its dispatch", math_us),
+        ("controller: Python (ports, state, call)", us["controller"] - math_us),
+        ("IMU: Python and compiled math", us["imu"]),
+        ("Drake C++: plant (2 RK2 stages), events, logging", total - us["controller"] - us["imu"]),
+    )
+    for name, v in rows:
+        print(f"{name:>52} {v:>6.1f}")
 
 
 def bench_attitude_sweep(n=50):
@@ -205,53 +276,59 @@ def bench_replanner():
         )
         plan = plan_mission(load_mission(d / "mission.yaml"))
     updates = []  # (mode before, mode after, seconds)
+    step = rp.step
 
-    class TimedPlanner(rp._make_planner()):
-        def _update(self, context, state):
-            before = int(context.get_discrete_state(self._status).GetAtIndex(0))
-            t0 = time.perf_counter()
-            super()._update(context, state)
-            dt = time.perf_counter() - t0
-            updates.append((before, int(state.get_vector(self._status).GetAtIndex(0)), dt))
+    def timed_step(setup, state, ranges, t):
+        t0 = time.perf_counter()
+        new = step(setup, state, ranges, t)
+        updates.append((state.mode, new.mode, time.perf_counter() - t0))
+        return new
 
-    make_planner = rp._make_planner
-    rp._make_planner = lambda: TimedPlanner
-    try:
-        loop = build_closed_loop(plan)
-    finally:
-        rp._make_planner = make_planner
+    loop = build_closed_loop(plan)
     bare_plan = plan_mission(load_mission(mission))
     bare = build_closed_loop(bare_plan)
     print("\nRe-planner, flat_rectangle with three cylinders (best of 2, runs alternated)")
     print(f"{'flight':>28} {'simulated s':>12} {'wall s':>8} {'RTF':>6}")
     best = {}
-    for _ in range(2):
+    for _ in range(3):
         for name, lp, p in (
             ("no obstacles", bare, bare_plan),
             ("three cylinders", loop, plan),
         ):
             updates.clear()
             checks = FlightChecks.for_flight(p, lp.mixer, surroundings(p))
-            log, wall = simulate(lp, seed=0, checks=checks)
-            if wall < best.get(name, (np.inf,))[0]:
-                best[name] = (wall, log["t"][-1], list(updates))
-    for name, (wall, T, _) in best.items():
-        print(f"{name:>28} {T:>12.1f} {wall:>8.2f} {T / wall:>6.1f}")
+            rp.step = timed_step
+            try:
+                log, wall = simulate(lp, seed=0, checks=checks)
+            finally:
+                rp.step = step
+            if wall / log["t"][-1] < best.get(name, (np.inf,))[0]:
+                best[name] = (wall / log["t"][-1], log["t"][-1], list(updates))
+    for name, (per_s, T, _) in best.items():
+        print(f"{name:>28} {T:>12.1f} {per_s * T:>8.2f} {1 / per_s:>6.1f}")
+    ratio = best["no obstacles"][0] / best["three cylinders"][0]
+    print(f"{'three cylinders / none':>28} {'':>12} {'':>8} {ratio:>6.2f}")
     ups = best["three cylinders"][2]
+    M = rp.Mode
     kinds = {
-        "watching (idle, resumed)": lambda b, a: b in (rp.IDLE, rp.RESUMED) and a == b,
-        "episode start": lambda b, a: b != rp.AVOIDING and a == rp.AVOIDING,
-        "avoiding": lambda b, a: b == a == rp.AVOIDING,
-        "merging": lambda b, a: b == rp.MERGING and a == rp.MERGING,
-        "merge starts": lambda b, a: b == rp.AVOIDING and a == rp.MERGING,
-        "hand-back": lambda b, a: b == rp.MERGING and a == rp.RESUMED,
+        "watching (idle, resumed)": lambda b, a: b in (M.IDLE, M.RESUMED) and a == b,
+        "episode start": lambda b, a: b != M.AVOIDING and a == M.AVOIDING,
+        "avoiding": lambda b, a: b == a == M.AVOIDING,
+        "merging": lambda b, a: b == M.MERGING and a == M.MERGING,
+        "merge starts": lambda b, a: b == M.AVOIDING and a == M.MERGING,
+        "hand-back": lambda b, a: b == M.MERGING and a == M.RESUMED,
     }
-    print(f"{'update':>28} {'count':>6} {'median us':>10} {'99 % us':>8} {'max us':>8}")
+    print(f"{'update (step)':>28} {'count':>6} {'median us':>10} {'99 % us':>8} {'max us':>8}")
     for name, match in kinds.items():
         us = np.array([dt for b, a, dt in ups if match(b, a)]) * 1e6
         if len(us):
             q50, q99 = np.percentile(us, [50, 99])
             print(f"{name:>28} {len(us):>6} {q50:>10.1f} {q99:>8.1f} {us.max():>8.1f}")
+    us = np.array([dt for _, _, dt in ups]) * 1e6
+    print(
+        f"{'all':>28} {len(us):>6} {np.median(us):>10.1f} {np.percentile(us, 99):>8.1f} "
+        f"{us.max():>8.1f}"
+    )
 
 
 if __name__ == "__main__":

@@ -25,7 +25,8 @@ def _f(default, yaml_key=None, lo=None, hi=None, lo_open=False, doc=""):
 @dataclass(frozen=True)
 class TrajectoryConfig:
     """Weights of the Riccati generator (Sec. 2.3.2): S = diag(s_b, s_v, s_a) per axis, Q = q I,
-    R = r I. Q = 0 makes the optimum exactly piecewise degree-7 polynomial (ERRATA 5)."""
+    R = r I. Q = 0 makes the optimum exactly piecewise degree-7 polynomial (docs/trajectory.md
+    [polynomial])."""
 
     s_position: float = _f(1.0e4, lo=0.0, lo_open=True)
     s_velocity: float = _f(1.0e3, lo=0.0, lo_open=True)
@@ -68,7 +69,7 @@ class SensorConfig:
 
 @dataclass(frozen=True)
 class ControllerConfig:
-    """Gains of the vector-measurement geometric controller (Eqs. 21-31, ERRATA 13-20)."""
+    """Gains of the vector-measurement geometric controller (Eqs. 21-31, docs/controller.md)."""
 
     k_x: float = _f(70.0, lo=0.0, lo_open=True, doc="position gain, N/m")
     k_v: float = _f(31.0, lo=0.0, lo_open=True, doc="velocity gain, N s/m")
@@ -77,13 +78,13 @@ class ControllerConfig:
     # (rho_2 |r_2 x e_3|^2, about 38 1/s^2), so a yaw rate gain as high as roll's would make
     # yaw overdamped with a 1 s pole; 12 1/s damps it critically.
     k_omega: tuple = field(
-        default=(40.0, 40.0, 12.0), metadata={"doc": "angular-rate gains (ERRATA 16), 1/s"}
+        default=(40.0, 40.0, 12.0), metadata={"doc": "angular-rate gains [rate-gain], 1/s"}
     )
     max_position_feedback_n: float = _f(
-        20.0, "max_position_feedback", lo=0.0, lo_open=True, doc="saturation (ERRATA 20)"
+        20.0, "max_position_feedback", lo=0.0, lo_open=True, doc="saturation [saturation]"
     )
     max_closing_speed_m_s: float = _f(
-        2.0, "max_closing_speed", lo=0.0, lo_open=True, doc="nested saturation (ERRATA 20), m/s"
+        2.0, "max_closing_speed", lo=0.0, lo_open=True, doc="nested saturation [saturation], m/s"
     )
     attitude_filter: str = field(default="mahony", metadata={"choices": ("none", "mahony")})
     filter_k_p: float = _f(2.0, lo=0.0, lo_open=True, doc="Mahony vector gain, 1/s")
@@ -99,7 +100,7 @@ class ControllerConfig:
 
 @dataclass(frozen=True)
 class ReplannerConfig:
-    """Improved APF (Eqs. 14-19, ERRATA 8-12)."""
+    """Improved APF (Eqs. 14-19, docs/replanner.md)."""
 
     d_det_m: float = _f(2.1, "d_det", lo=0.0, lo_open=True)
     d_o_m: float = _f(2.1, "d_o", lo=0.0, lo_open=True)

@@ -102,7 +102,7 @@ def cylinder_distance(p, c: Obstacle, infinite=False):
 
 
 def _improved_repulsion(rho, grad, p, target, d_o, k_rep, n):
-    """Eqs. 18-19 (ERRATA 9-10): F_rep1 along grad (away from the obstacle), F_rep2 toward
+    """Eqs. 18-19 ([k-rep], [directions]): F_rep1 along grad (away from the obstacle), F_rep2 toward
     the target; zero beyond d_o. rho must be > 0.
 
     The distance correction rho_g^n uses rho_g capped at d_o: near the target it vanishes as
@@ -130,7 +130,7 @@ def _wall_repulsion(rho, normal, d_w, k_rep):
 
 def apf_velocity(p, target, obstacles, episode: Episode, cfg):
     """The carrot's velocity: the improved APF force (Eqs. 14-19), its repulsion tilted toward
-    the escape axis (ERRATA 11), the corridor's sides repelling, capped at max_speed.
+    the escape axis [escape], the corridor's sides repelling, capped at max_speed.
 
     Distances are measured to a barrier `episode.barrier` outside each obstacle's surface
     (the airframe's radius, the safety radius and the re-planner's clearance), so the field
@@ -415,12 +415,12 @@ def _watch(setup, s, ranges, t):
     n, d_det = len(setup.obstacles), setup.cfg.d_det_m
     armed = list(s.armed) if s.mode == Mode.AVOIDING else [True] * n
     hits = [i for i in range(n) if armed[i] and ranges[i] <= d_det]
-    if hits:  # one behind a vine row, in the next corridor, is no threat
-        now = reference_at(setup, s, t)
-        hits = [i for i in hits if _in_sight(setup, now[0:2], i)]
     if hits and s.mode not in (Mode.AVOIDING, Mode.BLOCKED):
         ahead = _path_ahead(setup, t - s.shift_s, 2.0 * d_det)
         hits = [i for i in hits if _threatens(setup, i, ahead)]
+    if hits:  # one behind a vine row, in the next corridor, is no threat
+        now = reference_at(setup, s, t)
+        hits = [i for i in hits if _in_sight(setup, now[0:2], i)]
     if s.mode == Mode.AVOIDING:  # a second obstacle joins the running episode
         joined = [*s.in_corridor, *(i for i in hits if i not in s.in_corridor)]
         for i in hits:
@@ -536,9 +536,13 @@ def _path_ahead(setup, t_global, length):
 
 
 def _threatens(setup, i, path):
-    """Whether the path passes within the barrier of obstacle i."""
+    """Whether the path (K, 3) passes within the barrier of obstacle i (`cylinder_distance`
+    of every sample at once)."""
     c = setup.obstacles[i]
-    return min(cylinder_distance(q, c)[0] for q in path) < setup.barrier
+    radial = np.hypot(path[:, 0] - c.x, path[:, 1] - c.y) - c.radius
+    above = path[:, 2] - c.top
+    d = np.where(above <= 0.0, radial, np.where(radial <= 0.0, above, np.hypot(radial, above)))
+    return float(d.min()) < setup.barrier
 
 
 def _in_sight(setup, xy, i):

@@ -1,23 +1,24 @@
-"""Riccati (LQR) minimum-snap trajectory generator (paper Sec. 2.3.2, ERRATA 1-6).
+"""Riccati (LQR) minimum-snap trajectory generator (paper Sec. 2.3.2; our reasons
+where the paper is misprinted or silent are in docs/trajectory.md, cited as [name]).
 
 State x = [b, b', b'', b'''] (12), input u = snap (3), output y = C x = [b, b', b''] (9):
-x' = A x + B u (Eq. 5). Minimise (ERRATA 1)
+x' = A x + B u (Eq. 5). Minimise [cost]
 
     J = 1/2 sum_i (C x(t_i) - y_i)^T S (C x(t_i) - y_i) + 1/2 int (x^T Q x + u^T R u) dt,
 
-x(t_0) = x_0. With lambda = P x + eta (Eqs. 8-13, with ERRATA 2-3):
+x(t_0) = x_0. With lambda = P x + eta (Eqs. 8-13, with [eq10] and [eq13]):
     P' = -P A - A^T P - Q + P G P,  G = B R^-1 B^T          (Eq. 8)
     eta' = (-A^T + P G) eta                                 (Eq. 9)
-    x' = (A - G P) x - G eta                                (Eq. 10, ERRATA 2)
+    x' = (A - G P) x - G eta                                (Eq. 10 [eq10])
     u = -R^-1 B^T (P x + eta)                               (Eq. 11)
     P(t_i^-) = P(t_i^+) + C^T S C                           (Eq. 12)
-    eta(t_i^-) = eta(t_i^+) - C^T S y_i                     (Eq. 13, ERRATA 3)
+    eta(t_i^-) = eta(t_i^+) - C^T S y_i                     (Eq. 13 [eq13])
     P(t_N) = C^T S C,  eta(t_N) = -C^T S y_N.
 
 Every interval is solved exactly through the Hamiltonian flow z = [x; lambda],
 z' = H z, H = [[A, -G], [-Q, -A^T]]: the transition expm(H tau) is computed once per
-distinct interval length (with Q = 0, H is nilpotent, H^8 = 0, ERRATA 6, so it is a
-polynomial of degree 7 and the optimum is piecewise degree-7 polynomial, ERRATA 5).
+distinct interval length (with Q = 0, H is nilpotent, H^8 = 0 [nilpotent], so it is a
+polynomial of degree 7 and the optimum is piecewise degree-7 polynomial [polynomial]).
 The backward sweep maps (P, eta) through that transition; the forward pass re-anchors
 lambda = P x + eta at every way-point. The work is linear in the number of way-points.
 """
@@ -90,7 +91,7 @@ class MinSnapTrajectory:
     eta_plus: np.ndarray  # (K, 12) eta(t_k^+)
     H: np.ndarray  # (24, 24) Hamiltonian matrix
     Rinv_Bt: np.ndarray  # (3, 12)
-    cost: float  # J of ERRATA 1
+    cost: float  # J of [cost]
     residuals: np.ndarray  # (N, 9) C x(t_i) - y_i
     t_wp: np.ndarray
     x_end: np.ndarray  # x(t_N)
@@ -152,7 +153,7 @@ class MinSnapTrajectory:
 
 
 def solve_min_snap(t_wp, Y, x0, S, Q, R, t0=None) -> MinSnapTrajectory:
-    """Minimise J (ERRATA 1) exactly; `t0` defaults to the first way-point's time."""
+    """Minimise J ([cost]) exactly; `t0` defaults to the first way-point's time."""
     t_wp, Y, x0 = _check_inputs(t_wp, Y, x0, S, Q, R)
     S, Q, R = (np.asarray(M, float) for M in (S, Q, R))
     t0 = float(t_wp[0]) if t0 is None else float(t0)

@@ -1,4 +1,5 @@
-"""Theorem 1 (paper Sec. 2.4.3, ERRATA 20) checked by simulation: recovery from large initial
+"""Theorem 1 (paper Sec. 2.4.3; docs/controller.md
+[saturation]) checked by simulation: recovery from large initial
 attitude errors about random axes, for the attitude loop alone and for the full loop at hover.
 
 Both run the real closed-loop Drake diagram at hover. "Attitude loop alone" is the same

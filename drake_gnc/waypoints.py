@@ -1,4 +1,5 @@
-"""Timed 3D way-points from the coverage path (paper Sec. 2.2 end, Sec. 2.3.1, ERRATA 7).
+"""Timed 3D way-points from the coverage path (paper Sec. 2.2 end, Sec. 2.3.1; docs/trajectory.md
+[corners]).
 
 Corners at every piece end; each piece split evenly into k = ceil(L / (v T)) intervals so that
 consecutive way-points are T = `waypoint_interval` apart; z = ground + altitude AGL; velocity 0

@@ -1,4 +1,5 @@
-"""Omega_d and Omega_d' (Eq. 31, ERRATA 18) against central differences of R_d(t)."""
+"""Omega_d and Omega_d' (Eq. 31, docs/controller.md [omega-d]) against central differences
+of R_d(t)."""
 
 import numpy as np
 

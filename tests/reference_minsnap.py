@@ -1,6 +1,7 @@
 """Independent references for the min-snap optimum; they share no code with drake_gnc.riccati.
 
-- `kkt_min_snap`: with Q = 0 the optimum is a degree-7 polynomial per interval (ERRATA 5);
+- `kkt_min_snap`: with Q = 0 the optimum is a degree-7 polynomial per interval
+  (docs/trajectory.md [polynomial]);
   minimise J directly over those polynomials with b..b''' continuous (a KKT system).
 - `zoh_min_snap`: any Q; snap piecewise constant on a fine grid, J as an exact quadratic in
   those values (discretised by the exact ZOH transition), solved by least squares.

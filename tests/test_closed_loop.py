@@ -63,8 +63,8 @@ def test_controller_inputs_carry_no_attitude(plan):
 
 
 def test_desired_rates_match_finite_differences(plan):
-    """Omega_d and Omega_d' (ERRATA 18) against central differences of R_d(t) on the plan's
-    reference, with the vehicle on it (zero feedback)."""
+    """Omega_d and Omega_d' (docs/controller.md [omega-d]) against central differences of
+    R_d(t) on the plan's reference, with the vehicle on it (zero feedback)."""
     m = plan.mission
     g = make_gains(m.vehicle, m.controller, m.sensors, plan.pointing_target(), 0.0)
     tr = plan.trajectory

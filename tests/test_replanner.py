@@ -380,3 +380,21 @@ def test_step_is_pure_and_needs_no_drake(flat_plan):
         np.testing.assert_allclose(reference_at(setup, s, tk), here, atol=1e-9)
         assert np.linalg.norm(here[:3] - prev[:3]) < 0.02 * 1.01 * cfg.max_speed_m_s + 1e-9
         prev = here
+
+
+def test_threat_test_is_the_distance_of_every_sample(flat_plan):
+    """The vectorised threat test against `cylinder_distance` sample by sample."""
+    from drake_gnc.replanner import ReplannerSetup, _threatens
+
+    w = flat_plan.waypoints
+    obs = [Obstacle(8.0, 1.25, 0.2, 1.5), Obstacle(12.0, 4.1, 0.15, 3.7, base=0.3)]
+    setup = ReplannerSetup.build(
+        obs, flat_plan.field, flat_plan.trajectory, w.t[w.corner.astype(bool)], 2.0, BARRIER,
+        ReplannerConfig(), 0.02,
+    )  # fmt: skip
+    rng = np.random.default_rng(7)
+    for _ in range(200):
+        path = rng.uniform([6, 0, 0], [14, 6, 5], (rng.integers(1, 9), 3))
+        for i, c in enumerate(obs):
+            brute = min(cylinder_distance(q, c)[0] for q in path) < BARRIER
+            assert _threatens(setup, i, path) == brute

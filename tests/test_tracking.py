@@ -62,7 +62,8 @@ def test_full_flight_meets_the_papers_bar(plans, scenario, use_filter):
 @pytest.mark.parametrize("attitude_only", [True, False], ids=["attitude_loop", "full_loop"])
 @pytest.mark.parametrize("use_filter", [False, True], ids=["raw", "filtered"])
 def test_recovers_from_170_degrees(plans, attitude_only, use_filter):
-    """Theorem 1 / ERRATA 20 on a few random axes (all 50 run in `make bench`)."""
+    """Theorem 1 with the saturated feedback (docs/controller.md [saturation]) on a few
+    random axes (all 50 run in `make bench`)."""
     cases = attitude_sweep(
         plans["flat_rectangle"], random_axes(3, seed=7), 170.0, attitude_only, use_filter
     )
@@ -96,7 +97,7 @@ def _flat_overpass(plans, dt):
 
 
 def test_flight_over_the_pointing_target_stays_smooth(plans):
-    """Flat field: the corridor y = 3.75 runs straight over S_p (ERRATA 14). Along the
+    """Flat field: the corridor y = 3.75 runs straight over S_p (docs/pointing.md). Along the
     reference, with the heading the controller commands, b2d must turn continuously: no step
     of more than a smooth rate allows, and Omega_d' stays bounded, so the yaw torque it asks
     stays within 1 N m."""
