@@ -513,6 +513,15 @@ class GeometricController(LeafSystem):
         self.DeclarePeriodicDiscreteUpdateEvent(period_s, 0.0, self._update)
         # State output ports are evaluated in C++: no Python on the plant's hot path.
         self.DeclareStateOutputPort("state", self._x)
+        # Compiled (or loaded from numba's cache) now, not inside the first timed ticks, for
+        # the state as the ticks pass it: the Context's, read-only, and the first tick's copy.
+        imu = np.zeros(IMU.size)
+        imu[IMU.v1], imu[IMU.v2] = gains.r1, gains.r2
+        attitude_from_vectors(self._gains, imu[IMU.v1], imu[IMU.v2])
+        for writeable in (True, False):
+            x0.flags.writeable = writeable
+            controller_tick(self._gains, x0, imu, np.zeros(6), np.zeros(REFERENCE.size), 0.0,
+                            period_s)  # fmt: skip
 
     def _update(self, context, state):
         x = context.get_discrete_state(self._x).get_value()

@@ -69,6 +69,8 @@ class Imu(LeafSystem):
         self.DeclareInitializationDiscreteUpdateEvent(self._sample)
         self.DeclarePeriodicDiscreteUpdateEvent(self.period_s, 0.0, self._sample)
         self.DeclareStateOutputPort("measurement", self._xd)
+        # Compiled (or loaded from numba's cache) now, not inside the first timed tick.
+        imu_measurement(np.eye(1, PLANT_STATE.size)[0], self._r1, self._r2, 0.0, 0.0, x0)
 
     def _sample(self, context, discrete_state):
         discrete_state.get_mutable_vector(self._xd).SetFromVector(
