@@ -32,6 +32,7 @@ from pydrake.math import RotationMatrix
 from pydrake.systems.framework import LeafSystem
 from pydrake.systems.primitives import Demultiplexer
 
+from drake_gnc.interrupts import deferred_sigint
 from drake_gnc.plant import allocation_matrix
 from drake_gnc.sensors import rotate_to_body
 from drake_gnc.signals import (
@@ -517,11 +518,12 @@ class GeometricController(LeafSystem):
         # the state as the ticks pass it: the Context's, read-only, and the first tick's copy.
         imu = np.zeros(IMU.size)
         imu[IMU.v1], imu[IMU.v2] = gains.r1, gains.r2
-        attitude_from_vectors(self._gains, imu[IMU.v1], imu[IMU.v2])
-        for writeable in (True, False):
-            x0.flags.writeable = writeable
-            controller_tick(self._gains, x0, imu, np.zeros(6), np.zeros(REFERENCE.size), 0.0,
-                            period_s)  # fmt: skip
+        with deferred_sigint():  # Ctrl-C inside numba's compiler would break the compile
+            attitude_from_vectors(self._gains, imu[IMU.v1], imu[IMU.v2])
+            for writeable in (True, False):
+                x0.flags.writeable = writeable
+                controller_tick(self._gains, x0, imu, np.zeros(6), np.zeros(REFERENCE.size),
+                                0.0, period_s)  # fmt: skip
 
     def _update(self, context, state):
         x = context.get_discrete_state(self._x).get_value()

@@ -1,5 +1,7 @@
 """Ctrl-C while Drake simulates or loads: caught between simulation chunks, or after the
-import, never inside a system's callback or an extension module's initialisation.
+import or numba's compile, never inside a system's callback, an extension module's
+initialisation or the compiler (there, a KeyboardInterrupt in an LLVM callback is ignored and
+leaves the compile broken).
 
 Python runs a signal handler at the next bytecode it executes; during `Simulator.AdvanceTo`
 that is inside one of our systems' callbacks, called from C++, where a KeyboardInterrupt

@@ -14,6 +14,7 @@ import numba
 import numpy as np
 from pydrake.systems.framework import LeafSystem
 
+from drake_gnc.interrupts import deferred_sigint
 from drake_gnc.signals import IMU, PLANT_STATE
 
 njit = functools.partial(numba.njit, cache=True)
@@ -70,7 +71,8 @@ class Imu(LeafSystem):
         self.DeclarePeriodicDiscreteUpdateEvent(self.period_s, 0.0, self._sample)
         self.DeclareStateOutputPort("measurement", self._xd)
         # Compiled (or loaded from numba's cache) now, not inside the first timed tick.
-        imu_measurement(np.eye(1, PLANT_STATE.size)[0], self._r1, self._r2, 0.0, 0.0, x0)
+        with deferred_sigint():  # Ctrl-C inside numba's compiler would break the compile
+            imu_measurement(np.eye(1, PLANT_STATE.size)[0], self._r1, self._r2, 0.0, 0.0, x0)
 
     def _sample(self, context, discrete_state):
         discrete_state.get_mutable_vector(self._xd).SetFromVector(

@@ -5,12 +5,13 @@ import subprocess
 import sys
 
 
-def start_fly(mission, out):
-    """Start `python -m drake_gnc fly MISSION --out OUT`, its stderr unbuffered and piped."""
+def start_fly(mission, out, **env):
+    """Start `python -m drake_gnc fly MISSION --out OUT`, its stderr unbuffered and piped, with
+    `env` added to its environment."""
     return subprocess.Popen(
         [sys.executable, "-m", "drake_gnc", "fly", str(mission), "--out", str(out)],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
-        env=dict(os.environ, PYTHONUNBUFFERED="1"),
+        env=dict(os.environ, PYTHONUNBUFFERED="1", **env),
     )

@@ -440,3 +440,17 @@ def test_sigint_at_random_moments_is_always_clean(tmp_path):
         assert not out.exists()
         assert not [p for p in tmp_path.iterdir() if p.name.startswith(f".run{k}")]
     assert interrupted >= 5
+
+
+def test_sigint_while_numba_compiles_is_clean(tmp_path):
+    """Ctrl-C during the first run's compile of the controller (an empty numba cache): exit
+    130 and nothing written, not a compile left broken (numba's LLVM callback ignores a
+    KeyboardInterrupt)."""
+    out = tmp_path / "run"
+    proc = start_fly(FLAT / "mission.yaml", out, NUMBA_CACHE_DIR=str(tmp_path / "cache"))
+    time.sleep(6.0)  # planned (about 2 s), compiling (about 17 s)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, err
+    assert "Traceback" not in err and "interrupted" in err.strip().splitlines()[-1]
+    assert not out.exists()
