@@ -1,11 +1,11 @@
 """The closed loop as one Drake diagram (stages 4-7), and its simulation.
 
-reference (C++ TrajectorySource) -> [replanner: global + correction (C++ Adder and
-TrajectorySource), the correction planned at 50 Hz] -> controller with its mixer (Python,
-500 Hz, ZOH) -> rotor limits (C++ Saturation) -> propellers (C++) -> plant (C++
-MultibodyPlant) -> IMU (Python, noise from a C++ RandomSource) and position/velocity sensor
-(C++ MatrixGain) -> controller. Every periodic event falls on the controller's ticks
-(`tick_period`), so the simulator takes no extra steps.
+reference (C++ TrajectorySource) -> [re-planner (Python, its state in the Context, updated at
+the range sensor's 50 Hz)] -> controller with its mixer (numba-compiled, 500 Hz, ZOH) -> rotor
+limits (C++ Saturation) -> propellers (C++) -> plant (C++ MultibodyPlant) -> IMU
+(numba-compiled, noise from a C++ RandomSource) and position/velocity sensor (C++ MatrixGain)
+-> controller. Every periodic event falls on the controller's ticks (`tick_period`), so the
+simulator takes no extra steps; all per-simulation values are in the Context (`Flight`).
 
 Integrator: fixed-step second-order Runge-Kutta at the controller's period (2 ms). The input is
 held between controller samples, so the step cannot usefully exceed it; at that step RK2's
