@@ -162,8 +162,9 @@ def build_closed_loop(plan, use_filter=None, trajectory=None):
         "rotors": rotors.get_output_port(),
         "imu": imu.get_output_port(),
     }
+    # Sized by the layout: a port of another size would not connect.
     assert list(logged) == list(FLIGHT_LOG._fields[:-1])
-    mux = b.AddSystem(Multiplexer([port.size() for port in logged.values()]))
+    mux = b.AddSystem(Multiplexer([row.stop - row.start for row in FLIGHT_LOG[:-1]]))
     mux.set_name("logged_signals")
     for i, port in enumerate(logged.values()):
         b.Connect(port, mux.get_input_port(i))
@@ -241,15 +242,13 @@ class Flight:
         """Check the samples logged since the last check (verdict.FlightChecks)."""
         log = self.loop.loggers["flight"].FindLog(self.context)
         D = log.data()[:, self.checked :].T
-        quat = D[:, FLIGHT_LOG.state][:, PLANT_STATE.quaternion]
-        w, x, y, z = (quat / np.linalg.norm(quat, axis=1, keepdims=True)).T
-        b2 = np.column_stack([2 * (x * y - w * z), 1 - 2 * (x * x + z * z), 2 * (y * z + w * x)])
+        _, R = _attitudes(D[:, FLIGHT_LOG.state][:, PLANT_STATE.quaternion])
         checks.check(
             log.sample_times()[self.checked :],
             D[:, FLIGHT_LOG.state][:, PLANT_STATE.position],
             D[:, FLIGHT_LOG.reference][:, REFERENCE.position],
             D[:, FLIGHT_LOG.command],
-            b2,
+            R[:, :, 1],
             D[:, FLIGHT_LOG.pointing][:, :3],
         )
         self.checked += len(D)
@@ -302,6 +301,14 @@ def simulate(loop: ClosedLoop, seed=0, t_final=None, initial_rotation=None,
     return flight.run(t_final, progress, checks)
 
 
+def _attitudes(quat):
+    """The plant's quaternions (K, 4) normalised, and their rotations R (K, 3, 3, body to
+    map)."""
+    quat = quat / np.linalg.norm(quat, axis=1, keepdims=True)
+    R = np.array([Quaternion(q).rotation() for q in quat]).reshape(len(quat), 3, 3)
+    return quat, R
+
+
 def _samples(log):
     """(times, rows) of a VectorLog, each instant once: a Simulator started on a cloned
     Context logs its first instant again."""
@@ -315,9 +322,7 @@ def collect_log(loop: ClosedLoop, ctx):
     logs = {k: _samples(v.FindLog(ctx)) for k, v in loop.loggers.items()}
     t, D = logs["flight"]
     X, ref, cmd, pnt, heading, rotors, imu = (D[:, row] for row in FLIGHT_LOG[:-1])
-    quat = X[:, PLANT_STATE.quaternion]
-    quat = quat / np.linalg.norm(quat, axis=1, keepdims=True)
-    R = np.array([Quaternion(qq).rotation() for qq in quat])
+    quat, R = _attitudes(X[:, PLANT_STATE.quaternion])
     out = {
         "t": t,
         "position": X[:, PLANT_STATE.position],

@@ -101,6 +101,14 @@ def cylinder_distance(p, c: Obstacle, infinite=False):
     return d, (ux * radial / d, uy * radial / d, above / d)
 
 
+def surface_distances(points, c: Obstacle):
+    """`cylinder_distance` of many points (K, 3) at once (the distances alone), m."""
+    points = np.asarray(points, float)
+    radial = np.hypot(points[:, 0] - c.x, points[:, 1] - c.y) - c.radius
+    above = points[:, 2] - c.top
+    return np.where(above <= 0.0, radial, np.where(radial <= 0.0, above, np.hypot(radial, above)))
+
+
 def _improved_repulsion(rho, grad, p, target, d_o, k_rep, n):
     """Eqs. 18-19 ([k-rep], [directions]): F_rep1 along grad (away from the obstacle), F_rep2 toward
     the target; zero beyond d_o. rho must be > 0.
@@ -203,6 +211,7 @@ class ChainFilter:
         else:
             raise ValueError(f"chain filter: w = {w:.3g} rad/s too fast for {length} s segments")
         self._R, self._end, self._n = R.reshape(5 * n, 7), end, n
+        self.exponents = np.arange(n)  # of local time, in a segment's coefficients
 
     def carrot_for(self, x):
         """Where the carrot starts for the chain at state x: p + (5/w) v, the place of a
@@ -387,7 +396,7 @@ def reference_at(setup: ReplannerSetup, s: PlannerState, t):
         return setup.global_reference.values(t)
     if s.mode == Mode.RESUMED:
         return setup.global_reference.values(t - s.shift_s)
-    value = s.coeffs @ (t - s.segment_start_s) ** np.arange(s.coeffs.shape[1])
+    value = s.coeffs @ (t - s.segment_start_s) ** setup.chain.exponents
     if s.mode == Mode.MERGING:
         value = value + setup.global_reference.values(t - s.shift_s)
     return value
@@ -429,7 +438,7 @@ def _watch(setup, s, ranges, t):
     s = dataclasses.replace(s, armed=tuple(armed))
     if hits and s.mode != Mode.BLOCKED:
         i = min(hits, key=lambda k: ranges[k])
-        return _start(setup, s, i, reference_at(setup, s, t), t)
+        return _start(setup, s, i, now, t)
     return s
 
 
@@ -536,13 +545,8 @@ def _path_ahead(setup, t_global, length):
 
 
 def _threatens(setup, i, path):
-    """Whether the path (K, 3) passes within the barrier of obstacle i (`cylinder_distance`
-    of every sample at once)."""
-    c = setup.obstacles[i]
-    radial = np.hypot(path[:, 0] - c.x, path[:, 1] - c.y) - c.radius
-    above = path[:, 2] - c.top
-    d = np.where(above <= 0.0, radial, np.where(radial <= 0.0, above, np.hypot(radial, above)))
-    return float(d.min()) < setup.barrier
+    """Whether the path (K, 3) passes within the barrier of obstacle i."""
+    return float(surface_distances(path, setup.obstacles[i]).min()) < setup.barrier
 
 
 def _in_sight(setup, xy, i):

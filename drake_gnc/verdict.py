@@ -23,7 +23,7 @@ from scipy import ndimage
 from scipy.spatial import cKDTree
 
 from drake_gnc.errors import FlightError
-from drake_gnc.replanner import cylinder_distance
+from drake_gnc.replanner import surface_distances
 
 TRANSIENT_S = 5.0  # the window of the accuracy figures starts after the take-over transient
 _NEAREST = 8  # occupied cells whose squares are measured exactly, nearest centres first
@@ -96,7 +96,7 @@ def obstacle_clearance_m(cylinders, position):
     config.Obstacle), m; None without obstacles."""
     if not cylinders:
         return None
-    return np.array([min(cylinder_distance(p, c)[0] for c in cylinders) for p in position])
+    return np.min([surface_distances(position, c) for c in cylinders], axis=0)
 
 
 @dataclass(frozen=True)

@@ -383,8 +383,9 @@ def test_step_is_pure_and_needs_no_drake(flat_plan):
 
 
 def test_threat_test_is_the_distance_of_every_sample(flat_plan):
-    """The vectorised threat test against `cylinder_distance` sample by sample."""
-    from drake_gnc.replanner import ReplannerSetup, _threatens
+    """The vectorised distances (threat test, obstacle clearance) against `cylinder_distance`
+    sample by sample."""
+    from drake_gnc.replanner import ReplannerSetup, _threatens, surface_distances
 
     w = flat_plan.waypoints
     obs = [Obstacle(8.0, 1.25, 0.2, 1.5), Obstacle(12.0, 4.1, 0.15, 3.7, base=0.3)]
@@ -396,5 +397,6 @@ def test_threat_test_is_the_distance_of_every_sample(flat_plan):
     for _ in range(200):
         path = rng.uniform([6, 0, 0], [14, 6, 5], (rng.integers(1, 9), 3))
         for i, c in enumerate(obs):
-            brute = min(cylinder_distance(q, c)[0] for q in path) < BARRIER
-            assert _threatens(setup, i, path) == brute
+            each = [cylinder_distance(q, c)[0] for q in path]
+            np.testing.assert_allclose(surface_distances(path, c), each, rtol=0, atol=1e-12)
+            assert _threatens(setup, i, path) == (min(each) < BARRIER)
