@@ -456,6 +456,7 @@ def _start(setup, s, i, chain, t):
     h = math.hypot(target[0] - p[0], target[1] - p[1])
     d = ((target[0] - p[0]) / h, (target[1] - p[1]) / h) if h > 1e-6 else (1.0, 0.0)
     c = setup.obstacles[i]
+    in_corridor = tuple(j for j in range(len(armed)) if j == i or _in_sight(setup, p[0:2], j))
     episode = plan_episode(setup.field, c, p, d, setup.ceilings[i], setup.cfg, setup.barrier)
     if episode.mode == Mode.BLOCKED:
         reason = (
@@ -465,7 +466,7 @@ def _start(setup, s, i, chain, t):
         )
         carrot = tuple(p)  # stop: the chain brakes onto here
     else:
-        reason, carrot = "", tuple(setup.chain.carrot_for(chain))
+        reason, carrot = "", _carrot_outside(setup, chain, in_corridor)
     return dataclasses.replace(
         s,
         mode=episode.mode,
@@ -474,13 +475,27 @@ def _start(setup, s, i, chain, t):
         episodes=s.episodes + 1,
         episode_start_s=t,
         episode=episode,
-        in_corridor=tuple(j for j in range(len(armed)) if j == i or _in_sight(setup, p[0:2], j)),
+        in_corridor=in_corridor,
         target=target,
         target_time_s=float(corners[k]),
         chain_end=tuple(chain.tolist()),
         carrot_end=carrot,
         blocked_reason=reason,
     )
+
+
+def _carrot_outside(setup, chain, obstacles):
+    """Where the carrot starts: `ChainFilter.carrot_for` (ahead of the reference by the
+    filter's lag), pulled back toward the reference as far as keeps it outside the barrier
+    of the episode's obstacles. Sensed late, the lag's place can lie within the barrier or
+    beyond the obstacle, and the chain would follow the carrot into it; pulled back, the
+    chain brakes while the field moves the carrot round."""
+    p, ahead = np.asarray(chain[0:3]), np.asarray(setup.chain.carrot_for(chain))
+    for k in np.linspace(1.0, 0.0, 21):
+        q = p + k * (ahead - p)
+        if all(cylinder_distance(q, setup.obstacles[j])[0] >= setup.barrier for j in obstacles):
+            return tuple(q.tolist())
+    return tuple(p.tolist())
 
 
 def _next_segment(setup, s, t):

@@ -53,8 +53,10 @@ def rasterize(polygon, rows_theta_deg, row_offsets, headland, margin=1.0):
     return img, x0, y0
 
 
-def write_scenario(name, polygon, rows_theta_deg, row_offsets, headland, slope, extra=""):
-    folder = HERE / name
+def write_scenario(name, polygon, rows_theta_deg, row_offsets, headland, slope, extra="",
+                   root=HERE):  # fmt: skip
+    """Write the scenario's files into `root`/`name` (the tests make unshipped fields too)."""
+    folder = Path(root) / name
     folder.mkdir(exist_ok=True)
     img, x0, y0 = rasterize(polygon, rows_theta_deg, row_offsets, headland)
     Image.fromarray(img, mode="L").save(folder / "ogm.png", optimize=True)

@@ -400,3 +400,51 @@ def test_threat_test_is_the_distance_of_every_sample(flat_plan):
             each = [cylinder_distance(q, c)[0] for q in path]
             np.testing.assert_allclose(surface_distances(path, c), each, rtol=0, atol=1e-12)
             assert _threatens(setup, i, path) == (min(each) < BARRIER)
+
+
+def _trapezoid(tmp_path, obstacles):
+    """An unshipped field: a trapezoid on a plane falling to the south-west, eight rows at
+    -35 deg, 3 m headlands, S_p at a corner of the field (maps/make_maps.py writes it)."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("make_maps", ROOT / "maps" / "make_maps.py")
+    make_maps = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(make_maps)
+    make_maps.write_scenario(
+        "trapezoid",
+        polygon=[(0, 0), (22, -3), (24, 9), (3, 13)],
+        rows_theta_deg=-35.0,
+        row_offsets=[1.5, 4.0, 6.5, 9.0, 11.5, 14.0, 16.5, 19.0],
+        headland=3.0,
+        slope=(-0.05, 0.09, 2.0),
+        extra="obstacles:" + obstacles,
+        root=tmp_path,
+    )
+    mission = tmp_path / "trapezoid" / "mission.yaml"
+    text = mission.read_text().replace(
+        "pointing_target: centroid", "pointing_target: [22, -2, 1.5]"
+    )
+    mission.write_text(text)
+    return mission
+
+
+def test_obstacle_on_the_path_just_before_a_corner_is_passed(tmp_path):
+    """A tall post on the path 1.2 m before a corner, sensed at d_det (2.1 m) at cruise
+    speed: where the filter's lag would put the carrot (about 2 m ahead) lies past the post,
+    so the carrot starts pulled back outside the barrier and the chain brakes while the field
+    takes it round. (Started at the lag's place, the airframe hit the post.) Checked from the
+    log against the post itself."""
+    posts = """
+  - {x: 3.80, y: 6.98, radius: 0.1, height: 4.0}
+"""
+    mission = _trapezoid(tmp_path, posts)
+    res = fly(mission, tmp_path / "out")
+    m = res.metrics
+    assert m["mission_completed"], m["failure"]
+    log = np.load(res.out / "log.npz")
+    plan = plan_mission(load_mission(mission))
+    for c in plan.obstacles():
+        clear = min(cylinder_distance(p, c)[0] for p in log["position"][::5])
+        assert clear >= BARRIER - 0.05
+    assert 0 in set(log["replanner_obstacle"].tolist())  # an episode for it
+    assert m["max_position_error_m"] < 0.01
