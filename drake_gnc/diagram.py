@@ -287,8 +287,13 @@ class Flight:
                     if progress:
                         progress(t, end * loop.period, time.perf_counter() - wall0)
             except FlightError as e:
-                # The log up to the failure goes with the error, for the report.
-                e.log, e.wall_s = collect_log(loop, self.context), time.perf_counter() - wall0
+                # The log up to the failure (its sample included) goes with the error, for the
+                # report: the flight ends there, not at the end of the chunk that found it.
+                log = collect_log(loop, self.context)
+                if e.t_s is not None:
+                    n = int(np.searchsorted(log["t"], e.t_s, side="right"))
+                    log = {key: value[:n] for key, value in log.items()}
+                e.log, e.wall_s = log, time.perf_counter() - wall0
                 raise
         return collect_log(loop, self.context), time.perf_counter() - wall0
 

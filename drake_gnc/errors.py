@@ -19,7 +19,9 @@ class NothingToCover(ValueError):
 
 class FlightError(Exception):
     """Trouble in flight (NaN, divergence, a rotor limit, a collision, a blocked corridor).
-    `log` and `wall_s` hold the flight up to it, when the simulation got that far."""
+    `log` and `wall_s` hold the flight up to it, when the simulation got that far; `t_s` is
+    the time of the sample that broke a rule (None when the trouble has no sample)."""
 
     log = None
     wall_s = 0.0
+    t_s = None

@@ -125,62 +125,71 @@ class FlightChecks:
         )
 
     def check(self, t, position, reference, command, b2, pointing):
-        """Raise FlightError at the first sample of this chunk that breaks a rule. Arrays are
-        (K, n) rows of the log: times, position, reference position, (f, tau), b2, b2d."""
-        bad = ~np.all(np.isfinite(position), axis=1)
-        _first(bad, t, lambda k: "NaN in the vehicle state")
+        """Raise FlightError at the first sample of this chunk that breaks a rule (the earliest
+        of all rules; at one sample, the first rule listed). Arrays are (K, n) rows of the
+        log: times, position, reference position, (f, tau), b2, b2d."""
+        broken = []  # (mask over the samples, message for sample k), in the rules' order
+        broken.append(
+            (~np.all(np.isfinite(position), axis=1), lambda k: "NaN in the vehicle state")
+        )
         err = np.linalg.norm(position - reference, axis=1)
-        _first(err > self.divergence_m, t, lambda k: f"diverged: position error {err[k]:.2f} m")
+        broken.append(
+            (err > self.divergence_m, lambda k: f"diverged: position error {err[k]:.2f} m")
+        )
         if self.mixer is not None:
             demand = command @ self.mixer.T
             top = self.rotor_max_thrust_n
             over = (demand < -1e-9) | (demand > top + 1e-9)
-            _first(
-                over.any(axis=1),
-                t,
-                lambda k: (
-                    f"rotor limit: rotor thrusts {np.array2string(demand[k], precision=2)} N "
-                    f"asked for, each must be in [0, {top:g}] N"
-                ),
+            broken.append(
+                (
+                    over.any(axis=1),
+                    lambda k: (
+                        f"rotor limit: rotor thrusts {np.array2string(demand[k], precision=2)} N "
+                        f"asked for, each must be in [0, {top:g}] N"
+                    ),
+                )
             )
         if self.surroundings is not None:
             hull = self.surroundings.hull_clearance(position)
             for kind, clear in hull.items():
                 if self.ground_only and kind != "ground":
                     continue
-                _first(
-                    clear < 0.0,
-                    t,
-                    lambda k, what=KINDS[kind], clear=clear: (
-                        f"collision: the airframe touched {what} ({-clear[k]:.3f} m into it) "
-                        f"at ({position[k, 0]:.2f}, {position[k, 1]:.2f}, "
-                        f"{position[k, 2]:.2f}) m"
-                    ),
+                broken.append(
+                    (
+                        clear < 0.0,
+                        lambda k, what=KINDS[kind], clear=clear: (
+                            f"collision: the airframe touched {what} ({-clear[k]:.3f} m into it) "
+                            f"at ({position[k, 0]:.2f}, {position[k, 1]:.2f}, "
+                            f"{position[k, 2]:.2f}) m"
+                        ),
+                    )
                 )
         late = t > self.transient_s
-        _first(
-            late & (err > self.max_position_error_m),
-            t,
-            lambda k: (
-                f"tracking error {err[k]:.3f} m over the limit "
-                f"{self.max_position_error_m:g} m (verdict.max_position_error)"
-            ),
+        broken.append(
+            (
+                late & (err > self.max_position_error_m),
+                lambda k: (
+                    f"tracking error {err[k]:.3f} m over the limit "
+                    f"{self.max_position_error_m:g} m (verdict.max_position_error)"
+                ),
+            )
         )
         cosine = np.einsum("ij,ij->i", b2, pointing) / (
             np.linalg.norm(b2, axis=1) * np.linalg.norm(pointing, axis=1)
         )
         ang = np.degrees(np.arccos(np.clip(cosine, -1.0, 1.0)))
-        _first(
-            late & (ang > self.max_pointing_error_deg),
-            t,
-            lambda k: (
-                f"pointing error {ang[k]:.1f} deg over the limit "
-                f"{self.max_pointing_error_deg:g} deg (verdict.max_pointing_error)"
-            ),
+        broken.append(
+            (
+                late & (ang > self.max_pointing_error_deg),
+                lambda k: (
+                    f"pointing error {ang[k]:.1f} deg over the limit "
+                    f"{self.max_pointing_error_deg:g} deg (verdict.max_pointing_error)"
+                ),
+            )
         )
-
-
-def _first(mask, t, message):
-    if mask.any():
-        k = int(np.argmax(mask))
-        raise FlightError(f"{message(k)} at t = {t[k]:.3f} s")
+        firsts = [(int(np.argmax(mask)), i) for i, (mask, _) in enumerate(broken) if mask.any()]
+        if firsts:
+            k, i = min(firsts)
+            error = FlightError(f"{broken[i][1](k)} at t = {t[k]:.3f} s")
+            error.t_s = float(t[k])
+            raise error

@@ -240,7 +240,11 @@ def test_flight_into_an_obstacle_ends_as_a_collision(flat_plan):
     checks = FlightChecks.for_flight(flat_plan, loop.mixer, sur)
     with pytest.raises(FlightError, match="touched an obstacle") as e:
         simulate(loop, t_final=20.0, checks=checks)
-    assert e.value.log is not None  # the flight up to it goes with the error
+    # The flight up to it goes with the error, and ends at the sample that touched.
+    log = e.value.log
+    assert log["t"][-1] == e.value.t_s and f"t = {log['t'][-1]:.3f} s" in str(e.value)
+    clear = sur.hull_clearance(log["position"])["obstacles"]
+    assert clear[-1] < 0.0 and (clear[:-1] >= 0.0).all()
 
 
 def test_checks_name_every_other_failure():
@@ -279,6 +283,10 @@ def test_checks_name_every_other_failure():
     turned[8] = [math.sin(0.3), math.cos(0.3), 0.0]  # 17 deg
     with pytest.raises(FlightError, match="pointing error 17.2.*t = 8.000"):
         checks.check(t, p, p, cmd, turned, b2)
+    # Two rules broken in one chunk: the earlier sample is the failure, whichever rule it is.
+    with pytest.raises(FlightError, match="tracking error.*t = 6.000") as e:
+        checks.check(t, off, p, yaw, b2, b2)
+    assert e.value.t_s == 6.0
 
 
 def test_corridor_excursion_and_coverage_can_fail(flat_plan):
