@@ -3,9 +3,10 @@
 reference (C++ TrajectorySource) -> [re-planner (Python, its state in the Context, updated at
 the range sensor's 50 Hz)] -> controller with its mixer (numba-compiled, 500 Hz, ZOH) -> rotor
 limits (C++ Saturation) -> propellers (C++) -> plant (C++ MultibodyPlant) -> IMU
-(numba-compiled, noise from a C++ RandomSource) and position/velocity sensor (C++ MatrixGain)
--> controller. Every periodic event falls on the controller's ticks (`tick_period`), so the
-simulator takes no extra steps; all per-simulation values are in the Context (`Flight`).
+(numba-compiled, its noise a function of the seed and the tick) and position/velocity sensor
+(C++ MatrixGain) -> controller. Every periodic event falls on the controller's ticks
+(`tick_period`), so the simulator takes no extra steps; all per-simulation values are in the
+Context (`Flight`).
 
 Integrator: fixed-step second-order Runge-Kutta at the controller's period (2 ms). The input is
 held between controller samples, so the step cannot usefully exceed it; at that step RK2's
@@ -40,7 +41,7 @@ from drake_gnc.errors import FlightError
 from drake_gnc.interrupts import deferred_sigint
 from drake_gnc.plant import add_quadrotor
 from drake_gnc.reference import make_reference_source
-from drake_gnc.replanner import Mode, RangeSensor, Replanner, ReplannerSetup
+from drake_gnc.replanner import Mode, RangeSensor, ReplannerSetup, add_replanner
 from drake_gnc.sensors import Imu
 from drake_gnc.signals import (
     FLIGHT_LOG,
@@ -101,9 +102,6 @@ def build_closed_loop(plan, use_filter=None, trajectory=None):
     gains = make_gains(mission.vehicle, ctrl, sens, plan.pointing_target(), plan.path.theta_rad)
     controller, ctrl_out = add_controller(b, gains, period)
     imu = b.AddSystem(Imu(sens, period))
-    noise = b.AddSystem(RandomSource(RandomDistribution.kGaussian, 9, period))
-    noise.set_name("imu_noise")
-    b.Connect(noise.get_output_port(), imu.GetInputPort("noise"))
     b.Connect(plant.get_state_output_port(), imu.GetInputPort("plant_state"))
     # Position/velocity sensor: select p and v from the plant state (+ optional noise).
     sel = np.zeros((POSITION_VELOCITY.size, PLANT_STATE.size))
@@ -145,10 +143,8 @@ def build_closed_loop(plan, use_filter=None, trajectory=None):
             mission.replanner,
             every,
         )
-        replanner = b.AddSystem(Replanner(setup))
-        b.Connect(ref.get_output_port(), replanner.GetInputPort("global_reference"))
+        replanner, tracked = add_replanner(b, setup, ref.get_output_port())
         b.Connect(ranges.GetOutputPort("ranges"), replanner.GetInputPort("ranges"))
-        tracked = replanner.GetOutputPort("reference")
     b.Connect(tracked, controller.GetInputPort("reference"))
     b.Connect(ctrl_out["rotors"], rotors.get_input_port())
     # One logger at the controller's samples for everything that changes at its rate (one
@@ -206,6 +202,7 @@ class Flight:
             if not caching:
                 self.context.DisableCaching()
             loop.diagram.SetRandomContext(self.context, RandomGenerator(int(seed)))
+            loop.imu.set_seed(self.context, seed)
             pctx = loop.plant.GetMyMutableContextFromRoot(self.context)
             q = np.zeros(7)
             if initial_rotation is not None:

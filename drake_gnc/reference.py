@@ -8,9 +8,11 @@ what the re-planner evaluates (`PiecewiseReference.values`).
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 from pydrake.polynomial import Polynomial
 from pydrake.systems.primitives import TrajectorySource
@@ -18,6 +20,8 @@ from pydrake.trajectories import PiecewisePolynomial
 
 from drake_gnc.riccati import MinSnapTrajectory
 from drake_gnc.signals import REFERENCE
+
+njit = functools.partial(numba.njit, cache=True)
 
 
 @dataclass(frozen=True)
@@ -43,10 +47,7 @@ class PiecewiseReference:
     def values(self, t):
         """The 15 values at t (signals.REFERENCE), held beyond the ends (as Drake's
         PiecewisePolynomial does)."""
-        t = min(max(float(t), float(self.breaks[0])), float(self.breaks[-1]))
-        k = int(np.searchsorted(self.breaks, t, side="right")) - 1
-        k = min(max(k, 0), len(self.coeffs) - 1)
-        return self.coeffs[k] @ (t - float(self.breaks[k])) ** np.arange(self.coeffs.shape[2])
+        return piecewise_values(self.breaks, self.coeffs, float(t))
 
     def to_drake(self):
         """As Drake's PiecewisePolynomial (15x1); each row without its zero top terms."""
@@ -59,6 +60,26 @@ class PiecewiseReference:
             for c, ms in zip(self.coeffs, lengths.tolist(), strict=True)
         ]
         return PiecewisePolynomial(polys, list(map(float, self.breaks)))
+
+
+@njit
+def polynomial_values(coeffs, tau):
+    """sum_m coeffs[:, m] tau^m of each row, by Horner's rule."""
+    rows, n = coeffs.shape
+    out = coeffs[:, n - 1].copy()
+    for m in range(n - 2, -1, -1):
+        for r in range(rows):
+            out[r] = out[r] * tau + coeffs[r, m]
+    return out
+
+
+@njit
+def piecewise_values(breaks, coeffs, t):
+    """The values at t of the piecewise polynomial (breaks (K + 1), coeffs (K, rows, n) in
+    local time), held beyond the ends. (Compiled: the re-planner plays it every tick.)"""
+    t = min(max(t, breaks[0]), breaks[-1])
+    k = min(max(np.searchsorted(breaks, t, side="right") - 1, 0), len(coeffs) - 1)
+    return polynomial_values(coeffs[k], t - breaks[k])
 
 
 def make_reference_source(reference):

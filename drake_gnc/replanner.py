@@ -36,12 +36,13 @@ from dataclasses import dataclass
 
 import numpy as np
 from pydrake.common.value import AbstractValue
-from pydrake.systems.framework import LeafSystem
+from pydrake.systems.framework import EventStatus, LeafSystem
+from pydrake.systems.primitives import PortSwitch
 from scipy.linalg import expm
 
 from drake_gnc.config import Obstacle
 from drake_gnc.coverage import segment_is_free
-from drake_gnc.reference import PiecewiseReference
+from drake_gnc.reference import PiecewiseReference, polynomial_values
 from drake_gnc.signals import PLANT_STATE, REFERENCE, REPLANNER_STATUS
 
 
@@ -211,7 +212,6 @@ class ChainFilter:
         else:
             raise ValueError(f"chain filter: w = {w:.3g} rad/s too fast for {length} s segments")
         self._R, self._end, self._n = R.reshape(5 * n, 7), end, n
-        self.exponents = np.arange(n)  # of local time, in a segment's coefficients
 
     def carrot_for(self, x):
         """Where the carrot starts for the chain at state x: p + (5/w) v, the place of a
@@ -396,7 +396,7 @@ def reference_at(setup: ReplannerSetup, s: PlannerState, t):
         return setup.global_reference.values(t)
     if s.mode == Mode.RESUMED:
         return setup.global_reference.values(t - s.shift_s)
-    value = s.coeffs @ (t - s.segment_start_s) ** setup.chain.exponents
+    value = polynomial_values(s.coeffs, t - s.segment_start_s)
     if s.mode == Mode.MERGING:
         value = value + setup.global_reference.values(t - s.shift_s)
     return value
@@ -435,7 +435,8 @@ def _watch(setup, s, ranges, t):
         for i in hits:
             armed[i] = False
         return dataclasses.replace(s, armed=tuple(armed), in_corridor=tuple(joined))
-    s = dataclasses.replace(s, armed=tuple(armed))
+    if tuple(armed) != s.armed:
+        s = dataclasses.replace(s, armed=tuple(armed))
     if hits and s.mode != Mode.BLOCKED:
         i = min(hits, key=lambda k: ranges[k])
         return _start(setup, s, i, now, t)
@@ -581,19 +582,24 @@ class Replanner(LeafSystem):
     `global_reference` (signals.REFERENCE): the global trajectory (m, s, map frame).
     Outputs: `reference` (signals.REFERENCE): the reference the controller tracks, the
     global one passed through while nothing is in the way; `status`
-    (signals.REPLANNER_STATUS).
+    (signals.REPLANNER_STATUS); `route` (abstract, InputPortIndex, a C++ state port): which
+    input of the `PortSwitch` that `add_replanner` puts behind it carries the reference now,
+    `route_ports` = (global, replanned), so that while watching the controller reads the
+    global reference from C++ and this system's Python output is not evaluated at all.
 
     Its `PlannerState` is the Context's abstract state, updated every `setup.period_s` (a
     whole number of control ticks, on their instants) by `step`: the diagram can run several
-    simulations, and a cloned Context continues as the original would."""
+    simulations, and a cloned Context continues as the original would. The route is the
+    state's mode, kept beside it where C++ reads it."""
 
-    def __init__(self, setup: ReplannerSetup):
+    def __init__(self, setup: ReplannerSetup, route_ports):
         super().__init__()
         self.set_name("replanner")
-        self.setup = setup
+        self.setup, self.route_ports = setup, tuple(route_ports)
         self._ranges = self.DeclareVectorInputPort("ranges", len(setup.obstacles))
         self._global = self.DeclareVectorInputPort("global_reference", REFERENCE.size)
         self._state = self.DeclareAbstractState(AbstractValue.Make(initial_state(setup)))
+        self._route = self.DeclareAbstractState(AbstractValue.Make(self.route_ports[0]))
         self.DeclarePeriodicUnrestrictedUpdateEvent(setup.period_s, 0.0, self._update)
         state_ticket = self.abstract_state_ticket(self._state)
         self.DeclareVectorOutputPort(
@@ -612,6 +618,7 @@ class Replanner(LeafSystem):
             lambda context, out: out.SetFromVector(self._get(context).status()),
             prerequisites_of_calc={state_ticket},
         )
+        self.DeclareStateOutputPort("route", self._route)
 
     def planner_state(self, root_context) -> PlannerState:
         """The state in a simulation's root context."""
@@ -621,8 +628,14 @@ class Replanner(LeafSystem):
         return context.get_abstract_state(self._state).get_value()
 
     def _update(self, context, state):
-        new = step(self.setup, self._get(context), self._ranges.Eval(context), context.get_time())
+        old = self._get(context)
+        new = step(self.setup, old, self._ranges.Eval(context), context.get_time())
+        if new is old:  # watching, nothing in the way: Drake need not copy the state back
+            return EventStatus.DidNothing()
         state.get_mutable_abstract_state(self._state).set_value(new)
+        route = self.route_ports[0 if new.mode == Mode.IDLE else 1]
+        state.get_mutable_abstract_state(self._route).set_value(route)
+        return EventStatus.Succeeded()
 
     def _reference(self, context, out):
         s = self._get(context)
@@ -630,6 +643,21 @@ class Replanner(LeafSystem):
             out.SetFromVector(self._global.Eval(context))
         else:
             out.SetFromVector(reference_at(self.setup, s, context.get_time()))
+
+
+def add_replanner(builder, setup: ReplannerSetup, global_reference):
+    """Add the re-planner to a DiagramBuilder behind a C++ `PortSwitch` ("tracked_reference")
+    between the global reference (the output port `global_reference`) and the re-planner's
+    own. Returns (replanner, the switch's output port: the reference the controller tracks)."""
+    switch = builder.AddSystem(PortSwitch(REFERENCE.size))
+    switch.set_name("tracked_reference")
+    through, replanned = switch.DeclareInputPort("global"), switch.DeclareInputPort("replanned")
+    planner = builder.AddSystem(Replanner(setup, (through.get_index(), replanned.get_index())))
+    builder.Connect(global_reference, through)
+    builder.Connect(global_reference, planner.GetInputPort("global_reference"))
+    builder.Connect(planner.GetOutputPort("reference"), replanned)
+    builder.Connect(planner.GetOutputPort("route"), switch.get_port_selector_input_port())
+    return planner, switch.get_output_port()
 
 
 class RangeSensor(LeafSystem):

@@ -125,37 +125,43 @@ def test_desired_rates_near_the_pointing_target_match_finite_differences(plans):
 
 
 def test_imu_noise_mean_and_variance_match_the_setting():
-    from pydrake.common import RandomDistribution, RandomGenerator
-    from pydrake.systems.primitives import RandomSource
-
+    """The IMU's samples over 20 000 ticks of a fixed attitude: means, variances, no
+    correlation one tick apart nor between channels; another seed, other noise."""
     cfg = SensorConfig(vector_noise_variance=4e-4, gyro_noise_variance=9e-4)
     b = DiagramBuilder()
     q = np.array([np.cos(0.3), 0.0, np.sin(0.3), 0.0])  # 34 deg about y
     state = np.concatenate([q, [1, 2, 3], [0.1, -0.2, 0.3], [0, 0, 0]])
     src = b.AddSystem(ConstantVectorSource(state))
     imu = b.AddSystem(Imu(cfg))
-    noise = b.AddSystem(RandomSource(RandomDistribution.kGaussian, 9, imu.period_s))
     b.Connect(src.get_output_port(), imu.GetInputPort("plant_state"))
-    b.Connect(noise.get_output_port(), imu.GetInputPort("noise"))
     log = b.AddSystem(VectorLogSink(9, imu.period_s))
     b.Connect(imu.get_output_port(), log.get_input_port())
     d = b.Build()
-    sim = Simulator(d)
-    d.SetRandomContext(sim.get_mutable_context(), RandomGenerator(3))
-    sim.AdvanceTo(40.0)  # 20 000 samples
-    X = log.FindLog(sim.get_context()).data().T[10:]
+    runs = []
+    for seed in (3, 4):
+        sim = Simulator(d)
+        imu.set_seed(sim.get_mutable_context(), seed)
+        sim.AdvanceTo(40.0)  # 20 000 samples
+        runs.append(log.FindLog(sim.get_context()).data().T[10:])
+    X = runs[0]
     n = len(X)
     R = np.array([[np.cos(0.6), 0, np.sin(0.6)], [0, 1, 0], [-np.sin(0.6), 0, np.cos(0.6)]])
     r1, r2 = np.array(cfg.gravity_direction), np.array(cfg.magnetic_direction)
     truth = np.concatenate([R.T @ r1, R.T @ (r2 / np.linalg.norm(r2)), R.T @ [0.1, -0.2, 0.3]])
     var = np.array([4e-4] * 6 + [9e-4] * 3)
     # Means within 4.5 standard errors; variances within 5% (the chi-square spread at
-    # n = 20 000 is 1%); samples one period apart uncorrelated.
+    # n = 20 000 is 1%); samples one period apart, and channels, uncorrelated (a correlation
+    # estimate's spread is 1 / sqrt(n) = 0.007).
     assert np.all(np.abs(X.mean(axis=0) - truth) < 4.5 * np.sqrt(var / n))
     np.testing.assert_allclose(X.var(axis=0), var, rtol=0.05)
-    e = X - truth
-    lag1 = np.mean(e[1:] * e[:-1], axis=0) / var
-    assert np.all(np.abs(lag1) < 0.05)
+    e = (X - truth) / np.sqrt(var)
+    assert np.all(np.abs(np.mean(e[1:] * e[:-1], axis=0)) < 0.05)
+    corr = np.corrcoef(e.T)
+    assert np.abs(corr - np.eye(9)).max() < 0.05
+    other = (runs[1] - truth) / np.sqrt(var)
+    assert np.abs(np.mean(e * other, axis=0)).max() < 0.05  # seeds 3 and 4 independent
+    # Normal, not only its first two moments: the fraction beyond 2 sigma (4.55 %).
+    assert abs(np.mean(np.abs(e) > 2.0) - 0.0455) < 0.005
 
 
 def test_same_seed_same_flight_other_seed_other_noise(plans):
