@@ -14,6 +14,7 @@ from pathlib import Path
 import yaml
 
 from drake_gnc.errors import InputError
+from drake_gnc.georef import georeference
 
 
 def _f(default, yaml_key=None, lo=None, hi=None, lo_open=False, doc=""):
@@ -149,8 +150,15 @@ class Obstacle:
 @dataclass(frozen=True)
 class Mission:
     path: Path
-    map: Path
+    map: Path | None = None  # ROS occupancy map; or `field` (vector data), exactly one
     dem: Path | None = None
+    field: Path | None = None
+    # Georeference (docs/georeference.md): a projected CRS in which the map origin and the
+    # obstacles are given, or the WGS84 position of the map frame's origin; at most one.
+    crs: str | None = None
+    origin_lla: tuple | None = None
+    field_resolution_m: float = _f(0.05, "field_resolution", lo=0.0, lo_open=True, hi=10.0)
+    canopy_width_m: float = _f(0.6, "canopy_width", lo=0.0, lo_open=True)
     altitude_agl_m: float = _f(2.0, "altitude_agl", lo=0.0, lo_open=True)
     cruise_speed_m_s: float = _f(1.0, "cruise_speed", lo=0.0, lo_open=True, hi=20.0)
     waypoint_interval_s: float = _f(4.0, "waypoint_interval", lo=0.0, lo_open=True)
@@ -178,6 +186,9 @@ _SECTIONS = {
     "replanner": ReplannerConfig,
     "verdict": VerdictConfig,
 }
+
+
+_PATHS = ("map", "dem", "field")
 
 
 def _yaml_key(f):
@@ -267,22 +278,43 @@ def load_mission(path) -> Mission:
     if not isinstance(data, dict):
         raise InputError(path, "(top level)", "expected a mapping of keys")
     data = dict(data)
-    special = ("map", "dem", "pointing_target", "obstacles", "seed", *_SECTIONS)
+    special = (*_PATHS, "crs", "origin_lla", "pointing_target", "obstacles", "seed", *_SECTIONS)
     plain = {k: v for k, v in data.items() if k not in special}
     values = _parse_fields(
         Mission,
         plain,
         path,
         "",
-        skip=("path", "map", "dem", "pointing_target", "obstacles", "seed", *_SECTIONS),
+        skip=("path", *_PATHS, "crs", "origin_lla", "pointing_target", "obstacles", "seed")
+        + tuple(_SECTIONS),
     )
-    if "map" not in data:
-        raise InputError(path, "map", "missing (path of the ROS occupancy map YAML)")
-    for key in ("map", "dem"):
+    given = [k for k in ("map", "field") if data.get(k) is not None]
+    if not given:
+        raise InputError(
+            path, "map", "missing (path of the ROS occupancy map YAML, or `field`: vector data)"
+        )
+    if len(given) == 2:
+        raise InputError(path, "field", "give either `map` or `field`, not both")
+    for key in _PATHS:
         if key in data and data[key] is not None:
             if not isinstance(data[key], str) or not data[key]:
                 raise InputError(path, key, f"expected a file path, got {data[key]!r}")
             values[key] = (path.parent / data[key]).resolve()
+    if data.get("crs") is not None and data.get("origin_lla") is not None:
+        raise InputError(path, "origin_lla", "give either `crs` or `origin_lla`, not both")
+    if data.get("crs") is not None:
+        if not isinstance(data["crs"], str) or not data["crs"]:
+            raise InputError(
+                path, "crs", f"expected a CRS name such as EPSG:32632, got {data['crs']!r}"
+            )
+        values["crs"] = data["crs"]
+    if data.get("origin_lla") is not None:
+        lat, lon, alt = _vector(path, "origin_lla", data["origin_lla"], 3)
+        if not -90.0 < lat < 90.0:
+            raise InputError(path, "origin_lla[0]", "latitude must be in (-90, 90) deg")
+        if not -180.0 <= lon <= 180.0:
+            raise InputError(path, "origin_lla[1]", "longitude must be in [-180, 180] deg")
+        values["origin_lla"] = (lat, lon, alt)
     if "pointing_target" in data:
         pt = data["pointing_target"]
         values["pointing_target"] = (
@@ -302,6 +334,7 @@ def load_mission(path) -> Mission:
             values[name] = cls(**_parse_fields(cls, data[name], path, f"{name}."))
     mission = Mission(path=path.resolve(), **values)
     _check_consistency(mission)
+    georeference(mission)  # an unknown or unusable CRS is bad input now, not later
     return mission
 
 

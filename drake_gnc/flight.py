@@ -61,10 +61,18 @@ class ProgressBar:
         self.stream.flush()
 
 
-def save_log(path, log):
-    """log.npz: the time series at the controller's sample times (the rotation matrices are
-    left out: `quaternion_wxyz` holds the attitude, `b2`, `b3` its axes of interest)."""
-    np.savez_compressed(path, **{k: np.asarray(v) for k, v in log.items() if k != "attitude"})
+# The log's map-frame points: the simulation's local frame is shifted back for the file.
+POINT_KEYS = ("position", "reference_position")
+
+
+def save_log(path, log, frame_origin=(0.0, 0.0, 0.0)):
+    """log.npz: the time series at the controller's sample times, positions in the map frame
+    (the rotation matrices are left out: `quaternion_wxyz` holds the attitude, `b2`, `b3` its
+    axes of interest)."""
+    out = {k: np.asarray(v) for k, v in log.items() if k != "attitude"}
+    for k in POINT_KEYS:
+        out[k] = out[k] + np.asarray(frame_origin)
+    np.savez_compressed(path, **out)
 
 
 def diagram_picture(diagram, folder):
@@ -98,8 +106,8 @@ def fly(mission_path, out, seed=None, progress=None, t_final=None) -> FlightResu
             raise
         failure, log, wall = str(e), e.log, e.wall_s
     with atomic_folder(out) as tmp:
-        write_plan(plan, tmp)
-        save_log(tmp / "log.npz", log)
+        write_plan(plan, tmp, log)
+        save_log(tmp / "log.npz", log, plan.field.frame_origin)
         metrics = flight_metrics(plan, log, wall, mission.seed, failure, checks.surroundings)
         t0 = time.perf_counter()
         svg = diagram_picture(loop.diagram, tmp)

@@ -6,6 +6,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import time
 from dataclasses import dataclass
@@ -43,26 +44,38 @@ class Plan:
     trajectory_time_s: float
 
     def obstacles(self):
-        """The mission's obstacles standing on the DEM's ground (config.Obstacle)."""
-        return [ob.standing_on(self.field.terrain) for ob in self.mission.obstacles]
+        """The mission's obstacles in the local frame, standing on the DEM's ground."""
+        return local_obstacles(self.mission, self.field)
 
     def pointing_target(self):
-        """S_p (Sec. 3.4): the field polygon's centroid at ground height, or the mission's."""
+        """S_p (Sec. 3.4), local frame: the field polygon's centroid at ground height, or the
+        mission's."""
         pt = self.mission.pointing_target
         if pt != "centroid":
-            return np.array(pt, float)
+            return np.array(pt, float) - self.field.frame_origin
         x, y = self.field.centroid()
         return np.array([x, y, float(self.field.terrain.height(x, y))])
+
+
+def local_obstacles(mission: Mission, field):
+    """The mission's obstacles (map frame) in the field's local frame, on its ground."""
+    ox, oy, _ = field.frame_origin
+    return [
+        dataclasses.replace(ob, x=ob.x - ox, y=ob.y - oy).standing_on(field.terrain)
+        for ob in mission.obstacles
+    ]
 
 
 def check_obstacles(mission: Mission, field):
     """Obstacles must stand in the field's free space: not off the map, not in a vine row."""
     x0, x1, y0, y1 = field.grid.extent
-    for i, ob in enumerate(mission.obstacles):
+    for i, (ob, local) in enumerate(
+        zip(mission.obstacles, local_obstacles(mission, field), strict=True)
+    ):
         key = f"obstacles[{i}]"
-        if not (x0 <= ob.x <= x1 and y0 <= ob.y <= y1):
+        if not (x0 <= local.x <= x1 and y0 <= local.y <= y1):
             raise InputError(mission.path, key, f"({ob.x}, {ob.y}) is off the map")
-        if not field.grid.is_free(np.array([ob.x]), np.array([ob.y]))[0]:
+        if not field.grid.is_free(np.array([local.x]), np.array([local.y]))[0]:
             raise InputError(
                 mission.path, key, f"({ob.x}, {ob.y}) is inside a vine row or outside the field"
             )
@@ -168,16 +181,35 @@ def plan_summary(plan: Plan) -> dict:
                 for k in ("s_position", "s_velocity", "s_acceleration", "q", "r")
             },
         },
-        "pointing_target": plan.pointing_target().tolist(),
+        "pointing_target": plan.field.to_map(plan.pointing_target()).tolist(),
+        "georeference": georeference_summary(plan.field),
     }
 
 
-def write_plan(plan: Plan, folder):
-    """Write waypoints.csv, trajectory.npz, plan.json and plan.png into `folder`."""
+def georeference_summary(field):
+    """Where the map frame is (plan.json): its CRS and the local frame's origin in it."""
+    g = field.georef
+    if g is None:
+        return None
+    return {
+        "crs": g.name,
+        "height_datum_m": g.height_datum_m,
+        "local_frame_origin": field.frame_origin.tolist(),
+    }
+
+
+def write_plan(plan: Plan, folder, log=None):
+    """Write waypoints.csv, trajectory.npz, plan.json and plan.png into `folder`, positions in
+    the map frame (the planner's local frame shifted back by `frame_origin`); a georeferenced
+    mission's autopilot and GIS files too (`exports`, with the flown path of `log`)."""
+    from drake_gnc.exports import write_exports
     from drake_gnc.report import plot_plan
 
     w = plan.waypoints
-    rows = np.column_stack([w.t, w.position, w.velocity, w.acceleration, w.corner.astype(int)])
+    to_map = plan.field.to_map
+    rows = np.column_stack(
+        [w.t, to_map(w.position), w.velocity, w.acceleration, w.corner.astype(int)]
+    )
     np.savetxt(
         folder / "waypoints.csv",
         rows,
@@ -187,18 +219,23 @@ def write_plan(plan: Plan, folder):
         fmt=["%.6f"] * 10 + ["%d"],
     )
     S, Q, R = plan.weights
+    x0, Y, X = plan.x0.copy(), w.Y.copy(), plan.samples_X.copy()
+    for a in (x0, Y, X):
+        a[..., :3] = to_map(a[..., :3])
     np.savez(
         folder / "trajectory.npz",
         t0=np.float64(plan.trajectory.t0),
-        x0=plan.x0,
+        x0=x0,
         t_wp=w.t,
-        Y=w.Y,
+        Y=Y,
         S=S,
         Q=Q,
         R=R,
         t=plan.samples_t,
-        X=plan.samples_X,
+        X=X,
         U=plan.samples_U,
     )
     (folder / "plan.json").write_text(json.dumps(plan_summary(plan), indent=2) + "\n")
     plot_plan(plan, folder / "plan.png")
+    if plan.field.georef is not None:
+        write_exports(plan, folder, log)

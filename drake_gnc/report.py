@@ -33,6 +33,64 @@ def _map_axes(ax, field):
     ax.set_aspect("equal")
 
 
+def _tick_label(v, step):
+    return f"{v:.{max(0, -int(np.floor(np.log10(step))))}f}"
+
+
+def _georeferenced_axes(ax, field):
+    """Label a map plot drawn in the local frame with the map frame's coordinates (the CRS's
+    easting and northing), and add a scale bar and a north arrow (true north: the CRS's
+    grid north turned by its meridian convergence)."""
+    from matplotlib.ticker import MaxNLocator
+    from mpl_toolkits.axes_grid1.anchored_artists import AnchoredSizeBar
+
+    geo = field.georef
+    for axis, o, lim in (
+        (ax.xaxis, field.frame_origin[0], ax.get_xlim()),
+        (ax.yaxis, field.frame_origin[1], ax.get_ylim()),
+    ):
+        ticks = MaxNLocator(5).tick_values(lim[0] + o, lim[1] + o)
+        ticks = ticks[(ticks >= lim[0] + o) & (ticks <= lim[1] + o)]
+        step = ticks[1] - ticks[0] if len(ticks) > 1 else 1.0
+        axis.set_ticks(ticks - o, labels=[_tick_label(v, step) for v in ticks])
+    if field.georef.crs.to_epsg() is not None:
+        ax.set_xlabel(f"easting (m, {geo.name})")
+        ax.set_ylabel(f"northing (m, {geo.name})")
+    else:
+        lon, lat, _ = geo.to_lon_lat_alt([[0.0, 0.0, 0.0]])[0]
+        ax.set_xlabel(f"east (m) of {lat:.6f} N, {lon:.6f} E")
+        ax.set_ylabel("north (m)")
+    width = ax.get_xlim()[1] - ax.get_xlim()[0]
+    bar = 10.0 ** np.floor(np.log10(width / 4))
+    bar *= 5 if 5 * bar <= width / 4 else 2 if 2 * bar <= width / 4 else 1
+    ax.add_artist(
+        AnchoredSizeBar(ax.transData, bar, f"{bar:g} m", "lower left", frameon=True, pad=0.4)
+    )
+    x0, x1, y0, y1 = field.grid.extent
+    a = np.radians(
+        geo.north_deg(
+            0.5 * (x0 + x1) + field.frame_origin[0], 0.5 * (y0 + y1) + field.frame_origin[1]
+        )
+    )
+    tip = (0.06, 0.88)
+    arrow = {"xy": tip, "xycoords": "axes fraction", "textcoords": "offset points"}
+    ax.annotate(
+        "",
+        xytext=(22 * np.sin(a), -22 * np.cos(a)),
+        **arrow,
+        arrowprops={"arrowstyle": "->", "lw": 2.0, "color": "tab:red"},
+    )
+    ax.annotate(
+        "N",
+        xytext=(-9 * np.sin(a), 9 * np.cos(a)),
+        **arrow,
+        ha="center",
+        va="center",
+        fontsize=8,
+        bbox={"boxstyle": "round", "fc": "white", "lw": 0.5},
+    )
+
+
 def plot_plan(plan, out_png):
     """Fig. 9: the coverage path and way-points over the map (inflation in grey)."""
     fig, ax = plt.subplots(figsize=(8, 6), dpi=110)
@@ -69,6 +127,8 @@ def plot_plan(plan, out_png):
         f"{p.length_m:.1f} m, coverage {100 * p.coverage_fraction:.1f} %"
     )
     ax.legend(loc="upper right", fontsize=7)
+    if plan.field.georef is not None:
+        _georeferenced_axes(ax, plan.field)
     fig.tight_layout()
     fig.savefig(out_png)
     plt.close(fig)
@@ -91,7 +151,7 @@ def _png(fig):
 
 
 def _obstacles(ax, plan):
-    for ob in plan.mission.obstacles:
+    for ob in plan.obstacles():
         ax.add_patch(plt.Circle((ob.x, ob.y), ob.radius, color="tab:orange", zorder=4))
 
 
@@ -120,6 +180,8 @@ def flight_figures(plan, log):
     ax.plot(d["position"][:, 0], d["position"][:, 1], color="tab:red", lw=0.8, label="flown")
     _obstacles(ax, plan)
     _finish(ax, "Fig. 9: coverage path over the map, and the flown path", loc="upper right")
+    if plan.field.georef is not None:
+        _georeferenced_axes(ax, plan.field)
     figs.append(("Coverage path over the map (Fig. 9)", _png(fig)))
 
     fig, ax = plt.subplots(figsize=(8, 5), dpi=90)

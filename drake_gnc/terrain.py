@@ -210,9 +210,15 @@ class Terrain:
         )
 
 
-def load_dem(path, grid: OccupancyGrid) -> Terrain:
-    """Read a single-band GeoTIFF DEM (metres) placed in the map frame by its tie point and
-    pixel scale; it must cover the whole map and hold no NaN or no-data value."""
+def load_dem(path, grid: OccupancyGrid, georef=None, frame_origin=(0.0, 0.0, 0.0)) -> Terrain:
+    """Read a single-band GeoTIFF DEM of ground heights (m) covering the whole map, with no
+    NaN or no-data value, as a `Terrain` in the local frame (map frame - `frame_origin`).
+
+    With no CRS in the file, or no georeference in the mission, it is placed in the map
+    frame by its tie point and pixel scale and its heights are map z. A georeferenced
+    mission's DEM with a CRS is reprojected into the map's CRS with rasterio (bilinear)
+    unless it is in it already, and its heights are taken above the vertical datum
+    (docs/georeference.md)."""
     import rasterio
     from rasterio.errors import NotGeoreferencedWarning, RasterioIOError
 
@@ -228,6 +234,7 @@ def load_dem(path, grid: OccupancyGrid) -> Terrain:
                 t = ds.transform
                 z = ds.read(1).astype(float)
                 nodata = ds.nodata
+                src_crs = ds.crs
     except RasterioIOError as e:
         raise InputError(path, "(file)", f"not a readable GeoTIFF: {e}") from None
     if abs(t.b) > 1e-12 or abs(t.d) > 1e-12:
@@ -238,16 +245,30 @@ def load_dem(path, grid: OccupancyGrid) -> Terrain:
         raise InputError(path, "nodata", "the DEM has no-data cells")
     if not np.all(np.isfinite(z)):
         raise InputError(path, "values", "the DEM holds NaN or infinite heights")
+    ox, oy, _ = frame_origin
+    if src_crs is not None and src_crs.is_geographic and georef is None:
+        raise InputError(
+            path,
+            "crs",
+            f"the DEM is in degrees ({src_crs.to_string()}): give the mission a `crs` or "
+            "`origin_lla` so that it can be placed",
+        )
+    if src_crs is not None and georef is not None:
+        from pyproj import CRS
+
+        if not CRS.from_wkt(src_crs.to_wkt()).equals(georef.crs, ignore_axis_order=True):
+            return _reprojected_dem(path, z, t, src_crs, grid, georef, frame_origin)
+        z = z - georef.height_datum_m
     # Pixel (row r, col c) centre: x = c0 + (c + 1/2) a, y = f + (r + 1/2) e (e < 0: north-up).
     dx, dy = t.a, t.e
-    xc0 = t.c + 0.5 * dx
-    yc0 = t.f + 0.5 * dy
+    xc0 = t.c - ox + 0.5 * dx
+    yc0 = t.f - oy + 0.5 * dy
     if dy < 0:
         z = z[::-1]
         yc0 = yc0 + (z.shape[0] - 1) * dy
         dy = -dy
     xmin, xmax, ymin, ymax = grid.extent
-    dem_ext = (t.c, t.c + z.shape[1] * t.a, yc0 - 0.5 * dy, yc0 + (z.shape[0] - 0.5) * dy)
+    dem_ext = (t.c - ox, t.c - ox + z.shape[1] * t.a, yc0 - 0.5 * dy, yc0 + (z.shape[0] - 0.5) * dy)
     tol = 1e-6
     if (
         dem_ext[0] > xmin + tol
@@ -258,16 +279,67 @@ def load_dem(path, grid: OccupancyGrid) -> Terrain:
         raise InputError(
             path,
             "extent",
-            f"DEM covers x {dem_ext[0]:.2f}..{dem_ext[1]:.2f}, y {dem_ext[2]:.2f}..{dem_ext[3]:.2f}"
-            f" m but the map spans x {xmin:.2f}..{xmax:.2f}, y {ymin:.2f}..{ymax:.2f} m",
+            f"DEM covers x {dem_ext[0] + ox:.2f}..{dem_ext[1] + ox:.2f}, y {dem_ext[2] + oy:.2f}.."
+            f"{dem_ext[3] + oy:.2f} m but the map spans x {xmin + ox:.2f}..{xmax + ox:.2f}, "
+            f"y {ymin + oy:.2f}..{ymax + oy:.2f} m",
         )
     return Terrain(z, xc0, yc0, dx, dy)
 
 
-def write_dem(path, heights_north_up, x_left, y_top, pixel_size):
-    """Write a single-band float32 GeoTIFF DEM (row 0 at the north edge) with rasterio."""
+def _reprojected_dem(path, z, t, src_crs, grid, georef, frame_origin):
+    """The DEM warped onto a north-up grid in the map's CRS that covers the map with a pixel
+    to spare on every side, at the resolution GDAL picks for the warp."""
+    from rasterio.crs import CRS as RioCRS
+    from rasterio.enums import Resampling
+    from rasterio.transform import array_bounds
+    from rasterio.warp import calculate_default_transform, reproject
+
+    dst_crs = RioCRS.from_wkt(georef.crs.to_wkt())
+    h, w = z.shape
+    fit, _, _ = calculate_default_transform(src_crs, dst_crs, w, h, *array_bounds(h, w, t))
+    res = min(abs(fit.a), abs(fit.e))
+    ox, oy, _ = frame_origin
+    xmin, xmax, ymin, ymax = grid.extent
+    nx = int(np.ceil((xmax - xmin) / res)) + 2
+    ny = int(np.ceil((ymax - ymin) / res)) + 2
+    left, top = xmin + ox - res, ymax + oy + res
+    out = np.full((ny, nx), np.nan)
+    reproject(
+        z,
+        out,
+        src_transform=t,
+        src_crs=src_crs,
+        dst_transform=north_up(left, top, res, res),
+        dst_crs=dst_crs,
+        src_nodata=np.nan,
+        dst_nodata=np.nan,
+        resampling=Resampling.bilinear,
+    )
+    if not np.all(np.isfinite(out)):
+        raise InputError(
+            path,
+            "extent",
+            f"the DEM ({src_crs.to_string()}) does not cover the map after reprojection to "
+            f"{georef.name}: no height at {np.count_nonzero(~np.isfinite(out))} of {out.size} "
+            "pixels",
+        )
+    heights = out[::-1] - georef.height_datum_m  # row 0 south, as Terrain takes it
+    return Terrain(heights, left - ox + 0.5 * res, top - oy - (ny - 0.5) * res, res, res)
+
+
+def north_up(left, top, dx, dy):
+    """The affine transform of a north-up raster: pixels dx wide, dy high, its top-left corner
+    at (left, top) (rasterio's from_origin, built directly)."""
+    from rasterio.transform import Affine
+
+    return Affine(dx, 0.0, left, 0.0, -dy, top)
+
+
+def write_dem(path, heights_north_up, x_left, y_top, pixel_size, crs=None, pixel_height=None):
+    """Write a single-band float32 GeoTIFF DEM (row 0 at the north edge) with rasterio, in
+    `crs` (anything rasterio takes; none by default) with pixels `pixel_size` wide and
+    `pixel_height` (default: as wide) high."""
     import rasterio
-    from rasterio.transform import from_origin
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
@@ -279,20 +351,26 @@ def write_dem(path, heights_north_up, x_left, y_top, pixel_size):
             width=heights_north_up.shape[1],
             count=1,
             dtype="float32",
-            transform=from_origin(x_left, y_top, pixel_size, pixel_size),
+            transform=north_up(x_left, y_top, pixel_size, pixel_height or pixel_size),
+            crs=crs,
         ) as ds:
             ds.write(heights_north_up.astype(np.float32), 1)
 
 
 @dataclass
 class Field:
-    """The mission's terrain: occupancy grid, its copy inflated by the airframe's radius plus
-    the safety radius (where the vehicle's centre may go), and the ground."""
+    """The mission's terrain in the local frame (the map frame shifted by `frame_origin`,
+    m; zero unless the mission has a `crs`): occupancy grid, its copy inflated by the
+    airframe's radius plus the safety radius (where the vehicle's centre may go), the ground,
+    and where the map frame is on the Earth (`georef.Georeference`, or None)."""
 
     grid: OccupancyGrid
     inflated: OccupancyGrid
     terrain: Terrain
     inflation_m: float
+    frame_origin: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    georef: object = None
+    boundary: object = None  # shapely Polygon of the field's edge, local frame, if given
 
     def centroid(self):
         """Centroid (x, y) of the field's free cells: the paper's polygon centroid S_p."""
@@ -300,11 +378,50 @@ class Field:
         x, y = self.grid.cell_centres(i, j)
         return float(x.mean()), float(y.mean())
 
+    def to_map(self, points):
+        """Local-frame points (..., 3) or (..., 2) in the map frame."""
+        p = np.asarray(points, float)
+        return p + self.frame_origin[: p.shape[-1]]
+
+    def outline(self):
+        """The field's edge (shapely Polygon, local frame): the vector field's boundary, or
+        the outer edge of the grid's free cells with the rows inside filled."""
+        if self.boundary is not None:
+            return self.boundary
+        from rasterio.features import shapes
+        from shapely.geometry import shape
+
+        g = self.grid
+        filled = ndimage.binary_fill_holes(g.free)[::-1].astype(np.uint8)
+        x0, _, _, y1 = g.extent
+        t = north_up(x0, y1, g.resolution, g.resolution)
+        parts = [shape(geom) for geom, v in shapes(filled, mask=filled > 0, transform=t) if v]
+        return max(parts, key=lambda p: p.area).simplify(g.resolution / 2)
+
 
 def load_field(mission) -> Field:
-    grid = load_occupancy_map(mission.map)
+    from drake_gnc.georef import georeference
+
+    georef = georeference(mission)
+    boundary = None
+    if mission.field is not None:
+        from drake_gnc.vector_field import load_vector_field
+
+        grid, boundary = load_vector_field(mission, georef)
+        key_file, key = mission.field, "(features)"
+    else:
+        grid = load_occupancy_map(mission.map)
+        key_file, key = mission.map, "image"
     if not grid.free.any():
-        raise InputError(mission.map, "image", "the map has no free cell: nothing to cover")
-    terrain = load_dem(mission.dem, grid) if mission.dem else Terrain()
+        raise InputError(key_file, key, "the map has no free cell: nothing to cover")
+    origin = np.zeros(3)
+    if mission.crs is not None:  # compute near the field, not 5e6 m from the CRS's origin
+        origin[:2] = grid.origin
+        grid = OccupancyGrid(grid.free, grid.resolution, grid.origin - origin[:2])
+        if boundary is not None:
+            from shapely.affinity import translate
+
+            boundary = translate(boundary, -origin[0], -origin[1])
+    terrain = load_dem(mission.dem, grid, georef, origin) if mission.dem else Terrain()
     inflation = mission.vehicle.radius_m + mission.safety_radius_m
-    return Field(grid, grid.inflated(inflation), terrain, inflation)
+    return Field(grid, grid.inflated(inflation), terrain, inflation, origin, georef, boundary)
