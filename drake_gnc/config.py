@@ -50,6 +50,25 @@ class VehicleConfig:
     moment_ratio_m: float = _f(0.0245, "moment_ratio", lo=0.0, lo_open=True)
     radius_m: float = _f(0.435, "radius", lo=0.0, lo_open=True)
     rotor_max_thrust_n: float = _f(30.0, "rotor_max_thrust", lo=0.0, lo_open=True)
+    # Drag (docs/wind.md [drag]), felt only where the mission has a `wind` section: linear
+    # rotor drag per body axis (x, y, z), N s/m, and the frame's quadratic drag
+    # (rho C_d A / 2), N s^2/m^2.
+    rotor_drag_n_s_m: tuple = field(default=(0.4, 0.4, 0.1), metadata={"yaml": "rotor_drag"})
+    parasitic_drag_n_s2_m2: float = _f(0.03, "parasitic_drag", lo=0.0)
+
+
+@dataclass(frozen=True)
+class WindConfig:
+    """The air (docs/wind.md): a mean wind in the map frame and Dryden turbulence of
+    horizontal intensity `gust_std` (MIL-F-8785C low altitude; 0: none). A mission without a
+    `wind` section flies the paper's drag-free plant; with one, still air included, the
+    vehicle's drag acts."""
+
+    mean_m_s: tuple = field(default=(0.0, 0.0, 0.0), metadata={"yaml": "mean"})
+    gust_std_m_s: float = _f(0.0, "gust_std", lo=0.0, hi=10.0)
+    # The gusts and the drag are sampled at this rate and held: the turbulence's bandwidth
+    # is under 1 Hz at these heights, and the drag changes by millinewtons in 10 ms.
+    rate_hz: float = _f(100.0, "rate", lo=1.0, hi=10000.0)
 
 
 @dataclass(frozen=True)
@@ -173,6 +192,7 @@ class Mission:
     controller: ControllerConfig = ControllerConfig()
     replanner: ReplannerConfig = ReplannerConfig()
     verdict: VerdictConfig = VerdictConfig()
+    wind: WindConfig | None = None
 
     def with_seed(self, seed: int) -> Mission:
         return dataclasses.replace(self, seed=int(seed))
@@ -185,6 +205,7 @@ _SECTIONS = {
     "controller": ControllerConfig,
     "replanner": ReplannerConfig,
     "verdict": VerdictConfig,
+    "wind": WindConfig,
 }
 
 
@@ -330,7 +351,7 @@ def load_mission(path) -> Mission:
         raise InputError(path, "obstacles", "expected a list of cylinders")
     values["obstacles"] = tuple(_parse_obstacle(path, i, o) for i, o in enumerate(obstacles))
     for name, cls in _SECTIONS.items():
-        if name in data:
+        if data.get(name) is not None:
             values[name] = cls(**_parse_fields(cls, data[name], path, f"{name}."))
     mission = Mission(path=path.resolve(), **values)
     _check_consistency(mission)
@@ -350,6 +371,8 @@ def _check_consistency(m: Mission):
             f"four rotors of {m.vehicle.rotor_max_thrust_n:g} N leave no margin to fly "
             f"{weight:.1f} N (need over {1.2 * weight / 4.0:.1f} N each)",
         )
+    if min(m.vehicle.rotor_drag_n_s_m) < 0:
+        raise InputError(p, "vehicle.rotor_drag", "must be >= 0")
     if min(m.controller.rho) <= 0:
         raise InputError(p, "controller.rho", "must be positive")
     if min(m.controller.k_omega) <= 0:
@@ -360,15 +383,18 @@ def _check_consistency(m: Mission):
     ):
         if math.hypot(*v) < 1e-9:
             raise InputError(p, f"sensors.{key}", "must be a non-zero vector")
-    ticks = m.sensors.rate_hz / m.replanner.range_rate_hz
-    if abs(ticks - round(ticks)) > 1e-9 * ticks or round(ticks) < 1:
-        raise InputError(
-            p,
-            "replanner.range_rate",
-            f"{m.replanner.range_rate_hz:g} Hz is not sensors.rate_hz "
-            f"({m.sensors.rate_hz:g} Hz) over a whole number: its updates must fall on the "
-            "controller's ticks",
-        )
+    clocks = [("replanner.range_rate", m.replanner.range_rate_hz)]
+    if m.wind is not None:
+        clocks.append(("wind.rate", m.wind.rate_hz))
+    for key, rate in clocks:
+        ticks = m.sensors.rate_hz / rate
+        if abs(ticks - round(ticks)) > 1e-9 * ticks or round(ticks) < 1:
+            raise InputError(
+                p,
+                key,
+                f"{rate:g} Hz is not sensors.rate_hz ({m.sensors.rate_hz:g} Hz) over a whole "
+                "number: its updates must fall on the controller's ticks",
+            )
     g = _unit(m.sensors.gravity_direction)
     b = _unit(m.sensors.magnetic_direction)
     if abs(sum(x * y for x, y in zip(g, b, strict=True))) > 0.99:

@@ -52,6 +52,7 @@ from drake_gnc.signals import (
     REPLANNER_STATUS,
 )
 from drake_gnc.verdict import FlightChecks
+from drake_gnc.wind import Aerodynamics
 
 
 @dataclass
@@ -67,6 +68,7 @@ class ClosedLoop:
     x0: np.ndarray  # initial position
     mixer: np.ndarray  # (4, 4): rotor thrust demand = mixer @ (f, tau)
     replanner: object = None
+    aerodynamics: object = None
 
 
 def _logger(b, name, port, period):
@@ -92,7 +94,11 @@ def build_closed_loop(plan, use_filter=None, trajectory=None):
     sens, ctrl = mission.sensors, mission.controller
     # The re-planner's updates are a whole number of control ticks apart (config checks it).
     every_ticks = round(sens.rate_hz / mission.replanner.range_rate_hz)
-    period = tick_period(sens.rate_hz, (every_ticks,) if mission.obstacles else ())
+    slower = [every_ticks] if mission.obstacles else []
+    if mission.wind is not None:
+        air_ticks = round(sens.rate_hz / mission.wind.rate_hz)
+        slower.append(air_ticks)
+    period = tick_period(sens.rate_hz, slower)
     if use_filter is not None:
         ctrl = dataclasses.replace(ctrl, attitude_filter="mahony" if use_filter else "none")
     traj = plan.trajectory if trajectory is None else trajectory
@@ -146,6 +152,19 @@ def build_closed_loop(plan, use_filter=None, trajectory=None):
         replanner, tracked = add_replanner(b, setup, ref.get_output_port())
         b.Connect(ranges.GetOutputPort("ranges"), replanner.GetInputPort("ranges"))
     b.Connect(tracked, controller.GetInputPort("reference"))
+    aero = None
+    if mission.wind is not None:  # the air: wind, gusts and drag on the airframe
+        airspeed = max(float(np.linalg.norm(mission.wind.mean_m_s[:2])), mission.cruise_speed_m_s)
+        aero = b.AddSystem(
+            Aerodynamics(
+                mission.wind, mission.vehicle, mission.altitude_agl_m, airspeed, air_ticks * period
+            )
+        )
+        b.Connect(plant.get_state_output_port(), aero.GetInputPort("plant_state"))
+        b.Connect(
+            aero.GetOutputPort("generalized_force"),
+            plant.get_applied_generalized_force_input_port(),
+        )
     b.Connect(ctrl_out["rotors"], rotors.get_input_port())
     # One logger at the controller's samples for everything that changes at its rate (one
     # system publishing per tick, not seven), its rows named by signals.FLIGHT_LOG.
@@ -167,6 +186,12 @@ def build_closed_loop(plan, use_filter=None, trajectory=None):
     loggers = {"flight": _logger(b, "flight", mux.get_output_port(), period)}
     if replanner is not None:  # its status changes only at its updates: logged at their rate
         loggers["replanner"] = _logger(b, "replanner", replanner.GetOutputPort("status"), every)
+    if aero is not None:
+        air = b.AddSystem(Multiplexer([3, 6]))
+        air.set_name("logged_air")
+        b.Connect(aero.GetOutputPort("wind_velocity"), air.get_input_port(0))
+        b.Connect(aero.GetOutputPort("generalized_force"), air.get_input_port(1))
+        loggers["air"] = _logger(b, "air", air.get_output_port(), air_ticks * period)
     diagram = b.Build()
     diagram.set_name("vineyard_flight")
     return ClosedLoop(
@@ -181,6 +206,7 @@ def build_closed_loop(plan, use_filter=None, trajectory=None):
         traj.state([traj.t0])[0, :3],
         np.array(gains.mixer),
         replanner,
+        aero,
     )
 
 
@@ -203,6 +229,8 @@ class Flight:
                 self.context.DisableCaching()
             loop.diagram.SetRandomContext(self.context, RandomGenerator(int(seed)))
             loop.imu.set_seed(self.context, seed)
+            if loop.aerodynamics is not None:
+                loop.aerodynamics.set_seed(self.context, seed)
             pctx = loop.plant.GetMyMutableContextFromRoot(self.context)
             q = np.zeros(7)
             if initial_rotation is not None:
@@ -353,6 +381,14 @@ def collect_log(loop: ClosedLoop, ctx):
             "measured_gyro": imu[:, IMU.gyro],
         }
     )
+    if "air" in logs:
+        # As the re-planner's status below: a flight sample at t sees the air set at the
+        # last update before t, logged at the air's first sample >= t (or in the context).
+        at, air = logs["air"]
+        now = loop.aerodynamics.air(ctx)
+        air = np.vstack([air, now])[np.searchsorted(at, t - 1e-9)]
+        out["wind_velocity"] = air[:, :3]
+        out["drag_force"] = air[:, 6:9]
     if "replanner" in logs:
         # A sample at time t logs the status before that instant's update: the one set at
         # the last update before t, which the status log holds at its first sample >= t

@@ -245,6 +245,19 @@ def flight_figures(plan, log):
         _finish(ax, "Fig. 19: re-planning around the obstacles (APF)")
         figs.append(("Re-planning (Fig. 19)", _png(fig)))
 
+    if "wind_velocity" in d:
+        fig, axs = plt.subplots(2, 1, figsize=(8, 5), dpi=90, sharex=True)
+        for k, c in enumerate("xyz"):
+            axs[0].plot(t, d["wind_velocity"][:, k], lw=0.7, label=f"wind {c}")
+            axs[1].plot(t, d["drag_force"][:, k], lw=0.7, label=f"drag {c}")
+        axs[0].set_ylabel("wind (m/s, map)")
+        axs[1].set_ylabel("drag (N, map)")
+        axs[0].legend(fontsize=7, ncol=3)
+        axs[1].legend(fontsize=7, ncol=3)
+        axs[-1].set_xlabel("t (s)")
+        axs[0].set_title("The air: mean wind with Dryden gusts, and the drag on the airframe")
+        figs.append(("Wind and drag", _png(fig)))
+
     err = np.linalg.norm(log["position"] - log["reference_position"], axis=1)
     fig, ax = plt.subplots(figsize=(8, 3.5), dpi=90)
     ax.semilogy(log["t"], np.maximum(err, 1e-7) * 1e3, lw=0.4)
