@@ -1,5 +1,5 @@
 """Command line: `drake-gnc plan MISSION.yaml --out DIR`, `drake-gnc fly MISSION.yaml --out DIR
-[--seed N]`.
+[--seed N]`, `drake-gnc campaign CAMPAIGN.yaml --out DIR [--workers N] [--scheduler ADDRESS]`.
 
 Exit codes (DESIGN.md): 0 done; 1 a flight that did not complete its mission (its folder is
 written, with the reason); 2 bad input, one line `error: FILE: KEY: what is wrong`; 3 an
@@ -53,6 +53,21 @@ def _fly(args):
     return 0
 
 
+def _campaign(args):
+    with deferred_sigint():
+        from drake_gnc.campaign import CampaignProgress, load_campaign, run_campaign
+
+    total = load_campaign(args.campaign).runs
+    s = run_campaign(args.campaign, args.out, args.workers, args.scheduler, CampaignProgress(total))
+    lo, hi = s["success_rate_95ci"]
+    print(
+        f"campaign: {s['completed']}/{s['runs']} completed ({100 * s['success_rate']:.1f} %, "
+        f"95 % CI {100 * lo:.1f}-{100 * hi:.1f} %), {s['flown_now']} flown in {s['wall_s']:.0f} s"
+    )
+    print(f"report: {Path(args.out).resolve() / 'campaign.html'}")
+    return 0
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(prog="drake-gnc", description=__doc__.splitlines()[0])
     sub = ap.add_subparsers(dest="command", required=True)
@@ -65,6 +80,12 @@ def main(argv=None):
     f.add_argument("--out", type=Path, required=True)
     f.add_argument("--seed", type=int, default=None, help="noise seed (default: the mission's)")
     f.set_defaults(run=_fly)
+    c = sub.add_parser("campaign", help="many flights on dask.distributed (Monte Carlo)")
+    c.add_argument("campaign", type=Path)
+    c.add_argument("--out", type=Path, required=True)
+    c.add_argument("--workers", type=int, default=None, help="local worker processes (cores)")
+    c.add_argument("--scheduler", default=None, help="address of a running dask scheduler")
+    c.set_defaults(run=_campaign)
     args = ap.parse_args(argv)
     try:
         return args.run(args)

@@ -50,6 +50,9 @@ class VehicleConfig:
     moment_ratio_m: float = _f(0.0245, "moment_ratio", lo=0.0, lo_open=True)
     radius_m: float = _f(0.435, "radius", lo=0.0, lo_open=True)
     rotor_max_thrust_n: float = _f(30.0, "rotor_max_thrust", lo=0.0, lo_open=True)
+    # Model mismatch: the controller's mass and inertia are the plant's x (1 + these).
+    mass_error: float = _f(0.0, lo=-0.5, hi=1.0)
+    inertia_error: float = _f(0.0, lo=-0.5, hi=1.0)
     # Drag (docs/wind.md [drag]), felt only where the mission has a `wind` section: linear
     # rotor drag per body axis (x, y, z), N s/m, and the frame's quadratic drag
     # (rho C_d A / 2), N s^2/m^2.
@@ -283,8 +286,8 @@ def _parse_obstacle(file, i, item):
     return Obstacle(**vals)
 
 
-def load_mission(path) -> Mission:
-    """Read and validate `mission.yaml`; relative paths in it are relative to the file."""
+def read_yaml(path) -> dict:
+    """A YAML file's top-level mapping; InputError for an unreadable file or bad YAML."""
     path = Path(path)
     try:
         text = path.read_text()
@@ -298,6 +301,17 @@ def load_mission(path) -> Mission:
         raise InputError(path, where, f"not valid YAML: {getattr(e, 'problem', e)}") from None
     if not isinstance(data, dict):
         raise InputError(path, "(top level)", "expected a mapping of keys")
+    return data
+
+
+def load_mission(path) -> Mission:
+    """Read and validate `mission.yaml`; relative paths in it are relative to the file."""
+    return parse_mission(read_yaml(path), path)
+
+
+def parse_mission(data: dict, path) -> Mission:
+    """Validate a mission's mapping as read from `path` (relative paths resolve beside it)."""
+    path = Path(path)
     data = dict(data)
     special = (*_PATHS, "crs", "origin_lla", "pointing_target", "obstacles", "seed", *_SECTIONS)
     plain = {k: v for k, v in data.items() if k not in special}

@@ -460,7 +460,10 @@ def make_gains(vehicle, controller, sensors, pointing_target, main_line_angle_ra
     r1, r2 = unit(sensors.gravity_direction), unit(sensors.magnetic_direction)
     allocation = allocation_matrix(vehicle.arm_length_m, vehicle.moment_ratio_m)
     g = np.zeros(1, GAINS).view(np.recarray)[0]
-    g.mass, g.inertia, g.gravity = vehicle.mass_kg, vehicle.inertia_kg_m2, vehicle.gravity_m_s2
+    # The controller's model of the airframe: the plant's, off by the configured fractions.
+    g.mass = vehicle.mass_kg * (1.0 + vehicle.mass_error)
+    g.inertia = np.asarray(vehicle.inertia_kg_m2) * (1.0 + vehicle.inertia_error)
+    g.gravity = vehicle.gravity_m_s2
     g.k_x, g.k_v, g.rho, g.k_omega = (
         controller.k_x,
         controller.k_v,

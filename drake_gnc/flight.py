@@ -87,14 +87,30 @@ def diagram_picture(diagram, folder):
     return svg.stdout[svg.stdout.find("<svg") :]
 
 
-def fly(mission_path, out, seed=None, progress=None, t_final=None) -> FlightResult:
-    """The project's main job (DESIGN.md): MISSION.yaml -> DIR. Raises InputError on bad
-    input before anything is written."""
-    mission = load_mission(mission_path)
-    if seed is not None:
-        mission = dataclasses.replace(mission, seed=int(seed))
-    plan = plan_mission(mission)
-    loop = build_closed_loop(plan)
+@dataclasses.dataclass
+class Outcome:
+    """A simulated flight, before anything is written."""
+
+    plan: object
+    loop: object
+    log: dict
+    wall_s: float
+    failure: str | None
+    surroundings: object
+
+    def metrics(self):
+        m = self.plan.mission
+        return flight_metrics(
+            self.plan, self.log, self.wall_s, m.seed, self.failure, self.surroundings
+        )
+
+
+def simulate_mission(mission, plan=None, loop=None, progress=None, t_final=None) -> Outcome:
+    """Plan (unless `plan` is given), build (unless `loop` is: a diagram of the same mission
+    may fly again, its state is in a new Context) and fly `mission`. Raises InputError on bad
+    input; a flight that breaks a rule comes back with its `failure`."""
+    plan = plan_mission(mission) if plan is None else plan
+    loop = build_closed_loop(plan) if loop is None else loop
     checks = FlightChecks.for_flight(plan, loop.mixer, surroundings(plan))
     failure = None
     try:
@@ -105,15 +121,30 @@ def fly(mission_path, out, seed=None, progress=None, t_final=None) -> FlightResu
         if e.log is None:
             raise
         failure, log, wall = str(e), e.log, e.wall_s
+    return Outcome(plan, loop, log, wall, failure, checks.surroundings)
+
+
+def write_flight(outcome: Outcome, out) -> FlightResult:
+    """The flight's folder (DIR of `fly`), written atomically; returns its FlightResult."""
+    plan, log = outcome.plan, outcome.log
     with atomic_folder(out) as tmp:
         write_plan(plan, tmp, log)
         save_log(tmp / "log.npz", log, plan.field.frame_origin)
-        metrics = flight_metrics(plan, log, wall, mission.seed, failure, checks.surroundings)
+        metrics = outcome.metrics()
         t0 = time.perf_counter()
-        svg = diagram_picture(loop.diagram, tmp)
+        svg = diagram_picture(outcome.loop.diagram, tmp)
         replay_bytes = write_replay(tmp / "replay.html", plan, log)
         write_report(tmp / "report.html", plan, log, metrics, svg)
         metrics["report_build_time_s"] = time.perf_counter() - t0
         metrics["replay_bytes"] = replay_bytes
         (tmp / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
     return FlightResult(Path(out), metrics, replay_bytes, metrics["report_build_time_s"])
+
+
+def fly(mission_path, out, seed=None, progress=None, t_final=None) -> FlightResult:
+    """The project's main job (DESIGN.md): MISSION.yaml -> DIR. Raises InputError on bad
+    input before anything is written."""
+    mission = load_mission(mission_path)
+    if seed is not None:
+        mission = dataclasses.replace(mission, seed=int(seed))
+    return write_flight(simulate_mission(mission, progress=progress, t_final=t_final), out)

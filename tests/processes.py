@@ -1,8 +1,15 @@
-"""`drake-gnc` run as a user runs it: a separate process, for tests that signal it."""
+"""Separate processes the tests start: `drake-gnc` run as a user runs it (for tests that
+signal it), and headless Chromium rendering our pages."""
 
 import os
+import shutil
 import subprocess
 import sys
+
+import numpy as np
+from PIL import Image
+
+CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 
 
 def start_fly(mission, out, **env):
@@ -15,3 +22,28 @@ def start_fly(mission, out, **env):
         text=True,
         env=dict(os.environ, PYTHONUNBUFFERED="1", **env),
     )
+
+
+def screenshot(page, png, size="1000,800"):
+    """A headless, offline Chromium screenshot of `page` (RGB array)."""
+    cmd = [
+        CHROMIUM,
+        "--headless",
+        "--no-sandbox",
+        "--disable-gpu",
+        "--enable-unsafe-swiftshader",
+        "--use-angle=swiftshader",
+        "--disable-quic",
+        "--no-first-run",
+        "--disable-background-networking",
+        "--disable-component-update",
+        "--disable-sync",
+        "--host-resolver-rules=MAP * ~NOTFOUND",  # offline: any network load would fail
+        f"--user-data-dir={png.parent / 'chromium-profile'}",
+        f"--window-size={size}",
+        "--virtual-time-budget=10000",
+        f"--screenshot={png}",
+        page.as_uri(),
+    ]
+    subprocess.run(cmd, capture_output=True, timeout=180, check=True)
+    return np.asarray(Image.open(png).convert("RGB")).astype(int)

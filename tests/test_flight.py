@@ -4,12 +4,10 @@ import json
 import re
 import shutil
 import signal
-import subprocess
 
 import numpy as np
 import pytest
-from PIL import Image
-from processes import start_fly
+from processes import CHROMIUM, screenshot, start_fly
 
 from drake_gnc.cli import main
 from drake_gnc.flight import fly
@@ -30,7 +28,6 @@ DESIGN_KEYS = {
     "realtime_factor",
     "seed",
 }
-CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 
 
 @pytest.fixture(scope="module")
@@ -105,39 +102,15 @@ def test_report_and_replay_contents(flights):
     assert not re.search(r"<(script|link|img|iframe)[^>]+(src|href)=[\"']?https?:", replay)
 
 
-def _screenshot(page, png, size="1000,800"):
-    cmd = [
-        CHROMIUM,
-        "--headless",
-        "--no-sandbox",
-        "--disable-gpu",
-        "--enable-unsafe-swiftshader",
-        "--use-angle=swiftshader",
-        "--disable-quic",
-        "--no-first-run",
-        "--disable-background-networking",
-        "--disable-component-update",
-        "--disable-sync",
-        "--host-resolver-rules=MAP * ~NOTFOUND",  # offline: any network load would fail
-        f"--user-data-dir={png.parent / 'chromium-profile'}",
-        f"--window-size={size}",
-        "--virtual-time-budget=10000",
-        f"--screenshot={png}",
-        page.as_uri(),
-    ]
-    subprocess.run(cmd, capture_output=True, timeout=180, check=True)
-    return np.asarray(Image.open(png).convert("RGB")).astype(int)
-
-
 def test_browser_renders_replay_and_report(flights, tmp_path):
     assert CHROMIUM, "needs Debian's chromium: `make test` installs it (Makefile: sysdeps)"
     d = flights["flat_rectangle"]
-    img = _screenshot(d / "replay.html", tmp_path / "replay.png")
+    img = screenshot(d / "replay.html", tmp_path / "replay.png")
     r, g, b = img[..., 0], img[..., 1], img[..., 2]
     terrain = (g > r + 15) & (g > b + 25)  # the terrain's green, lit
     assert terrain.mean() > 0.05, "the 3D scene did not render"
     assert img.std() > 10
-    img = _screenshot(d / "report.html", tmp_path / "report.png", "1000,2600")
+    img = screenshot(d / "report.html", tmp_path / "report.png", "1000,2600")
     r, g, b = img[..., 0], img[..., 1], img[..., 2]
     blue = (b > 150) & (r < 80) & (g > 90) & (g < 150)  # matplotlib's tab:blue lines
     assert blue.sum() > 200, "the report's figures did not show"

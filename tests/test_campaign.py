@@ -1,0 +1,334 @@
+"""Campaigns on dask.distributed: reproducible draws, every run equal to the same mission
+flown alone, resuming, a killed worker, bad campaign files, the page in a browser."""
+
+import csv
+import json
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+from processes import CHROMIUM, screenshot
+
+from drake_gnc.campaign import draw, load_campaign, prepare
+from drake_gnc.campaign_report import wilson_interval
+from drake_gnc.config import parse_mission
+from drake_gnc.planning import plan_mission
+
+ROOT = Path(__file__).resolve().parents[1]
+FLAT = ROOT / "maps" / "flat_rectangle"
+# Wall-clock figures differ between two flights of the same mission; nothing else may.
+TIMINGS = {"sim_wall_time_s", "realtime_factor", "report_build_time_s", "replay_bytes"}
+
+
+def run(*args, **kw):
+    return subprocess.run(
+        [sys.executable, "-m", "drake_gnc", *map(str, args)], capture_output=True, text=True, **kw
+    )
+
+
+def _campaign(tmp_path, runs=3, seed=5, vary=None, t_final=None, name="c.yaml"):
+    base = tmp_path / "base"
+    if not base.exists():
+        shutil.copytree(FLAT, base)
+    data = {"mission": "base/mission.yaml", "runs": runs, "seed": seed}
+    if t_final is not None:
+        data["t_final"] = t_final
+    data["vary"] = vary or {
+        "seed": {"uniform_int": [0, 1000000]},
+        "wind.mean": {"polar": [0.0, 4.0]},
+        "vehicle.mass_error": {"normal": [0.0, 0.05]},
+        "obstacles": {
+            "random_cylinders": {"count": [0, 2], "radius": [0.2, 0.4], "height": [1.0, 3.0]}
+        },
+    }
+    path = tmp_path / name
+    path.write_text(yaml.safe_dump(data))
+    return path
+
+
+def _rows(out):
+    with open(out / "runs.csv") as f:
+        return list(csv.DictReader(f))
+
+
+def _without_timings(row):
+    return {k: v for k, v in row.items() if k not in TIMINGS}
+
+
+def test_draws_are_reproducible_and_independent_of_the_run_count(tmp_path):
+    """Run r's values depend on (campaign seed, r, key) only: the same in a campaign of 4
+    runs as in one of 12, again on a second reading; another seed draws others."""
+    a = prepare(load_campaign(_campaign(tmp_path, runs=4, name="a.yaml")))
+    b = prepare(load_campaign(_campaign(tmp_path, runs=12, name="b.yaml")))
+    again = prepare(load_campaign(_campaign(tmp_path, runs=4, name="a.yaml")))
+    other = prepare(load_campaign(_campaign(tmp_path, runs=4, seed=6, name="o.yaml")))
+    assert a.values == again.values == b.values[:4]
+    assert a.values != other.values
+    assert len({v["seed"] for v in b.values}) == 12
+
+
+def test_drawn_values_follow_their_distributions(tmp_path):
+    """Bounds and moments of each kind over many draws; random cylinders stand in the free
+    space where the vehicle flies, 3 m or more from the start, clear of each other."""
+    vary = {
+        "seed": {"uniform_int": [3, 7]},
+        "wind.mean": {"polar": [1.0, 4.0]},
+        "vehicle.mass_error": {"normal": [0.02, 0.05]},
+        "wind.gust_std": {"uniform": [0.5, 1.5]},
+        "sensors.vector_noise_variance": {"choice": [1e-4, 5e-4]},
+        "altitude_agl": [1.8, 2.0, 2.2],
+        "obstacles": {
+            "random_cylinders": {"count": [1, 3], "radius": [0.2, 0.4], "height": [1.0, 3.0]}
+        },
+    }
+    c = load_campaign(_campaign(tmp_path, runs=1, vary=vary))
+    plan = plan_mission(parse_mission(c.base, c.mission_path))
+    start = plan.waypoints.position[0, :2]
+    n = 400
+    vals = [draw(c, r, plan.field, start) for r in range(n)]
+    seeds = np.array([v["seed"] for v in vals])
+    assert set(seeds) == {3, 4, 5, 6, 7}
+    speed = np.array([np.hypot(*v["wind.mean"][:2]) for v in vals])
+    assert speed.min() >= 1.0 and speed.max() <= 4.0 and all(v["wind.mean"][2] == 0 for v in vals)
+    angles = np.array([np.arctan2(v["wind.mean"][1], v["wind.mean"][0]) for v in vals])
+    assert (angles > 0).mean() == pytest.approx(0.5, abs=0.1)
+    mass = np.array([v["vehicle.mass_error"] for v in vals])
+    assert mass.mean() == pytest.approx(0.02, abs=0.015) and mass.std() == pytest.approx(
+        0.05, rel=0.2
+    )
+    gust = np.array([v["wind.gust_std"] for v in vals])
+    assert gust.min() >= 0.5 and gust.max() <= 1.5
+    assert {v["sensors.vector_noise_variance"] for v in vals} == {1e-4, 5e-4}
+    assert [v["altitude_agl"] for v in vals[:4]] == [1.8, 2.0, 2.2, 1.8]
+    counts = [len(v["obstacles"]) for v in vals]
+    assert set(counts) == {1, 2, 3}
+    for v in vals:
+        cyl = v["obstacles"]
+        for i, o in enumerate(cyl):
+            assert 0.2 <= o["radius"] <= 0.4 and 1.0 <= o["height"] <= 3.0
+            assert plan.field.inflated.is_free(np.array([o["x"]]), np.array([o["y"]]))[0]
+            assert np.hypot(o["x"] - start[0], o["y"] - start[1]) >= 3.0
+            for p in cyl[:i]:
+                assert np.hypot(o["x"] - p["x"], o["y"] - p["y"]) >= o["radius"] + p["radius"] + 1.0
+
+
+def test_wilson_interval_against_its_formula():
+    # 7 of 10: p = 0.7, z = 1.96: (p + z^2/2n +- z sqrt(p(1-p)/n + z^2/4n^2)) / (1 + z^2/n)
+    lo, hi = wilson_interval(7, 10)
+    assert lo == pytest.approx(0.3968, abs=1e-4) and hi == pytest.approx(0.8922, abs=1e-4)
+    assert wilson_interval(0, 20)[0] == 0.0 and wilson_interval(20, 20)[1] == 1.0
+
+
+@pytest.fixture(scope="module")
+def local_campaign(tmp_path_factory):
+    """3 full flights on a LocalCluster of 2 worker processes."""
+    tmp = tmp_path_factory.mktemp("campaign")
+    path = _campaign(tmp)
+    out = tmp / "out"
+    r = run("campaign", path, "--out", out, "--workers", 2, timeout=600)
+    assert r.returncode == 0, r.stderr
+    return tmp, path, out, r
+
+
+def test_every_run_equals_the_mission_flown_alone(local_campaign):
+    """Each row's metrics, timings aside, equal `drake-gnc fly` of that run's mission."""
+    tmp, path, out, _ = local_campaign
+    prepared = prepare(load_campaign(path))
+    rows = _rows(out)
+    assert [int(r["run"]) for r in rows] == [0, 1, 2]
+    for run_index in (0, 2):
+        mission = tmp / "base" / f"run{run_index}.yaml"
+        mission.write_text(yaml.safe_dump(prepared.missions[run_index]))
+        alone = tmp / f"alone{run_index}"
+        r = run("fly", mission, "--out", alone, timeout=600)
+        assert r.returncode in (0, 1), r.stderr
+        m = json.loads((alone / "metrics.json").read_text())
+        ran = json.loads((out / "runs" / str(run_index) / "metrics.json").read_text())
+        for k, v in m.items():
+            if k not in TIMINGS and k in ran:
+                assert ran[k] == v, k
+        assert set(m) - TIMINGS <= set(ran) | TIMINGS
+    varied = rows[1]
+    assert json.loads(varied["wind.mean"]) == prepared.values[1]["wind.mean"]
+    assert int(varied["seed"]) == prepared.values[1]["seed"]
+
+
+def test_campaign_writes_its_page_and_folders(local_campaign):
+    tmp, path, out, r = local_campaign
+    assert "campaign: " in r.stdout and "campaign.html" in r.stdout
+    assert "runs 3/3" in r.stderr  # the progress line
+    rows = _rows(out)
+    for row in rows:
+        folder = out / "runs" / row["run"]
+        if row["mission_completed"] == "False":  # a failed flight has its whole folder
+            assert (folder / "report.html").is_file() and (folder / "replay.html").is_file()
+    # The worst completed flights by tracking error have theirs too.
+    done = sorted(
+        (r for r in rows if r["mission_completed"] == "True"),
+        key=lambda r: -float(r["max_position_error_m"]),
+    )
+    for row in done[:3]:
+        assert (out / "runs" / row["run"] / "report.html").is_file()
+    page = (out / "campaign.html").read_text()
+    assert "success rate" in page and "95 % CI" in page
+    assert "https://" not in page and "http://" not in page
+    assert CHROMIUM, "needs Debian's chromium: `make test` installs it (Makefile: sysdeps)"
+    img = screenshot(out / "campaign.html", tmp / "campaign.png", "1200,2400")
+    r_, g, b = img[..., 0], img[..., 1], img[..., 2]
+    blue = (b > 150) & (r_ < 80) & (g > 90) & (g < 150)  # matplotlib's tab:blue
+    red = (r_ > 180) & (g < 80) & (b < 80)  # and tab:red: completed and failed runs
+    assert blue.sum() + red.sum() > 300, "the campaign's figures did not show"
+
+
+def test_resuming_flies_only_what_is_missing(local_campaign):
+    tmp, path, out, _ = local_campaign
+    before = {p: p.stat().st_mtime_ns for p in (out / "runs").glob("*/metrics.json")}
+    rows = _rows(out)
+    r = run("campaign", path, "--out", out, "--workers", 1, timeout=600)
+    assert r.returncode == 0, r.stderr
+    assert "0 flown" in r.stdout
+    assert {p: p.stat().st_mtime_ns for p in before} == before
+    assert [_without_timings(x) for x in _rows(out)] == [_without_timings(x) for x in rows]
+    shutil.rmtree(out / "runs" / "1")
+    r = run("campaign", path, "--out", out, "--workers", 1, timeout=600)
+    assert r.returncode == 0 and "1 flown" in r.stdout, r.stdout + r.stderr
+    assert [_without_timings(x) for x in _rows(out)] == [_without_timings(x) for x in rows]
+    for p, t in before.items():
+        if p.parent.name != "1":
+            assert p.stat().st_mtime_ns == t
+
+
+def _free_port():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_a_killed_worker_loses_no_run(tmp_path):
+    """A scheduler and two workers as separate processes; one worker is killed while it
+    flies: its run is flown by the other, and every run is in runs.csv once."""
+    port = _free_port()
+    address = f"tcp://127.0.0.1:{port}"
+    dask = [sys.executable, "-m", "distributed.cli.dask_scheduler"]
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    procs = [
+        subprocess.Popen(
+            [*dask, "--host", "127.0.0.1", "--port", str(port), "--no-dashboard"],
+            env=env,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+        )
+    ]
+    worker = [
+        sys.executable,
+        "-m",
+        "distributed.cli.dask_worker",
+        address,
+        "--nthreads",
+        "1",
+        "--no-nanny",
+        "--no-dashboard",
+    ]
+    try:
+        time.sleep(3)
+        for k in range(2):
+            procs.append(
+                subprocess.Popen(
+                    [*worker, "--name", f"w{k}"],
+                    env=env,
+                    stdout=subprocess.DEVNULL,
+                    stderr=subprocess.DEVNULL,
+                )
+            )
+        path = _campaign(tmp_path, runs=4, vary={"seed": [11, 12, 13, 14]}, t_final=30.0)
+        out = tmp_path / "out"
+        camp = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "drake_gnc",
+                "campaign",
+                str(path),
+                "--out",
+                str(out),
+                "--scheduler",
+                address,
+            ],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            env=env,
+        )
+        # Kill worker 0 once the flights are under way (the first run has finished: every
+        # worker has started one).
+        deadline = time.time() + 300
+        while not list((out / "runs").glob("*/metrics.json")) and time.time() < deadline:
+            time.sleep(0.2)
+        procs[1].send_signal(signal.SIGKILL)
+        stdout, stderr = camp.communicate(timeout=600)
+        assert camp.returncode == 0, stderr
+        rows = _rows(out)
+        assert sorted(int(r["run"]) for r in rows) == [0, 1, 2, 3]
+        assert [int(r["seed"]) for r in rows] == [11, 12, 13, 14]
+        for r in rows:
+            m = json.loads((out / "runs" / r["run"] / "metrics.json").read_text())
+            assert m["seed"] == int(r["seed"]) and m["flight_time_s"] == pytest.approx(30.0)
+    finally:
+        for p in procs:
+            p.kill()
+            p.wait()
+
+
+@pytest.mark.parametrize(
+    "text,key",
+    [
+        ("runs: 3\n", "mission"),
+        ("mission: base/mission.yaml\nruns: 0\n", "runs"),
+        ("mission: base/mission.yaml\nruns: 2\ncolour: red\n", "colour"),
+        ("mission: base/nope.yaml\nruns: 2\n", "mission"),
+        (
+            "mission: base/mission.yaml\nruns: 2\nvary: {seed: {poisson: [1]}}\n",
+            "vary.seed.poisson",
+        ),
+        (
+            "mission: base/mission.yaml\nruns: 2\nvary: {seed: {uniform_int: [5, 1]}}\n",
+            "vary.seed.uniform_int",
+        ),
+        ("mission: base/mission.yaml\nruns: 2\nvary: {wind.colour: [1, 2]}\n", "vary.wind.colour"),
+        (
+            "mission: base/mission.yaml\nruns: 2\nvary: {altitude_agl: [2.0, -1.0]}\n",
+            "vary.altitude_agl",
+        ),
+        (
+            "mission: base/mission.yaml\nruns: 2\n"
+            "vary: {seed: {random_cylinders: {count: [0, 1]}}}\n",
+            "vary.seed.random_cylinders",
+        ),
+        ("mission: base/mission.yaml\nruns: 2\nvary: {seed: []}\n", "vary.seed"),
+        ("mission: base/mission.yaml\nruns: 2\nt_final: -3\n", "t_final"),
+    ],
+)
+def test_bad_campaign_files(tmp_path, text, key):
+    shutil.copytree(FLAT, tmp_path / "base")
+    (tmp_path / "c.yaml").write_text(text)
+    out = tmp_path / "out"
+    r = run("campaign", tmp_path / "c.yaml", "--out", out, timeout=300)
+    lines = r.stderr.strip().splitlines()
+    assert r.returncode == 2 and len(lines) == 1 and lines[0].startswith("error: "), r.stderr
+    assert f": {key}:" in lines[0], lines[0]
+    assert not out.exists()
+
+
+def test_a_folder_of_another_campaign_is_refused(local_campaign, tmp_path):
+    _, _, out, _ = local_campaign
+    other = _campaign(tmp_path, runs=2, seed=99)
+    r = run("campaign", other, "--out", out, timeout=300)
+    assert r.returncode == 2 and "another campaign" in r.stderr, r.stderr
