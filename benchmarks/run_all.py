@@ -331,8 +331,35 @@ def bench_replanner():
     )
 
 
+def bench_campaign(runs=16):
+    """Flights per minute of a seeds-only campaign of flat_rectangle on 1 and 2 workers."""
+    import tempfile
+
+    from drake_gnc.campaign import run_campaign
+
+    print(f"\nCampaign: {runs} full flat_rectangle flights over noise seeds, LocalCluster")
+    print(
+        f"{'workers':>8} {'flying s':>9} {'flights/min':>12} {'per core-hour':>14} {'speed-up':>9}"
+    )
+    base = None
+    with tempfile.TemporaryDirectory() as tmp:
+        spec = Path(tmp) / "c.yaml"
+        spec.write_text(
+            f"mission: {ROOT / 'maps/flat_rectangle/mission.yaml'}\nruns: {runs}\nseed: 0\n"
+            "vary:\n  seed: {uniform_int: [0, 1000000]}\n"
+        )
+        for workers in (1, 2):
+            s = run_campaign(spec, Path(tmp) / f"out{workers}", workers=workers)
+            rate = s["flights_per_minute"]
+            base = base or rate
+            print(
+                f"{workers:>8} {s['flying_wall_s']:>9.1f} {rate:>12.2f} "
+                f"{s['flights_per_core_hour']:>14.0f} {rate / base:>9.2f}"
+            )
+
+
 if __name__ == "__main__":
-    which = sys.argv[1:] or ["riccati", "coverage", "flight", "replanner", "sweep"]
+    which = sys.argv[1:] or ["riccati", "coverage", "flight", "replanner", "sweep", "campaign"]
     if "riccati" in which:
         bench_riccati()
     if "coverage" in which:
@@ -343,3 +370,5 @@ if __name__ == "__main__":
         bench_replanner()
     if "sweep" in which:
         bench_attitude_sweep()
+    if "campaign" in which:
+        bench_campaign()

@@ -385,9 +385,13 @@ class CampaignProgress:
         self.total, self.stream = total, stream
         self.tty = stream.isatty()
         self.t0 = time.perf_counter()
+        self._last = -1e9
 
     def __call__(self, done, failed, todo_done, todo):
         wall = time.perf_counter() - self.t0
+        if not self.tty and todo_done < todo and wall - self._last < 15.0:
+            return  # a log file gets a line every 15 s, a terminal one line redrawn
+        self._last = wall
         left = wall / todo_done * (todo - todo_done) if todo_done else float("nan")
         frac = done / self.total
         bar = "#" * int(30 * frac) + "-" * (30 - int(30 * frac))
@@ -443,9 +447,10 @@ def run_campaign(path, out, workers=None, scheduler=None, progress=None) -> dict
     t0 = time.perf_counter()
     client = cluster = None
     try:
+        fly_wall = 0.0
         if todo:
             client, cluster = _client(workers, scheduler)
-            _fly_all(client, prepared, todo, runs_dir, progress)
+            fly_wall = _fly_all(client, prepared, todo, runs_dir, progress)
         metrics = {r: _read(runs_dir, r) for r in range(campaign.runs)}
         worst = _worst(metrics, runs_dir)
         if worst:  # flown again (the same flight: same seed) to write their folders
@@ -460,7 +465,7 @@ def run_campaign(path, out, workers=None, scheduler=None, progress=None) -> dict
             cluster.close()
     wall = time.perf_counter() - t0
     _write_atomic(out / "runs.csv", runs_csv(prepared, metrics))
-    s = summary(prepared, metrics, wall, len(todo), workers if not scheduler else None)
+    s = summary(prepared, metrics, wall, len(todo), fly_wall, workers if not scheduler else None)
     write_campaign_report(out / "campaign.html", prepared, metrics, s)
     return s
 
@@ -479,8 +484,10 @@ def _worst(metrics, runs_dir):
 
 
 def _fly_all(client, prepared, runs, runs_dir, progress, folder=False):
+    """Fly `runs` on the cluster; returns the wall time from submission to the last."""
     from distributed import as_completed
 
+    t0 = time.perf_counter()
     c = prepared.campaign
     futures = {
         client.submit(
@@ -512,6 +519,7 @@ def _fly_all(client, prepared, runs, runs_dir, progress, folder=False):
         failed += 0 if m.get("mission_completed") else 1
         if progress:
             progress(already + finished, failed, finished, len(runs))
+    return time.perf_counter() - t0
 
 
 def runs_csv(prepared: Prepared, metrics: dict) -> str:

@@ -36,8 +36,10 @@ def _values(metrics, key):
     return np.array([m.get(key) if m.get(key) is not None else np.nan for m in metrics], float)
 
 
-def summary(prepared, metrics: dict, wall_s, flown, workers) -> dict:
-    """The campaign's figures: success rate and interval, error percentiles, throughput."""
+def summary(prepared, metrics: dict, wall_s, flown, fly_wall_s, workers) -> dict:
+    """The campaign's figures: success rate and interval, error percentiles, throughput
+    (flights over the wall time from their submission to the last one's end: the cluster's
+    start is left out, the workers' first imports are in)."""
     ms = [metrics[r] for r in sorted(metrics)]
     ok = sum(bool(m.get("mission_completed")) for m in ms)
     err = _values(ms, "max_position_error_m")
@@ -55,11 +57,13 @@ def summary(prepared, metrics: dict, wall_s, flown, workers) -> dict:
         else {},
         "flown_now": flown,
         "wall_s": wall_s,
+        "flying_wall_s": fly_wall_s,
         "simulated_s": sim,
     }
-    if flown and workers:
-        out["flights_per_minute"] = 60.0 * flown / wall_s
-        out["flights_per_core_hour"] = 3600.0 * flown / (wall_s * workers)
+    if flown and fly_wall_s > 0:
+        out["flights_per_minute"] = 60.0 * flown / fly_wall_s
+        if workers:
+            out["flights_per_core_hour"] = 3600.0 * flown / (fly_wall_s * workers)
     return out
 
 
@@ -138,10 +142,9 @@ def write_campaign_report(path, prepared, metrics: dict, s: dict):
         ("wall time (s)", f"{s['wall_s']:.1f}"),
     ]
     if "flights_per_minute" in s:
-        rows += [
-            ("flights per minute", f"{s['flights_per_minute']:.2f}"),
-            ("flights per core-hour", f"{s['flights_per_core_hour']:.0f}"),
-        ]
+        rows.append(("flights per minute", f"{s['flights_per_minute']:.2f}"))
+    if "flights_per_core_hour" in s:
+        rows.append(("flights per core-hour", f"{s['flights_per_core_hour']:.0f}"))
     table = "\n".join(
         f"<tr><td>{html.escape(str(k))}</td><td>{html.escape(str(v))}</td></tr>" for k, v in rows
     )
