@@ -65,6 +65,7 @@ class Way(enum.Enum):
 
 _TANGENT = 2.0  # weight of the tangent in a "beside" episode's repulsion
 _MAX_EPISODE_S = 60.0
+_ROOM_MARGIN_M = 0.1  # m from the inflated free space's edge where the carrot slides along it
 _MERGE_TOL = 0.01  # m and m/s from rest at the corner before merging
 _AHEAD_DT_S = 0.05  # s between the samples of the global path the re-planner looks along
 # an avoidance still going after this is reported, not waited for
@@ -290,6 +291,54 @@ def plan_episode(field, obstacle: Obstacle, ref_p, direction, ceiling, cfg, barr
     )
 
 
+@dataclass(frozen=True)
+class Room:
+    """The inflated free space (where the vehicle's centre may go) as a signed distance
+    field: > 0 inside, m to its edge; < 0 outside [room]."""
+
+    signed_m: np.ndarray  # (rows, cols) at the grid's cell centres
+    normal: np.ndarray  # (rows, cols, 2) unit gradient of signed_m: inward
+    origin: np.ndarray
+    resolution: float
+
+    @classmethod
+    def build(cls, inflated):
+        from scipy import ndimage
+
+        res = inflated.resolution
+        free = np.pad(inflated.free, 1, constant_values=False)  # the map's edge is a wall
+        signed = ndimage.distance_transform_edt(free) - ndimage.distance_transform_edt(~free)
+        signed = signed[1:-1, 1:-1] * res
+        gy, gx = np.gradient(signed)
+        norm = np.hypot(gx, gy)
+        norm[norm == 0.0] = 1.0
+        return cls(signed, np.stack([gx / norm, gy / norm], axis=-1), inflated.origin.copy(), res)
+
+    def at(self, p):
+        """(signed distance m, inward unit normal) at the cell holding point p."""
+        h, w = self.signed_m.shape
+        j = min(max(int((p[0] - self.origin[0]) // self.resolution), 0), w - 1)
+        i = min(max(int((p[1] - self.origin[1]) // self.resolution), 0), h - 1)
+        return float(self.signed_m[i, j]), self.normal[i, j]
+
+    def confine(self, p, v, margin):
+        """The carrot's velocity v at p with what would take it out of the room removed once
+        it is within `margin` of the edge, and a way back in from outside: the field's
+        walls are local to the corridor, and past a corridor's end (a headland, the field's
+        edge) nothing else holds the carrot in."""
+        d, n = self.at(p)
+        if d >= margin:
+            return v
+        out = v[0] * n[0] + v[1] * n[1]
+        vx, vy = v[0], v[1]
+        if out < 0.0:
+            vx, vy = vx - out * n[0], vy - out * n[1]
+        if d < 0.0:
+            speed = math.hypot(v[0], v[1])
+            vx, vy = vx + speed * n[0], vy + speed * n[1]
+        return (vx, vy, v[2])
+
+
 def run_particle(start, target, obstacles, episode, cfg, dt=0.002, t_max=60.0):
     """The paper's particle test: the carrot alone moved by the field from start to target.
     Returns the (K, 3) path."""
@@ -320,6 +369,7 @@ class ReplannerSetup:
     chain: ChainFilter  # over one period
     period_s: float  # s between updates
     ahead: tuple  # the global path sampled every _AHEAD_DT_S: (times, positions, arc length)
+    room: Room  # the inflated free space the carrot is kept in
 
     @classmethod
     def build(cls, obstacles, field, trajectory, corner_times, altitude_agl_m, barrier, cfg,
@@ -341,6 +391,7 @@ class ReplannerSetup:
             ChainFilter(cfg.max_speed_m_s, cfg.max_accel_m_s2, period_s),
             float(period_s),
             (ts, p, s),
+            Room.build(field.inflated),
         )
 
 
@@ -537,6 +588,7 @@ def _next_segment(setup, s, t):
         if mode == Mode.AVOIDING:
             known = [setup.obstacles[k] for k in s.in_corridor]
             v = apf_velocity(carrot, target, known, s.episode, setup.cfg)
+            v = setup.room.confine(carrot, v, _ROOM_MARGIN_M)
         coeffs, end = setup.chain.segment(z, carrot, v)
         carrot = tuple(carrot[i] + setup.period_s * v[i] for i in range(3))
     coeffs.setflags(write=False)

@@ -448,3 +448,51 @@ def test_obstacle_on_the_path_just_before_a_corner_is_passed(tmp_path):
         assert clear >= BARRIER - 0.05
     assert 0 in set(log["replanner_obstacle"].tolist())  # an episode for it
     assert m["max_position_error_m"] < 0.01
+
+
+def test_room_is_the_signed_distance_to_the_inflated_free_space():
+    """Room.signed_m against a brute-force distance between cell centres, and the confined
+    velocity never leaves: random points and velocities near the edge."""
+    from drake_gnc.replanner import Room
+    from drake_gnc.terrain import OccupancyGrid
+
+    rng = np.random.default_rng(3)
+    free = np.ones((30, 40), bool)
+    free[10:14, 5:35] = False  # a row
+    free[:, :2] = False
+    grid = OccupancyGrid(free, 0.1, np.array([-1.0, 2.0]))
+    room = Room.build(grid)
+    ii, jj = np.mgrid[0:32, 0:42]  # the padded grid: the map's edge is occupied
+    pad = np.pad(free, 1, constant_values=False)
+    occ = np.column_stack([ii[~pad], jj[~pad]]) - 1
+    fr = np.column_stack([ii[pad], jj[pad]]) - 1
+    for _ in range(200):
+        i, j = rng.integers(0, 30), rng.integers(0, 40)
+        x, y = grid.cell_centres(i, j)
+        d, n = room.at((x, y))
+        other = occ if free[i, j] else fr
+        brute = np.hypot(*(other - (i, j)).T).min() * 0.1
+        assert d == pytest.approx(brute if free[i, j] else -brute, abs=1e-9)
+        v = rng.normal(size=3)
+        cv = room.confine((x, y), v, 0.1)
+        if d < 0.1:
+            assert cv[0] * n[0] + cv[1] * n[1] >= -1e-12
+        else:
+            np.testing.assert_array_equal(cv, v)
+
+
+def test_a_post_at_a_headland_turn_never_takes_the_airframe_out(tmp_path):
+    """A post on the west headland's turn (a campaign's run): the detour's carrot, drawn past
+    the corridor's end with no wall there, took the airframe onto the field's edge. Kept in
+    the inflated free space, the flight touches nothing, whatever the re-planner makes of
+    the post."""
+    d = tmp_path / "sc"
+    shutil.copytree(ROOT / "maps" / "flat_rectangle", d)
+    (d / "mission.yaml").write_text(
+        "map: ogm.yaml\ndem: dem.tif\nseed: 845357\n"
+        "obstacles: [{x: 1.225, y: 8.525, radius: 0.242169, height: 2.347656}]\n"
+    )
+    res = fly(d / "mission.yaml", tmp_path / "out")
+    m = res.metrics
+    assert not (m["failure"] or "").startswith("collision"), m["failure"]
+    assert m["min_airframe_clearance_m"] > 0.0
