@@ -109,6 +109,10 @@ class ControllerConfig:
     max_closing_speed_m_s: float = _f(
         2.0, "max_closing_speed", lo=0.0, lo_open=True, doc="nested saturation [saturation], m/s"
     )
+    # Integral action on the position error (not in the paper: 0 keeps its controller):
+    # docs/controller.md [integral].
+    k_i: float = _f(0.0, lo=0.0, doc="integral gain, N/(m s)")
+    max_integral_force_n: float = _f(8.0, "max_integral_force", lo=0.0, doc="its bound, N")
     attitude_filter: str = field(default="mahony", metadata={"choices": ("none", "mahony")})
     filter_k_p: float = _f(2.0, lo=0.0, lo_open=True, doc="Mahony vector gain, 1/s")
     filter_k_rate: float = _f(40.0, lo=0.0, lo_open=True, doc="rate-observer gain, 1/s")

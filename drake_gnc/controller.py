@@ -57,6 +57,8 @@ GAINS = np.dtype(
         ("k_omega", "f8", (3,)),  # (roll, pitch, yaw) rate gains, 1/s [rate-gain]
         ("max_feedback", "f8"),  # N, saturation of -k_x e_x - k_v e_v [saturation]
         ("max_closing", "f8"),  # m/s, saturation of (k_x / k_v) e_x inside it
+        ("k_i", "f8"),  # N/(m s), integral of the position error [integral]
+        ("max_integral", "f8"),  # N, bound of the integral's force
         ("r1", "f8", (3,)),  # map-frame direction seen by sensor 1 (unit)
         ("r2", "f8", (3,)),  # map-frame direction seen by sensor 2 (unit)
         ("heading_scale", "f8"),  # 1 / |r1 x r2|^2
@@ -157,12 +159,12 @@ def rotation_from_vectors(g, v1_m, v2_m):
 
 
 @njit
-def desired_attitude(g, x, v, ref, heading):
+def desired_attitude(g, x, v, ref, heading, integral):
     """Eqs. 21-26 and 31: b3_d from the position loop (Eq. 23 with a = x_d'' [eq23]), b2_d from
     the commanded heading `heading` = (psi, psi', psi'') (rad, rad/s, rad/s^2; b2_d's
     horizontal direction (cos psi, sin psi, 0), from `heading_step` [pointing]), and Omega_d,
-    Omega_d' (body frame of R_d, analytic [omega-d]). Returns
-    (|F_d|, (b1_d, b2_d, b3_d), Omega_d, Omega_d_dot)."""
+    Omega_d' (body frame of R_d, analytic [omega-d]); `integral` (m s) the position error's
+    integral [integral]. Returns (|F_d|, (b1_d, b2_d, b3_d), Omega_d, Omega_d_dot)."""
     x_d, v_d, a_d, j_d, s_d = ref[0:3], ref[3:6], ref[6:9], ref[9:12], ref[12:15]
     m = g.mass
     # -k_x e_x - k_v e_v as -k_v (e_v + (k_x / k_v) e_x), the position term (a closing speed)
@@ -179,7 +181,10 @@ def desired_attitude(g, x, v, ref, heading):
     nf = math.sqrt(dot(feedback, feedback))
     if nf > g.max_feedback:
         feedback, feedback_dot = saturate_with_rate(feedback, feedback_dot, nf, g.max_feedback)
-    F_d = feedback + m * a_d  # Eq. 23
+    # The integral's force, outside the saturations: it holds off a steady force (the drag
+    # of a wind) that the position gain alone leaves as an offset of F / k_x.
+    F_d = feedback - g.k_i * integral + m * a_d  # Eq. 23
+    feedback_dot = feedback_dot - g.k_i * e_x
     F_d[2] += m * g.gravity
     b3_d, b3_d_dot, b3_d_ddot = unit_with_rates(F_d, feedback_dot + m * j_d, m * s_d)
     # Eqs. 21-22 with memory [pointing]: b2_d is the heading h(psi) projected normal to b3_d.
@@ -214,10 +219,12 @@ def desired_attitude(g, x, v, ref, heading):
 
 
 @njit
-def control_law(g, v1_m, v2_m, gyro_m, x, v, ref, heading):
-    """Eqs. 27-31: (f, tau, b2_d, b3_d) from the measurements, the reference and the commanded
-    heading (see `desired_attitude`)."""
-    f_d, (b1_d, b2_d, b3_d), Omega_d, Omega_d_dot = desired_attitude(g, x, v, ref, heading)
+def control_law(g, v1_m, v2_m, gyro_m, x, v, ref, heading, integral):
+    """Eqs. 27-31: (f, tau, b2_d, b3_d) from the measurements, the reference, the commanded
+    heading and the position error's integral (see `desired_attitude`)."""
+    f_d, (b1_d, b2_d, b3_d), Omega_d, Omega_d_dot = desired_attitude(
+        g, x, v, ref, heading, integral
+    )
     R_d_T = np.empty((3, 3))
     R_d_T[0], R_d_T[1], R_d_T[2] = b1_d, b2_d, b3_d
     v1_d, v2_d = mat_vec(R_d_T, g.r1), mat_vec(R_d_T, g.r2)
@@ -426,12 +433,27 @@ def controller_tick(gains, x, imu, pv, ref, t, dt):
         pv[POSITION_VELOCITY.velocity],
         ref,
         (psi, psi_dot, psi_ddot),
+        x[S.position_integral],
     )
     out[S.thrust], out[S.torque] = f, tau
     out[S.pointing_command], out[S.thrust_direction_command] = b2_d, b3_d
     out[S.rotors] = allocate(g, f, tau)[0]
     out[S.heading], out[S.heading_rate] = heading_step(psi, psi_dot, psi_ddot, dt)
     out[S.heading_started] = 1.0
+    out[S.position_integral] = integral_step(g, x[S.position_integral], pv, ref, dt)
+    return out
+
+
+@njit
+def integral_step(g, integral, pv, ref, dt):
+    """The position error's integral after one tick [integral]: clamped so that its force
+    k_i |integral| stays within max_integral (no wind-up), and zero when k_i is."""
+    if g.k_i <= 0.0:
+        return integral
+    out = integral + dt * (pv[POSITION_VELOCITY.position] - ref[REFERENCE.position])
+    n = math.sqrt(dot(out, out)) * g.k_i
+    if n > g.max_integral:
+        out = out * (g.max_integral / n)
     return out
 
 
@@ -472,6 +494,7 @@ def make_gains(vehicle, controller, sensors, pointing_target, main_line_angle_ra
     )
     g.max_feedback = controller.max_position_feedback_n
     g.max_closing = controller.max_closing_speed_m_s
+    g.k_i, g.max_integral = controller.k_i, controller.max_integral_force_n
     g.r1, g.r2 = r1, r2
     g.heading_scale = 1.0 / dot(np.cross(r1, r2), np.cross(r1, r2))
     g.pointing_target = pointing_target
@@ -556,7 +579,7 @@ def add_controller(builder, gains, period_s):
     torque tau (N m, body frame) the law asks for; `pointing` (6): b2_d and b3_d (unit, map
     frame); `filter` (8): the filter's rate estimate (rad/s, body), quaternion (w, x, y, z)
     and started flag; `heading` (3): psi (rad), psi' (rad/s), started flag; `rotors` (4):
-    rotor thrust commands (N)."""
+    rotor thrust commands (N); `integral` (3): the position error's integral (m s)."""
     law = builder.AddSystem(GeometricController(gains, period_s))
     parts = CONTROLLER_OUTPUTS
     split = builder.AddSystem(Demultiplexer([p.stop - p.start for p in parts.values()]))

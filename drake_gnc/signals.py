@@ -64,6 +64,7 @@ CONTROLLER_STATE = layout(
     heading_rate=1,
     heading_started=1,
     rotors=4,
+    position_integral=3,
 )
 # The controller's output ports, one per group (controller.add_controller).
 CONTROLLER_OUTPUTS = groups(
@@ -73,6 +74,7 @@ CONTROLLER_OUTPUTS = groups(
     filter=("rate_estimate", "filter_started"),
     heading=("heading", "heading_started"),
     rotors=("rotors", "rotors"),
+    integral=("position_integral", "position_integral"),
 )
 
 # The re-planner's status: its mode (replanner.Mode), the obstacle of the last episode (-1:

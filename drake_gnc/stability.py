@@ -96,7 +96,7 @@ def attitude_sweep(
     y0 = ref.derivatives([0.0])[0]
     g = make_gains(mission.vehicle, ctrl, quiet, plan_q.pointing_target(), plan_q.path.theta_rad)
     heading = (pointing_heading(g, y0), 0.0, 0.0)
-    _, (b1, b2, b3), _, _ = desired_attitude(g, y0[:3], y0[3:6], y0, heading)
+    _, (b1, b2, b3), _, _ = desired_attitude(g, y0[:3], y0[3:6], y0, heading, np.zeros(3))
     Rd = np.column_stack([b1, b2, b3])
     out = []
     for axis in axes:

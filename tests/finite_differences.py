@@ -18,7 +18,9 @@ def assert_desired_rates_match(gains, traj, times, atol_w, atol_dw, h=1e-4):
 
     def rd(t):
         y = traj.derivatives([t])[0]
-        _, (b1, b2, b3), W, dW = desired_attitude(gains, y[:3], y[3:6], y, turning_heading(t))
+        _, (b1, b2, b3), W, dW = desired_attitude(
+            gains, y[:3], y[3:6], y, turning_heading(t), np.zeros(3)
+        )
         return np.column_stack([b1, b2, b3]), np.array(W), np.array(dW)
 
     for t in times:

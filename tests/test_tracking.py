@@ -104,7 +104,7 @@ def test_flight_over_the_pointing_target_stays_smooth(plans):
     g, tr, t, D, passes = _flat_overpass(plans, 0.002)
     assert passes.min() < 0.05  # the flight does pass over S_p
     H = heading_profile(g, D, 0.002)
-    out = [desired_attitude(g, y[:3], y[3:6], y, h) for y, h in zip(D, H, strict=True)]
+    out = [desired_attitude(g, y[:3], y[3:6], y, h, np.zeros(3)) for y, h in zip(D, H, strict=True)]
     b2d = np.array([o[1][1] for o in out])
     W = np.array([o[2] for o in out])
     dW = np.array([o[3] for o in out])

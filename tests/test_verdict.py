@@ -123,7 +123,7 @@ def test_heading_sweep_has_no_singular_point(flat_plan):
         ref = _pass(offset, dt=0.01)
         H = heading_profile(g, ref, 0.01)
         for y, h in zip(ref[::5], H[::5], strict=True):
-            _, _, W, dW = desired_attitude(g, y[:3], y[3:6], y, h)
+            _, _, W, dW = desired_attitude(g, y[:3], y[3:6], y, h, np.zeros(3))
             worst_rate = max(worst_rate, abs(W[2]))
             gyro = (J[1] - J[0]) * W[0] * W[1]
             worst_torque = max(worst_torque, abs(J[2] * dW[2] + gyro))
@@ -141,7 +141,7 @@ def test_heading_points_at_the_target_away_from_it(flat_plan):
     for y, h in list(zip(ref, H, strict=True))[::100]:
         psi, _, weight = bearing(g, y[:3], y[3:6])
         assert weight == 1.0
-        b2 = np.array(desired_attitude(g, y[:3], y[3:6], y, h)[1][1])
+        b2 = np.array(desired_attitude(g, y[:3], y[3:6], y, h, np.zeros(3))[1][1])
         s = -y[:2] / np.linalg.norm(y[:2])
         assert b2[:2] @ s / np.linalg.norm(b2[:2]) > math.cos(math.radians(1.0))
 

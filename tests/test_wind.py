@@ -2,6 +2,7 @@
 from the standard, and the drag law integrated by scipy on a free flight."""
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -128,3 +129,42 @@ def test_same_seed_same_gusts(seed):
 
     np.testing.assert_array_equal(run(seed), run(seed))
     assert np.abs(run(seed) - run(seed + 1)).max() > 0.01
+
+
+def _windy_flight(tmp_path, k_i):
+    import shutil
+
+    from drake_gnc.config import load_mission
+    from drake_gnc.flight import simulate_mission
+
+    root = Path(__file__).resolve().parents[1]
+    d = tmp_path / f"k{k_i}"
+    shutil.copytree(root / "maps" / "flat_rectangle", d)
+    (d / "mission.yaml").write_text(
+        "map: ogm.yaml\ndem: dem.tif\nwind: {mean: [0.0, 4.0, 0.0], gust_std: 0.0}\n"
+        f"controller: {{k_i: {k_i}}}\n"
+    )
+    return simulate_mission(load_mission(d / "mission.yaml"), t_final=16.0)
+
+
+def test_a_crosswind_offsets_the_track_by_drag_over_k_x_and_integral_action_removes_it(
+    tmp_path,
+):
+    """Along the first row at constant speed in a steady crosswind, the position loop alone
+    holds the drag off with an offset F / k_x (F from the drag law at the relative airspeed,
+    computed here); with integral action the offset goes."""
+    out = _windy_flight(tmp_path, 0.0)
+    log, m = out.log, out.plan.mission
+    t = log["t"]
+    sel = (t > 8.0) & (t < 15.0)
+    v = log["reference_velocity"][sel].mean(axis=0)
+    rel = v - np.array([0.0, 4.0, 0.0])
+    c = np.array(m.vehicle.rotor_drag_n_s_m)
+    drag = -c * rel - m.vehicle.parasitic_drag_n_s2_m2 * np.linalg.norm(rel) * rel
+    offset = (log["position"] - log["reference_position"])[sel].mean(axis=0)
+    assert np.linalg.norm(v) > 0.5  # flying along the row
+    np.testing.assert_allclose(offset[1], drag[1] / m.controller.k_x, rtol=0.1)
+    out = _windy_flight(tmp_path, 40.0)
+    log = out.log
+    offset = (log["position"] - log["reference_position"])[sel].mean(axis=0)
+    assert np.abs(offset).max() < 3e-3
