@@ -10,7 +10,7 @@ import math
 
 import numpy as np
 
-from drake_gnc.report import _png, plt
+from drake_gnc.report import figure_png, figures_html, html_page, plt
 
 WORST = 3  # completed flights with the largest tracking error also get their folders
 FIGURES = (
@@ -105,7 +105,7 @@ def _figures(prepared, metrics):
     axs[0].legend(fontsize=7)
     fig.suptitle("Empirical distributions (CDFs) over the runs")
     fig.tight_layout()
-    figs.append(("Distributions", _png(fig)))
+    figs.append(("Distributions", figure_png(fig)))
     for key in prepared.campaign.vary:
         x = np.array([_scalar(prepared.values[r][key]) for r in sorted(metrics)], dtype=object)
         if any(v is None for v in x):
@@ -123,7 +123,7 @@ def _figures(prepared, metrics):
             ax.set_ylabel(label)
         axs[0].legend(fontsize=7)
         fig.tight_layout()
-        figs.append((f"Against {key}", _png(fig)))
+        figs.append((f"Against {key}", figure_png(fig)))
     return figs
 
 
@@ -165,21 +165,9 @@ def write_campaign_report(path, prepared, metrics: dict, s: dict):
         f"<td>{html.escape(json.dumps(prepared.values[r]))}</td></tr>"
         for r in worst
     )
-    figs = "\n".join(
-        f'<figure><img alt="{html.escape(t)}" src="data:image/png;base64,{b}">'
-        f"<figcaption>{html.escape(t)}</figcaption></figure>"
-        for t, b in _figures(prepared, metrics)
-    )
+    figs = figures_html(_figures(prepared, metrics))
     name = html.escape(prepared.campaign.path.name)
-    page = f"""<!DOCTYPE html>
-<html lang="en"><head><meta charset="utf-8">
-<title>drake_gnc campaign: {name}</title>
-<style>
-body {{ font-family: sans-serif; max-width: 72rem; margin: 1rem auto; color: #222; }}
-table {{ border-collapse: collapse; }} td {{ border: 1px solid #ccc; padding: 0.2rem 0.6rem; }}
-figure {{ margin: 1rem 0; }} img {{ max-width: 100%; }}
-</style></head><body>
-<h1>Campaign {name}: {s["completed"]} of {s["runs"]} flights completed</h1>
+    body = f"""<h1>Campaign {name}: {s["completed"]} of {s["runs"]} flights completed</h1>
 <p>Base mission <code>{html.escape(str(prepared.campaign.mission_path))}</code>, campaign seed
 {prepared.campaign.seed}; every run's values and metrics are in <code>runs.csv</code>.</p>
 <h2>Summary</h2>
@@ -195,9 +183,7 @@ figure {{ margin: 1rem 0; }} img {{ max-width: 100%; }}
 {worst_rows}
 </table>
 <h2>Figures</h2>
-{figs}
-</body></html>
-"""
+{figs}"""
     tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(page)
+    tmp.write_text(html_page(f"drake_gnc campaign: {prepared.campaign.path.name}", body, 72))
     tmp.replace(path)

@@ -143,7 +143,8 @@ def _decimate(log, n=3000):
     }
 
 
-def _png(fig):
+def figure_png(fig):
+    """A matplotlib figure as base64 PNG (closed after)."""
     buf = io.BytesIO()
     fig.savefig(buf, format="png")
     plt.close(fig)
@@ -182,14 +183,14 @@ def flight_figures(plan, log):
     _finish(ax, "Fig. 9: coverage path over the map, and the flown path", loc="upper right")
     if plan.field.georef is not None:
         _georeferenced_axes(ax, plan.field)
-    figs.append(("Coverage path over the map (Fig. 9)", _png(fig)))
+    figs.append(("Coverage path over the map (Fig. 9)", figure_png(fig)))
 
     fig, ax = plt.subplots(figsize=(8, 5), dpi=90)
     ax.plot(plan.samples_X[:, 0], plan.samples_X[:, 1], color="tab:blue", label="trajectory")
     ax.scatter(w[:, 0], w[:, 1], s=12, c="tab:green", zorder=3, label="way-points")
     ax.set_aspect("equal")
     _finish(ax, "Fig. 10: Riccati minimum-snap trajectory through the way-points")
-    figs.append(("Trajectory in 2D (Fig. 10)", _png(fig)))
+    figs.append(("Trajectory in 2D (Fig. 10)", figure_png(fig)))
 
     fig = plt.figure(figsize=(8, 6), dpi=90)
     ax = fig.add_subplot(projection="3d")
@@ -197,7 +198,7 @@ def flight_figures(plan, log):
     ax.plot(*d["position"].T, color="tab:red", lw=0.6, label="flown")
     ax.scatter(*w.T, s=8, c="tab:green")
     _finish(ax, "Fig. 11: trajectory in 3D", ("x (m)", "y (m)", "z (m)"))
-    figs.append(("Trajectory in 3D (Fig. 11)", _png(fig)))
+    figs.append(("Trajectory in 3D (Fig. 11)", figure_png(fig)))
 
     for key, name, num in (("measured_b1", "b_1 (up)", 12), ("measured_b2", "b_2 (magnetic)", 13)):
         fig, ax = plt.subplots(figsize=(8, 3.5), dpi=90)
@@ -206,7 +207,7 @@ def flight_figures(plan, log):
         ax.set_xlabel("t (s)")
         ax.legend(fontsize=7, ncol=3)
         ax.set_title(f"Fig. {num}: measured vector {name}, body frame (noisy IMU)")
-        figs.append((f"Measured vector {name} (Fig. {num})", _png(fig)))
+        figs.append((f"Measured vector {name} (Fig. {num})", figure_png(fig)))
 
     fig, axs = plt.subplots(3, 1, figsize=(8, 6), dpi=90, sharex=True)
     for k, c in enumerate("xyz"):
@@ -216,7 +217,7 @@ def flight_figures(plan, log):
     axs[0].legend(fontsize=7)
     axs[-1].set_xlabel("t (s)")
     axs[0].set_title("Figs. 14-15: tracking of the reference position")
-    figs.append(("Tracking (Figs. 14-15)", _png(fig)))
+    figs.append(("Tracking (Figs. 14-15)", figure_png(fig)))
 
     fig, axs = plt.subplots(2, 1, figsize=(8, 5), dpi=90, sharex=True)
     for k, c in enumerate("xyz"):
@@ -228,7 +229,7 @@ def flight_figures(plan, log):
     axs[1].legend(fontsize=6, ncol=6)
     axs[-1].set_xlabel("t (s)")
     axs[0].set_title("Figs. 16-18: pointing (b2) and thrust (b3) directions, commanded and flown")
-    figs.append(("Pointing and thrust directions (Figs. 16-18)", _png(fig)))
+    figs.append(("Pointing and thrust directions (Figs. 16-18)", figure_png(fig)))
 
     if "replanner_active" in log and log["replanner_active"].any():
         fig, ax = plt.subplots(figsize=(8, 6), dpi=90)
@@ -243,7 +244,7 @@ def flight_figures(plan, log):
         )
         _obstacles(ax, plan)
         _finish(ax, "Fig. 19: re-planning around the obstacles (APF)")
-        figs.append(("Re-planning (Fig. 19)", _png(fig)))
+        figs.append(("Re-planning (Fig. 19)", figure_png(fig)))
 
     if "wind_velocity" in d:
         fig, axs = plt.subplots(2, 1, figsize=(8, 5), dpi=90, sharex=True)
@@ -256,7 +257,7 @@ def flight_figures(plan, log):
         axs[1].legend(fontsize=7, ncol=3)
         axs[-1].set_xlabel("t (s)")
         axs[0].set_title("The air: mean wind with Dryden gusts, and the drag on the airframe")
-        figs.append(("Wind and drag", _png(fig)))
+        figs.append(("Wind and drag", figure_png(fig)))
 
     err = np.linalg.norm(log["position"] - log["reference_position"], axis=1)
     fig, ax = plt.subplots(figsize=(8, 3.5), dpi=90)
@@ -265,7 +266,7 @@ def flight_figures(plan, log):
     ax.set_xlabel("t (s)")
     ax.set_ylabel("|x - x_ref| (mm)")
     ax.set_title("Figs. 20-21: position error profile")
-    figs.append(("Position error (Figs. 20-21)", _png(fig)))
+    figs.append(("Position error (Figs. 20-21)", figure_png(fig)))
     return figs
 
 
@@ -298,6 +299,36 @@ def _fmt(v, f):
     return f.format(v)
 
 
+_CSS = """body { font-family: sans-serif; margin: 1rem auto; color: #222; }
+table { border-collapse: collapse; } td { border: 1px solid #ccc; padding: 0.2rem 0.6rem; }
+figure { margin: 1rem 0; } img { max-width: 100%; }
+.diagram svg { max-width: 100%; height: auto; }
+.bad { color: #b00; font-weight: bold; }"""
+
+
+def html_page(title, body, width_rem=60):
+    """A self-contained page: our style, `body` (HTML) inside."""
+    return f"""<!DOCTYPE html>
+<html lang="en"><head><meta charset="utf-8">
+<title>{html.escape(title)}</title>
+<style>
+{_CSS}
+body {{ max-width: {width_rem}rem; }}
+</style></head><body>
+{body}
+</body></html>
+"""
+
+
+def figures_html(figs):
+    """[(title, base64 PNG)] as embedded figures with captions."""
+    return "\n".join(
+        f'<figure><img alt="{html.escape(title)}" src="data:image/png;base64,{b64}">'
+        f"<figcaption>{html.escape(title)}</figcaption></figure>"
+        for title, b64 in figs
+    )
+
+
 def write_report(path, plan, log, metrics, diagram_svg=None):
     """One self-contained page: metrics, the paper's figures, the replay link, the diagram."""
     rows = "\n".join(
@@ -305,11 +336,7 @@ def write_report(path, plan, log, metrics, diagram_svg=None):
         for k, label, f in _ROWS
         if k in metrics and not (k == "failure" and metrics[k] is None)
     )
-    figs = "\n".join(
-        f'<figure><img alt="{html.escape(title)}" src="data:image/png;base64,{b64}">'
-        f"<figcaption>{html.escape(title)}</figcaption></figure>"
-        for title, b64 in flight_figures(plan, log)
-    )
+    figs = figures_html(flight_figures(plan, log))
     if diagram_svg:
         diagram = f'<div class="diagram">{diagram_svg}</div>'
     else:
@@ -321,17 +348,7 @@ def write_report(path, plan, log, metrics, diagram_svg=None):
     why = html.escape(metrics.get("failure") or "")
     cls = "" if metrics["mission_completed"] else "bad"
     name = html.escape(plan.mission.path.parent.name)
-    page = f"""<!DOCTYPE html>
-<html lang="en"><head><meta charset="utf-8">
-<title>drake_gnc flight: {name}</title>
-<style>
-body {{ font-family: sans-serif; max-width: 60rem; margin: 1rem auto; color: #222; }}
-table {{ border-collapse: collapse; }} td {{ border: 1px solid #ccc; padding: 0.2rem 0.6rem; }}
-figure {{ margin: 1rem 0; }} img {{ max-width: 100%; }}
-.diagram svg {{ max-width: 100%; height: auto; }}
-.bad {{ color: #b00; font-weight: bold; }}
-</style></head><body>
-<h1>Flight over {name}: mission {status}</h1>
+    body = f"""<h1>Flight over {name}: mission {status}</h1>
 <p class="{cls}">{why}</p>
 <p>Mokrane et al., Sensors 2022, pipeline: ISOA coverage, way-points, Riccati minimum-snap
 trajectory, APF re-planning, vector-measurement geometric SE(3) control, noisy IMU.
@@ -344,7 +361,5 @@ Mission file: <code>{html.escape(str(plan.mission.path))}</code>.
 <h2>Figures</h2>
 {figs}
 <h2>The Drake diagram</h2>
-{diagram}
-</body></html>
-"""
-    path.write_text(page)
+{diagram}"""
+    path.write_text(html_page(f"drake_gnc flight: {plan.mission.path.parent.name}", body))
