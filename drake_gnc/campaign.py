@@ -32,9 +32,10 @@ from pathlib import Path
 import numpy as np
 
 from drake_gnc.config import parse_mission, read_yaml
-from drake_gnc.errors import InputError
+from drake_gnc.errors import ClusterError, InputError
 from drake_gnc.files import atomic_folder
 
+NO_WORKERS_S = 60.0  # s with no worker and runs waiting before a campaign stops
 KINDS = ("uniform", "uniform_int", "normal", "choice", "polar", "random_cylinders")
 
 
@@ -485,7 +486,7 @@ def _worst(metrics, runs_dir):
 
 def _fly_all(client, prepared, runs, runs_dir, progress, folder=False):
     """Fly `runs` on the cluster; returns the wall time from submission to the last."""
-    from distributed import as_completed
+    from distributed import wait
 
     t0 = time.perf_counter()
     c = prepared.campaign
@@ -512,13 +513,28 @@ def _fly_all(client, prepared, runs, runs_dir, progress, folder=False):
         and (runs_dir / str(r) / "metrics.json").is_file()
         and not _read(runs_dir, r).get("mission_completed")
     )
-    finished = 0
-    for future in as_completed(futures):
-        m = future.result()
-        finished += 1
-        failed += 0 if m.get("mission_completed") else 1
-        if progress:
-            progress(already + finished, failed, finished, len(runs))
+    finished, pending, idle_since = 0, set(futures), None
+    while pending:
+        try:
+            done, pending = wait(pending, timeout=5.0, return_when="FIRST_COMPLETED")
+        except TimeoutError:  # none ended in the last 5 s
+            done = set()
+        for future in done:
+            m = future.result()
+            finished += 1
+            failed += 0 if m.get("mission_completed") else 1
+            if progress:
+                progress(already + finished, failed, finished, len(runs))
+        # Runs wait for workers forever: with none for a while, say so and stop (resumable).
+        if pending and not client.scheduler_info().get("workers"):
+            idle_since = idle_since or time.perf_counter()
+            if time.perf_counter() - idle_since > NO_WORKERS_S:
+                raise ClusterError(
+                    f"no dask worker for {NO_WORKERS_S:.0f} s with {len(pending)} runs to fly; "
+                    "the runs done are kept: start workers and run the same command again"
+                )
+        else:
+            idle_since = None
     return time.perf_counter() - t0
 
 

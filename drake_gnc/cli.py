@@ -16,7 +16,7 @@ import tempfile
 import traceback
 from pathlib import Path
 
-from drake_gnc.errors import FlightError, InputError
+from drake_gnc.errors import ClusterError, FlightError, InputError
 from drake_gnc.files import atomic_folder
 from drake_gnc.interrupts import deferred_sigint
 
@@ -94,6 +94,9 @@ def main(argv=None):
         return 2
     except FlightError as e:
         print(f"flight: {e}; no output written", file=sys.stderr)
+        return 1
+    except ClusterError as e:
+        print(f"campaign: stopped: {e}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
         print("error: interrupted; no output written", file=sys.stderr)

@@ -25,3 +25,8 @@ class FlightError(Exception):
     log = None
     wall_s = 0.0
     t_s = None
+
+
+class ClusterError(Exception):
+    """A campaign's cluster cannot fly its runs (no workers left, a scheduler that does not
+    answer); the runs done so far are kept, and the same command resumes (exit 1)."""

@@ -13,6 +13,7 @@ import numpy as np
 from pydrake.geometry import (
     Cylinder,
     Meshcat,
+    MeshcatParams,
     MeshcatVisualizer,
     MeshcatVisualizerParams,
     Rgba,
@@ -82,7 +83,9 @@ def vine_mesh(field):
 
 def write_replay(path, plan, log, fps=12.0):
     """Record the flight in Meshcat and write the self-contained HTML; returns its size."""
-    meshcat = Meshcat()
+    # An ephemeral port on localhost: processes writing replays side by side (a campaign's
+    # workers) would otherwise race for the first free port from 7000.
+    meshcat = Meshcat(MeshcatParams(host="localhost", port=0))
     try:
         _static_scene(meshcat, plan, log)
         html = _record(meshcat, plan, log, fps)

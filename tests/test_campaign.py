@@ -219,12 +219,13 @@ def test_a_killed_worker_loses_no_run(tmp_path):
     address = f"tcp://127.0.0.1:{port}"
     dask = [sys.executable, "-m", "distributed.cli.dask_scheduler"]
     env = dict(os.environ, PYTHONUNBUFFERED="1")
+    logs = [open(tmp_path / f"{name}.log", "w") for name in ("scheduler", "w0", "w1")]
     procs = [
         subprocess.Popen(
             [*dask, "--host", "127.0.0.1", "--port", str(port), "--no-dashboard"],
             env=env,
-            stdout=subprocess.DEVNULL,
-            stderr=subprocess.DEVNULL,
+            stdout=logs[0],
+            stderr=subprocess.STDOUT,
         )
     ]
     worker = [
@@ -244,8 +245,8 @@ def test_a_killed_worker_loses_no_run(tmp_path):
                 subprocess.Popen(
                     [*worker, "--name", f"w{k}"],
                     env=env,
-                    stdout=subprocess.DEVNULL,
-                    stderr=subprocess.DEVNULL,
+                    stdout=logs[k + 1],
+                    stderr=subprocess.STDOUT,
                 )
             )
         path = _campaign(tmp_path, runs=4, vary={"seed": [11, 12, 13, 14]}, t_final=30.0)
@@ -273,7 +274,12 @@ def test_a_killed_worker_loses_no_run(tmp_path):
         while not list((out / "runs").glob("*/metrics.json")) and time.time() < deadline:
             time.sleep(0.2)
         procs[1].send_signal(signal.SIGKILL)
-        stdout, stderr = camp.communicate(timeout=600)
+        try:
+            stdout, stderr = camp.communicate(timeout=600)
+        except subprocess.TimeoutExpired:
+            camp.kill()
+            w1 = (tmp_path / "w1.log").read_text()[-3000:]
+            raise AssertionError(f"the campaign hung; the surviving worker's log:\n{w1}") from None
         assert camp.returncode == 0, stderr
         rows = _rows(out)
         assert sorted(int(r["run"]) for r in rows) == [0, 1, 2, 3]
@@ -285,6 +291,8 @@ def test_a_killed_worker_loses_no_run(tmp_path):
         for p in procs:
             p.kill()
             p.wait()
+        for f in logs:
+            f.close()
 
 
 @pytest.mark.parametrize(
@@ -332,3 +340,38 @@ def test_a_folder_of_another_campaign_is_refused(local_campaign, tmp_path):
     other = _campaign(tmp_path, runs=2, seed=99)
     r = run("campaign", other, "--out", out, timeout=300)
     assert r.returncode == 2 and "another campaign" in r.stderr, r.stderr
+
+
+def test_a_cluster_without_workers_stops_the_campaign_instead_of_hanging(tmp_path, monkeypatch):
+    """Runs wait for workers forever: with none for NO_WORKERS_S the campaign stops, says
+    why, and keeps what it has (here nothing) for the same command to resume."""
+    import drake_gnc.campaign as campaign
+    from drake_gnc.errors import ClusterError
+
+    port = _free_port()
+    scheduler = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "distributed.cli.dask_scheduler",
+            "--host",
+            "127.0.0.1",
+            "--port",
+            str(port),
+            "--no-dashboard",
+        ],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    try:
+        time.sleep(3)
+        monkeypatch.setattr(campaign, "NO_WORKERS_S", 2.0)
+        path = _campaign(tmp_path, runs=2, vary={"seed": [1, 2]}, t_final=2.0)
+        t0 = time.time()
+        with pytest.raises(ClusterError, match="no dask worker"):
+            campaign.run_campaign(path, tmp_path / "out", scheduler=f"tcp://127.0.0.1:{port}")
+        assert time.time() - t0 < 60
+        assert not list((tmp_path / "out" / "runs").glob("*/metrics.json"))
+    finally:
+        scheduler.kill()
+        scheduler.wait()
