@@ -9,6 +9,8 @@ flown paths, S_p) is set once. The file plays offline: Drake inlines the viewer.
 
 from __future__ import annotations
 
+import gc
+
 import numpy as np
 from pydrake.geometry import (
     Cylinder,
@@ -90,7 +92,12 @@ def write_replay(path, plan, log, fps=12.0):
         _static_scene(meshcat, plan, log)
         html = _record(meshcat, plan, log, fps)
     finally:
+        # Meshcat must be destroyed on the thread that made it (Drake asserts it, and the
+        # process ends). The recording's diagram holds it in a reference cycle, which the
+        # garbage collector would free on whatever thread it runs next: in a campaign's
+        # worker, not the task's. Collect it here.
         del meshcat
+        gc.collect()
     path.write_text(html)
     return path.stat().st_size
 

@@ -375,3 +375,39 @@ def test_a_cluster_without_workers_stops_the_campaign_instead_of_hanging(tmp_pat
     finally:
         scheduler.kill()
         scheduler.wait()
+
+
+REPLAY_ON_A_THREAD = """
+import gc, sys, threading
+from pathlib import Path
+from drake_gnc.config import load_mission
+from drake_gnc.flight import simulate_mission
+from drake_gnc.replay import write_replay
+
+out = simulate_mission(load_mission(sys.argv[1]), t_final=1.0)
+t = threading.Thread(target=write_replay, args=(Path(sys.argv[2]), out.plan, out.log))
+t.start()
+t.join()
+gc.collect()  # on another thread than the replay's Meshcat was made on
+print("alive")
+"""
+
+
+def test_a_replay_written_on_a_workers_thread_does_not_end_the_process(tmp_path):
+    """A dask worker runs its tasks on a thread of its own; Drake ends the process if a
+    Meshcat is destroyed on another thread than its maker's, which the garbage collector
+    did (the first campaign on a clean clone lost both its workers so)."""
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-c",
+            REPLAY_ON_A_THREAD,
+            str(FLAT / "mission.yaml"),
+            str(tmp_path / "replay.html"),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert r.returncode == 0 and "alive" in r.stdout, r.stderr[-2000:]
+    assert (tmp_path / "replay.html").stat().st_size > 1e6
