@@ -22,6 +22,7 @@ import io
 import json
 import math
 import os
+import shutil
 import sys
 import time
 import traceback
@@ -439,6 +440,8 @@ def run_campaign(path, out, workers=None, scheduler=None, progress=None) -> dict
     (out / "runs").mkdir(parents=True, exist_ok=True)
     _write_atomic(stamp, json.dumps(sig, indent=1) + "\n")
     runs_dir = out / "runs"
+    for stale in runs_dir.glob(".*"):  # a run's folder half-written by a worker that died
+        shutil.rmtree(stale, ignore_errors=True)
 
     def done(run):
         return (runs_dir / str(run) / "metrics.json").is_file()

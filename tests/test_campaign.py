@@ -198,8 +198,10 @@ def test_resuming_flies_only_what_is_missing(local_campaign):
     assert {p: p.stat().st_mtime_ns for p in before} == before
     assert [_without_timings(x) for x in _rows(out)] == [_without_timings(x) for x in rows]
     shutil.rmtree(out / "runs" / "1")
+    (out / "runs" / ".1.half-written").mkdir()  # as a worker that died writing run 1 leaves
     r = run("campaign", path, "--out", out, "--workers", 1, timeout=600)
     assert r.returncode == 0 and "1 flown" in r.stdout, r.stdout + r.stderr
+    assert not list((out / "runs").glob(".*"))
     assert [_without_timings(x) for x in _rows(out)] == [_without_timings(x) for x in rows]
     for p, t in before.items():
         if p.parent.name != "1":
