@@ -50,6 +50,12 @@ class VehicleConfig:
     moment_ratio_m: float = _f(0.0245, "moment_ratio", lo=0.0, lo_open=True)
     radius_m: float = _f(0.435, "radius", lo=0.0, lo_open=True)
     rotor_max_thrust_n: float = _f(30.0, "rotor_max_thrust", lo=0.0, lo_open=True)
+    # Rotors (docs/wind.md [rotors]): first-order lag of each rotor's thrust behind its
+    # command (s; 0: ideal), and the plant's thrust and yaw-moment coefficients off the
+    # controller's model by these fractions.
+    motor_time_constant_s: float = _f(0.0, "motor_time_constant", lo=0.0, hi=1.0)
+    thrust_error: float = _f(0.0, lo=-0.5, hi=1.0)
+    moment_error: float = _f(0.0, lo=-0.5, hi=1.0)
     # Model mismatch: the controller's mass and inertia are the plant's x (1 + these).
     mass_error: float = _f(0.0, lo=-0.5, hi=1.0)
     inertia_error: float = _f(0.0, lo=-0.5, hi=1.0)

@@ -39,7 +39,7 @@ from pydrake.systems.primitives import (
 from drake_gnc.controller import add_controller, make_gains
 from drake_gnc.errors import FlightError
 from drake_gnc.interrupts import deferred_sigint
-from drake_gnc.plant import add_quadrotor
+from drake_gnc.plant import add_quadrotor, start_rotors
 from drake_gnc.reference import make_reference_source
 from drake_gnc.replanner import Mode, RangeSensor, ReplannerSetup, add_replanner
 from drake_gnc.sensors import Imu
@@ -69,6 +69,8 @@ class ClosedLoop:
     mixer: np.ndarray  # (4, 4): rotor thrust demand = mixer @ (f, tau)
     replanner: object = None
     aerodynamics: object = None
+    rotors: object = None  # plant.rotor_dynamics: limits, and lag (started at hover)
+    hover_thrust_n: float = 0.0
 
 
 def _logger(b, name, port, period):
@@ -207,6 +209,8 @@ def build_closed_loop(plan, use_filter=None, trajectory=None):
         np.array(gains.mixer),
         replanner,
         aero,
+        rotors,
+        mission.vehicle.mass_kg * mission.vehicle.gravity_m_s2,
     )
 
 
@@ -240,6 +244,7 @@ class Flight:
             q[4:] = loop.x0 if initial_position is None else initial_position
             loop.plant.SetPositions(pctx, q)
             loop.plant.SetVelocities(pctx, np.zeros(6))
+            start_rotors(loop.rotors, self.context, loop.hover_thrust_n / 4.0)
         ResetIntegratorFromFlags(self.sim, "runge_kutta2", loop.period)
         self.sim.get_mutable_integrator().set_fixed_step_mode(True)
         # A clone's initialisation events have run already: run again, they would sample anew.

@@ -15,7 +15,8 @@ from pydrake.geometry import Box, Cylinder, Sphere
 from pydrake.math import RigidTransform, RotationMatrix
 from pydrake.multibody.plant import AddMultibodyPlantSceneGraph, Propeller, PropellerInfo
 from pydrake.multibody.tree import SpatialInertia, UnitInertia
-from pydrake.systems.primitives import Saturation
+from pydrake.systems.framework import DiagramBuilder
+from pydrake.systems.primitives import FirstOrderLowPassFilter, Saturation
 
 BODY = "quadrotor"
 
@@ -48,15 +49,18 @@ def add_rigid_body(builder, vehicle):
 
 def add_quadrotor(builder, vehicle):
     """Add plant, scene graph and rotors; returns (plant, scene_graph, rotors): `rotors` the
-    C++ Saturation that stands for the rotors' physical limits, its input the four rotor
-    thrust commands (N) and its output the thrusts they give, in [0, rotor_max_thrust]."""
+    C++ system that stands for the rotors, its input the four rotor thrust commands (N) and
+    its output the thrusts they give: the commands limited to [0, rotor_max_thrust] (a
+    Saturation), and with `motor_time_constant` > 0 each following its limited command with
+    that first-order lag (a sub-diagram with Drake's FirstOrderLowPassFilter). The plant's
+    thrust and yaw moment per unit of it are the model's x (1 + thrust_error, moment_error)."""
     plant, scene_graph, body = add_rigid_body(builder, vehicle)
+    thrust = 1.0 + vehicle.thrust_error
+    moment = vehicle.moment_ratio_m * (1.0 + vehicle.moment_error)  # both per unit command
     props = builder.AddSystem(
         Propeller(
             [
-                PropellerInfo(
-                    body.index(), RigidTransform([x, y, 0.0]), 1.0, spin * vehicle.moment_ratio_m
-                )
+                PropellerInfo(body.index(), RigidTransform([x, y, 0.0]), thrust, spin * moment)
                 for x, y, spin in _rotors(vehicle.arm_length_m)
             ]
         )
@@ -66,10 +70,40 @@ def add_quadrotor(builder, vehicle):
         props.get_spatial_forces_output_port(), plant.get_applied_spatial_force_input_port()
     )
     builder.Connect(plant.get_body_poses_output_port(), props.get_body_poses_input_port())
-    rotors = builder.AddSystem(Saturation(np.zeros(4), np.full(4, vehicle.rotor_max_thrust_n)))
-    rotors.set_name("rotor_limits")
+    rotors = builder.AddSystem(rotor_dynamics(vehicle))
     builder.Connect(rotors.get_output_port(), props.get_command_input_port())
     return plant, scene_graph, rotors
+
+
+def rotor_dynamics(vehicle):
+    """The rotors between command and thrust (see `add_quadrotor`): named `rotor_limits`,
+    one input (commands, N) and one output (thrusts, N)."""
+    limits = Saturation(np.zeros(4), np.full(4, vehicle.rotor_max_thrust_n))
+    tau = vehicle.motor_time_constant_s
+    if tau <= 0.0:
+        limits.set_name("rotor_limits")
+        return limits
+    b = DiagramBuilder()
+    b.AddSystem(limits).set_name("limits")
+    lag = b.AddSystem(FirstOrderLowPassFilter(tau, 4))
+    lag.set_name("motor_lag")
+    b.Connect(limits.get_output_port(), lag.get_input_port())
+    b.ExportInput(limits.get_input_port(), "command")
+    b.ExportOutput(lag.get_output_port(), "thrust")
+    rotors = b.Build()
+    rotors.set_name("rotor_limits")
+    return rotors
+
+
+def start_rotors(rotors, root_context, thrust_n):
+    """Where a simulation's rotors start (N each; with a motor lag its state, else nothing:
+    ideal rotors give what they are asked)."""
+    if isinstance(rotors, Saturation):
+        return
+    lag = rotors.GetSubsystemByName("motor_lag")
+    lag.set_initial_output_value(
+        lag.GetMyMutableContextFromRoot(root_context), np.full(4, thrust_n)
+    )
 
 
 def _register_shape(plant, body, arm):
