@@ -165,8 +165,9 @@ def apf_velocity(p, target, obstacles, episode: Episode, cfg):
         else:
             tilted = (grad[0] + e[0], grad[1] + e[1], grad[2] + e[2])
         k = 1.0 / math.sqrt(tilted[0] ** 2 + tilted[1] ** 2 + tilted[2] ** 2)
-        f = _improved_repulsion(rho, (tilted[0] * k, tilted[1] * k, tilted[2] * k), p, target,
-                                d_o, k_rep, n)  # fmt: skip
+        f = _improved_repulsion(
+            rho, (tilted[0] * k, tilted[1] * k, tilted[2] * k), p, target, d_o, k_rep, n
+        )
         F = [F[i] + f[i] for i in range(3)]
     for point, normal in episode.walls:
         rho = (p[0] - point[0]) * normal[0] + (p[1] - point[1]) * normal[1]
@@ -372,8 +373,9 @@ class ReplannerSetup:
     room: Room  # the inflated free space the carrot is kept in
 
     @classmethod
-    def build(cls, obstacles, field, trajectory, corner_times, altitude_agl_m, barrier, cfg,
-              period_s):  # fmt: skip
+    def build(
+        cls, obstacles, field, trajectory, corner_times, altitude_agl_m, barrier, cfg, period_s
+    ):
         """From the obstacles on the ground, the field, the global trajectory
         (riccati.MinSnapTrajectory) and its corners' times, the flight's height above the
         ground (m) and the barrier (m)."""
@@ -510,6 +512,20 @@ def _start(setup, s, i, chain, t):
     c = setup.obstacles[i]
     in_corridor = tuple(j for j in range(len(armed)) if j == i or _in_sight(setup, p[0:2], j))
     episode = plan_episode(setup.field, c, p, d, setup.ceilings[i], setup.cfg, setup.barrier)
+    holding = [
+        j for j in in_corridor if cylinder_distance(target, setup.obstacles[j])[0] < setup.barrier
+    ]
+    if episode.mode != Mode.BLOCKED and holding:
+        # The corner the detour must reach lies within an obstacle's barrier: the carrot
+        # would stall short of it [room]. Say so now, not after the episode's 60 s.
+        j = holding[0]
+        episode = dataclasses.replace(
+            episode,
+            mode=Mode.BLOCKED,
+            way=None,
+            reason=f"the corner at ({target[0]:.2f}, {target[1]:.2f}) m it must reach lies "
+            f"within {setup.barrier:.2f} m of obstacle {j}",
+        )
     if episode.mode == Mode.BLOCKED:
         reason = (
             f"obstacle {i} at ({c.x:.2f}, {c.y:.2f}) m blocks the corridor: "
@@ -577,8 +593,9 @@ def _next_segment(setup, s, t):
         )
     if mode == Mode.MERGING and np.abs(z).max() < 1e-9:
         # Merged, with no jump: from here on the delayed global trajectory.
-        return dataclasses.replace(s, mode=Mode.RESUMED, shift_s=shift, coeffs=None,
-                                   chain_end=_ZERO_CHAIN)  # fmt: skip
+        return dataclasses.replace(
+            s, mode=Mode.RESUMED, shift_s=shift, coeffs=None, chain_end=_ZERO_CHAIN
+        )
     if mode == Mode.MERGING:
         # Onto the delayed global trajectory: the chain's error from it decays by the
         # filter's own dynamics.

@@ -496,3 +496,25 @@ def test_a_post_at_a_headland_turn_never_takes_the_airframe_out(tmp_path):
     m = res.metrics
     assert not (m["failure"] or "").startswith("collision"), m["failure"]
     assert m["min_airframe_clearance_m"] > 0.0
+
+
+def test_a_post_at_the_corner_a_detour_must_reach_is_reported_at_once(tmp_path):
+    """A post 0.16 m from the east headland's corner (a campaign's run): the corner lies within
+    the barrier, where the carrot can never come, so the episode reports it when it starts
+    instead of stalling 60 s beside it; nothing is touched."""
+    d = tmp_path / "sc"
+    shutil.copytree(ROOT / "maps" / "flat_rectangle", d)
+    (d / "mission.yaml").write_text(
+        "map: ogm.yaml\ndem: dem.tif\nseed: 534761\n"
+        "obstacles: [{x: 19.175, y: 6.075, radius: 0.201131, height: 2.195437}]\n"
+    )
+    m = fly(d / "mission.yaml", tmp_path / "out").metrics
+    assert not m["mission_completed"]
+    assert "the corner at (19.07, 6.23) m it must reach lies within" in m["failure"], m["failure"]
+    log = np.load(tmp_path / "out" / "log.npz")
+    mode, t = log["replanner_mode"], log["t"]
+    sensed = t[np.argmax(mode != Mode.IDLE)]
+    blocked = t[np.argmax(mode == Mode.BLOCKED)]
+    # It stalled 60 s before (the flight ended at 141 s); now it ends as it finds out.
+    assert blocked < sensed + 20.0 and m["flight_time_s"] < blocked + 3.0
+    assert m["min_airframe_clearance_m"] > 0.0
