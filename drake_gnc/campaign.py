@@ -324,7 +324,7 @@ def fly_run(mission_data, mission_path, run_dir, t_final=None, folder=False):
         return metrics
     metrics = outcome.metrics()
     if folder or not metrics["mission_completed"]:
-        return write_flight(outcome, run_dir).metrics
+        return write_flight(outcome, run_dir, metrics).metrics
     with atomic_folder(run_dir) as tmp:
         (tmp / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
     return metrics

@@ -124,13 +124,14 @@ def simulate_mission(mission, plan=None, loop=None, progress=None, t_final=None)
     return Outcome(plan, loop, log, wall, failure, checks.surroundings)
 
 
-def write_flight(outcome: Outcome, out) -> FlightResult:
-    """The flight's folder (DIR of `fly`), written atomically; returns its FlightResult."""
+def write_flight(outcome: Outcome, out, metrics=None) -> FlightResult:
+    """The flight's folder (DIR of `fly`), written atomically; returns its FlightResult.
+    `metrics`: the outcome's, when the caller has computed them already."""
     plan, log = outcome.plan, outcome.log
+    metrics = outcome.metrics() if metrics is None else dict(metrics)
     with atomic_folder(out) as tmp:
         write_plan(plan, tmp, log)
         save_log(tmp / "log.npz", log, plan.field.frame_origin)
-        metrics = outcome.metrics()
         t0 = time.perf_counter()
         svg = diagram_picture(outcome.loop.diagram, tmp)
         replay_bytes = write_replay(tmp / "replay.html", plan, log)

@@ -52,3 +52,15 @@ def _inset(poly, d):
         s = np.linalg.solve(M, p2 - p1)
         out.append(p1 + s[0] * e1)
     return np.array(out)
+
+
+def flat_rectangle_mission(folder, text):
+    """maps/flat_rectangle's map and DEM copied into `folder`, with `mission.yaml` holding
+    `text` after their two keys; returns the mission's path."""
+    import shutil
+    from pathlib import Path
+
+    shutil.copytree(Path(__file__).resolve().parents[1] / "maps" / "flat_rectangle", folder)
+    path = Path(folder) / "mission.yaml"
+    path.write_text("map: ogm.yaml\ndem: dem.tif\n" + text)
+    return path

@@ -7,6 +7,7 @@ import shutil
 
 import numpy as np
 import pytest
+from fields import flat_rectangle_mission
 from scipy.linalg import expm
 
 from drake_gnc.config import Obstacle, ReplannerConfig, load_mission
@@ -486,13 +487,11 @@ def test_a_post_at_a_headland_turn_never_takes_the_airframe_out(tmp_path):
     the corridor's end with no wall there, took the airframe onto the field's edge. Kept in
     the inflated free space, the flight touches nothing, whatever the re-planner makes of
     the post."""
-    d = tmp_path / "sc"
-    shutil.copytree(ROOT / "maps" / "flat_rectangle", d)
-    (d / "mission.yaml").write_text(
-        "map: ogm.yaml\ndem: dem.tif\nseed: 845357\n"
-        "obstacles: [{x: 1.225, y: 8.525, radius: 0.242169, height: 2.347656}]\n"
+    mission = flat_rectangle_mission(
+        tmp_path / "sc",
+        "seed: 845357\nobstacles: [{x: 1.225, y: 8.525, radius: 0.242169, height: 2.347656}]\n",
     )
-    res = fly(d / "mission.yaml", tmp_path / "out")
+    res = fly(mission, tmp_path / "out")
     m = res.metrics
     assert not (m["failure"] or "").startswith("collision"), m["failure"]
     assert m["min_airframe_clearance_m"] > 0.0
@@ -502,13 +501,11 @@ def test_a_post_at_the_corner_a_detour_must_reach_is_reported_at_once(tmp_path):
     """A post 0.16 m from the east headland's corner (a campaign's run): the corner lies within
     the barrier, where the carrot can never come, so the episode reports it when it starts
     instead of stalling 60 s beside it; nothing is touched."""
-    d = tmp_path / "sc"
-    shutil.copytree(ROOT / "maps" / "flat_rectangle", d)
-    (d / "mission.yaml").write_text(
-        "map: ogm.yaml\ndem: dem.tif\nseed: 534761\n"
-        "obstacles: [{x: 19.175, y: 6.075, radius: 0.201131, height: 2.195437}]\n"
+    mission = flat_rectangle_mission(
+        tmp_path / "sc",
+        "seed: 534761\nobstacles: [{x: 19.175, y: 6.075, radius: 0.201131, height: 2.195437}]\n",
     )
-    m = fly(d / "mission.yaml", tmp_path / "out").metrics
+    m = fly(mission, tmp_path / "out").metrics
     assert not m["mission_completed"]
     assert "the corner at (19.07, 6.23) m it must reach lies within" in m["failure"], m["failure"]
     log = np.load(tmp_path / "out" / "log.npz")

@@ -1,11 +1,9 @@
 """Real rotors: the first-order motor lag behind the limits, and thrust coefficients off the
 controller's model, against their formulas."""
 
-import shutil
-from pathlib import Path
-
 import numpy as np
 import pytest
+from fields import flat_rectangle_mission
 from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import DiagramBuilder
 from pydrake.systems.primitives import ConstantVectorSource, VectorLogSink
@@ -13,8 +11,6 @@ from pydrake.systems.primitives import ConstantVectorSource, VectorLogSink
 from drake_gnc.config import VehicleConfig, load_mission
 from drake_gnc.flight import simulate_mission
 from drake_gnc.plant import rotor_dynamics
-
-ROOT = Path(__file__).resolve().parents[1]
 
 
 @pytest.mark.parametrize("tau", [0.005, 0.03])
@@ -38,10 +34,8 @@ def test_motor_lag_step_response(tau):
 
 
 def _flight(tmp_path, name, vehicle, t_final=20.0):
-    d = tmp_path / name
-    shutil.copytree(ROOT / "maps" / "flat_rectangle", d)
-    (d / "mission.yaml").write_text(f"map: ogm.yaml\ndem: dem.tif\nvehicle: {vehicle}\n")
-    return simulate_mission(load_mission(d / "mission.yaml"), t_final=t_final)
+    mission = flat_rectangle_mission(tmp_path / name, f"vehicle: {vehicle}\n")
+    return simulate_mission(load_mission(mission), t_final=t_final)
 
 
 def test_rotors_stronger_than_the_model_lift_the_vehicle_by_the_formula(tmp_path):

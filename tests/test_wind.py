@@ -2,10 +2,10 @@
 from the standard, and the drag law integrated by scipy on a free flight."""
 
 import math
-from pathlib import Path
 
 import numpy as np
 import pytest
+from fields import flat_rectangle_mission
 from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import DiagramBuilder
 from pydrake.systems.primitives import ConstantVectorSource
@@ -132,19 +132,14 @@ def test_same_seed_same_gusts(seed):
 
 
 def _windy_flight(tmp_path, k_i):
-    import shutil
-
     from drake_gnc.config import load_mission
     from drake_gnc.flight import simulate_mission
 
-    root = Path(__file__).resolve().parents[1]
-    d = tmp_path / f"k{k_i}"
-    shutil.copytree(root / "maps" / "flat_rectangle", d)
-    (d / "mission.yaml").write_text(
-        "map: ogm.yaml\ndem: dem.tif\nwind: {mean: [0.0, 4.0, 0.0], gust_std: 0.0}\n"
-        f"controller: {{k_i: {k_i}}}\n"
+    mission = flat_rectangle_mission(
+        tmp_path / f"k{k_i}",
+        f"wind: {{mean: [0.0, 4.0, 0.0], gust_std: 0.0}}\ncontroller: {{k_i: {k_i}}}\n",
     )
-    return simulate_mission(load_mission(d / "mission.yaml"), t_final=16.0)
+    return simulate_mission(load_mission(mission), t_final=16.0)
 
 
 def test_a_crosswind_offsets_the_track_by_drag_over_k_x_and_integral_action_removes_it(
