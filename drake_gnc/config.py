@@ -94,6 +94,34 @@ class SensorConfig:
     # (inclination 60 deg, pointing north and down).
     gravity_direction: tuple = field(default=(0.0, 0.0, 1.0), metadata={"yaml": None})
     magnetic_direction: tuple = field(default=(0.0, 0.5, -0.8660254037844386), metadata={})
+    # paper: the vector IMU above and exact position and velocity; realistic: accelerometer,
+    # gyro with drifting bias, magnetometer and GNSS, fused by the estimator
+    # (docs/estimator.md [sensors]), with their own noises below: a BMI088-class IMU, whose
+    # gyro is some six times quieter than the paper's.
+    model: str = field(default="paper", metadata={"choices": ("paper", "realistic")})
+    accel_noise_std_m_s2: float = _f(0.03, "accel_noise_std", lo=0.0, doc="per sample")
+    gyro_noise_std_rad_s: float = _f(0.004, "gyro_noise_std", lo=0.0, doc="per sample")
+    magnetometer_noise_std: float = _f(0.01, lo=0.0, doc="per sample, units of r_2")
+    gnss_rate_hz: float = _f(10.0, "gnss_rate", lo=0.0, lo_open=True, hi=1000.0)
+    gnss_position_std_m: float = _f(0.02, "gnss_position_std", lo=0.0, lo_open=True)
+    gnss_velocity_std_m_s: float = _f(0.05, "gnss_velocity_std", lo=0.0, lo_open=True)
+    gnss_latency_s: float = _f(0.05, "gnss_latency", lo=0.0, hi=10.0)
+    gyro_bias_std_rad_s: float = _f(0.01, "gyro_bias_std", lo=0.0, doc="before the flight")
+    gyro_bias_walk: float = _f(1.0e-4, lo=0.0, doc="rad/s per sqrt(s)")
+    # Near steel trellis wires: this field (map frame, units of r_2) is added at a row and
+    # fades as exp(-d / reach) with the distance d from it.
+    magnetic_disturbance: tuple = field(default=(0.0, 0.0, 0.0), metadata={})
+    magnetic_disturbance_reach_m: float = _f(
+        0.5, "magnetic_disturbance_reach", lo=0.0, lo_open=True
+    )
+    # The estimator's output takes each GNSS correction over this time constant (PX4's
+    # output predictor does the same): a step would jolt the controller (0: at once).
+    output_time_constant_s: float = _f(0.2, "output_time_constant", lo=0.0, hi=10.0)
+    # The estimator's start: a pre-flight alignment at rest, over this long (GNSS fixes
+    # averaged), with these attitude errors (deg).
+    alignment_time_s: float = _f(10.0, "alignment_time", lo=0.0)
+    alignment_tilt_std_deg: float = _f(0.5, "alignment_tilt_std", lo=0.0, hi=90.0)
+    alignment_heading_std_deg: float = _f(3.0, "alignment_heading_std", lo=0.0, hi=180.0)
 
 
 @dataclass(frozen=True)
@@ -119,7 +147,9 @@ class ControllerConfig:
     # docs/controller.md [integral].
     k_i: float = _f(0.0, lo=0.0, doc="integral gain, N/(m s)")
     max_integral_force_n: float = _f(8.0, "max_integral_force", lo=0.0, doc="its bound, N")
-    attitude_filter: str = field(default="mahony", metadata={"choices": ("none", "mahony")})
+    # mahony: our complementary filter inside the controller [filter]; ekf: the estimator's
+    # attitude (docs/estimator.md), which the realistic sensors need and default to.
+    attitude_filter: str = field(default="mahony", metadata={"choices": ("none", "mahony", "ekf")})
     filter_k_p: float = _f(2.0, lo=0.0, lo_open=True, doc="Mahony vector gain, 1/s")
     filter_k_rate: float = _f(40.0, lo=0.0, lo_open=True, doc="rate-observer gain, 1/s")
     # The commanded heading (docs/pointing.md): its bounds keep the yaw torque it asks
@@ -377,6 +407,18 @@ def parse_mission(data: dict, path) -> Mission:
     for name, cls in _SECTIONS.items():
         if data.get(name) is not None:
             values[name] = cls(**_parse_fields(cls, data[name], path, f"{name}."))
+    if values.get("sensors", SensorConfig()).model == "realistic":
+        # The accelerometer measures specific force, not "up": the attitude is the estimator's.
+        ctrl = values.get("controller", ControllerConfig())
+        if "attitude_filter" not in (data.get("controller") or {}):
+            values["controller"] = dataclasses.replace(ctrl, attitude_filter="ekf")
+        elif ctrl.attitude_filter != "ekf":
+            raise InputError(
+                path,
+                "controller.attitude_filter",
+                "sensors.model realistic needs ekf: its accelerometer measures specific force, "
+                "not the vertical the other filters read",
+            )
     mission = Mission(path=path.resolve(), **values)
     _check_consistency(mission)
     georeference(mission)  # an unknown or unusable CRS is bad input now, not later
@@ -418,6 +460,17 @@ def _check_consistency(m: Mission):
                 key,
                 f"{rate:g} Hz is not sensors.rate_hz ({m.sensors.rate_hz:g} Hz) over a whole "
                 "number: its updates must fall on the controller's ticks",
+            )
+    if m.sensors.model == "realistic":
+        ticks = m.sensors.rate_hz / m.sensors.gnss_rate_hz
+        if abs(ticks - round(ticks)) > 1e-9 * ticks or round(ticks) < 1:
+            raise InputError(p, "sensors.gnss_rate", "must be sensors.rate_hz over a whole number")
+        latency = m.sensors.gnss_latency_s * m.sensors.rate_hz
+        if abs(latency - round(latency)) > 1e-6:
+            raise InputError(p, "sensors.gnss_latency", "must be a whole number of control ticks")
+        if m.sensors.gnss_latency_s * m.sensors.gnss_rate_hz >= 1.0 - 1e-9:
+            raise InputError(
+                p, "sensors.gnss_latency", "must be less than the fixes' period, 1 / gnss_rate"
             )
     g = _unit(m.sensors.gravity_direction)
     b = _unit(m.sensors.magnetic_direction)

@@ -38,14 +38,17 @@ from pydrake.systems.primitives import (
 
 from drake_gnc.controller import add_controller, make_gains
 from drake_gnc.errors import FlightError
+from drake_gnc.estimator import Estimator, add_estimator
 from drake_gnc.interrupts import deferred_sigint
 from drake_gnc.plant import add_quadrotor, start_rotors
 from drake_gnc.reference import make_reference_source
 from drake_gnc.replanner import Mode, RangeSensor, ReplannerSetup, add_replanner
-from drake_gnc.sensors import Imu
+from drake_gnc.sensors import Gnss, Imu, InertialSensors
 from drake_gnc.signals import (
+    ESTIMATOR_STATE,
     FLIGHT_LOG,
     IMU,
+    INERTIAL,
     PLANT_STATE,
     POSITION_VELOCITY,
     REFERENCE,
@@ -71,6 +74,8 @@ class ClosedLoop:
     aerodynamics: object = None
     rotors: object = None  # plant.rotor_dynamics: limits, and lag (started at hover)
     hover_thrust_n: float = 0.0
+    estimator: object = None  # estimator.Estimator, with the realistic sensors or the ekf filter
+    gnss: object = None  # sensors.Gnss, with the realistic sensors
 
 
 def _logger(b, name, port, period):
@@ -80,27 +85,58 @@ def _logger(b, name, port, period):
     return log
 
 
-def tick_period(rate_hz, multiples=()):
-    """The controller's period, 1 / rate_hz to within a few units of round-off, chosen so that
-    every multiple n P (n in `multiples`: the slower clocks' ticks) is exact: then Drake's
-    event times j (n P) and the ticks (j n) P are the same real number, rounded once, and
-    every event falls on a tick (with P = 1 / rate_hz, 300 Hz and 50 Hz do not)."""
+# Ticks a flight may last on the exact grid: 2^22 at 500 Hz is 2.3 h of flight.
+HORIZON_TICKS = 2**22
+
+
+def tick_period(rate_hz):
+    """The controller's period P: 1 / rate_hz to a relative 2^-31, with so few significant
+    bits that every m P with m < HORIZON_TICKS is exact. Every clock of the diagram ticks on
+    whole multiples of P (with an offset of whole multiples too), so Drake's event times,
+    offset + j period, and the controller's ticks (o + j n) P are the same numbers, not 1 ulp
+    apart: an event 1 ulp after a tick is a step of its own, or is lost (a GNSS fix whose
+    delivery fell 1 ulp after a logger's sample was never delivered)."""
     mantissa, exponent = math.frexp(1.0 / rate_hz)
-    bits = max((int(n).bit_length() for n in multiples), default=0)
+    bits = HORIZON_TICKS.bit_length()
     return math.ldexp(round(math.ldexp(mantissa, 53 - bits)), exponent - 53 + bits)
+
+
+def _position_velocity_sensor(b, plant, sens, period):
+    """The paper's position/velocity sensor: p and v selected from the plant state (C++),
+    with optional white noise. Returns its output port (signals.POSITION_VELOCITY)."""
+    sel = np.zeros((POSITION_VELOCITY.size, PLANT_STATE.size))
+    sel[POSITION_VELOCITY.position, PLANT_STATE.position] = np.eye(3)
+    sel[POSITION_VELOCITY.velocity, PLANT_STATE.velocity] = np.eye(3)
+    pv = b.AddSystem(MatrixGain(sel))
+    pv.set_name("position_velocity_sensor")
+    b.Connect(plant.get_state_output_port(), pv.get_input_port())
+    if sens.position_noise_std_m == 0 and sens.velocity_noise_std_m_s == 0:
+        return pv.get_output_port()
+    pv_noise = b.AddSystem(RandomSource(RandomDistribution.kGaussian, 6, period))
+    pv_noise.set_name("position_velocity_noise")
+    scale = b.AddSystem(
+        MatrixGain(np.diag([sens.position_noise_std_m] * 3 + [sens.velocity_noise_std_m_s] * 3))
+    )
+    add = b.AddSystem(Adder(2, 6))
+    b.Connect(pv_noise.get_output_port(), scale.get_input_port())
+    b.Connect(scale.get_output_port(), add.get_input_port(1))
+    b.Connect(pv.get_output_port(), add.get_input_port(0))
+    return add.get_output_port()
 
 
 def build_closed_loop(plan, use_filter=None, trajectory=None):
     """The diagram for `plan` (a planning.Plan); `trajectory` overrides the reference."""
     mission = plan.mission
     sens, ctrl = mission.sensors, mission.controller
-    # The re-planner's updates are a whole number of control ticks apart (config checks it).
+    # The slower clocks tick a whole number of control ticks apart (config checks it).
     every_ticks = round(sens.rate_hz / mission.replanner.range_rate_hz)
-    slower = [every_ticks] if mission.obstacles else []
     if mission.wind is not None:
         air_ticks = round(sens.rate_hz / mission.wind.rate_hz)
-        slower.append(air_ticks)
-    period = tick_period(sens.rate_hz, slower)
+    realistic = sens.model == "realistic"
+    if realistic:
+        fix_ticks = round(sens.rate_hz / sens.gnss_rate_hz)
+        latency_ticks = round(sens.gnss_latency_s * sens.rate_hz)
+    period = tick_period(sens.rate_hz)
     if use_filter is not None:
         ctrl = dataclasses.replace(ctrl, attitude_filter="mahony" if use_filter else "none")
     traj = plan.trajectory if trajectory is None else trajectory
@@ -109,29 +145,33 @@ def build_closed_loop(plan, use_filter=None, trajectory=None):
     ref = b.AddSystem(make_reference_source(traj))
     gains = make_gains(mission.vehicle, ctrl, sens, plan.pointing_target(), plan.path.theta_rad)
     controller, ctrl_out = add_controller(b, gains, period)
-    imu = b.AddSystem(Imu(sens, period))
-    b.Connect(plant.get_state_output_port(), imu.GetInputPort("plant_state"))
-    # Position/velocity sensor: select p and v from the plant state (+ optional noise).
-    sel = np.zeros((POSITION_VELOCITY.size, PLANT_STATE.size))
-    sel[POSITION_VELOCITY.position, PLANT_STATE.position] = np.eye(3)
-    sel[POSITION_VELOCITY.velocity, PLANT_STATE.velocity] = np.eye(3)
-    pv = b.AddSystem(MatrixGain(sel))
-    pv.set_name("position_velocity_sensor")
-    b.Connect(plant.get_state_output_port(), pv.get_input_port())
-    pv_out = pv.get_output_port()
-    if sens.position_noise_std_m > 0 or sens.velocity_noise_std_m_s > 0:
-        pv_noise = b.AddSystem(RandomSource(RandomDistribution.kGaussian, 6, period))
-        pv_noise.set_name("position_velocity_noise")
-        scale = b.AddSystem(
-            MatrixGain(np.diag([sens.position_noise_std_m] * 3 + [sens.velocity_noise_std_m_s] * 3))
+    x0 = traj.state([traj.t0])[0, :3]
+    gnss = estimator = nav_out = None
+    if realistic:  # the navigation sensors and the estimator [sensors]
+        imu = b.AddSystem(InertialSensors(sens, mission.vehicle.gravity_m_s2, plan.field, period))
+        b.Connect(
+            plant.get_generalized_acceleration_output_port(), imu.GetInputPort("plant_acceleration")
         )
-        add = b.AddSystem(Adder(2, 6))
-        b.Connect(pv_noise.get_output_port(), scale.get_input_port())
-        b.Connect(scale.get_output_port(), add.get_input_port(1))
-        b.Connect(pv_out, add.get_input_port(0))
-        pv_out = add.get_output_port()
-    b.Connect(pv_out, controller.GetInputPort("position_velocity"))
-    b.Connect(imu.get_output_port(), controller.GetInputPort("imu"))
+        gnss = b.AddSystem(Gnss(sens, period, fix_ticks, latency_ticks))
+        b.Connect(plant.get_state_output_port(), gnss.GetInputPort("plant_state"))
+        estimator = Estimator(sens, mission.vehicle.gravity_m_s2, period, x0, latency_ticks)
+        nav_out = add_estimator(b, estimator)
+        b.Connect(gnss.GetOutputPort("fix"), estimator.GetInputPort("gnss"))
+    else:
+        imu = b.AddSystem(Imu(sens, period))
+    b.Connect(plant.get_state_output_port(), imu.GetInputPort("plant_state"))
+    pv_out = None if realistic else _position_velocity_sensor(b, plant, sens, period)
+    if ctrl.attitude_filter == "ekf" and not realistic:
+        estimator = Estimator(sens, mission.vehicle.gravity_m_s2, period, x0)
+        nav_out = add_estimator(b, estimator)
+        b.Connect(pv_out, estimator.GetInputPort("position_velocity"))
+    if estimator is not None:
+        b.Connect(imu.get_output_port(), estimator.GetInputPort("imu"))
+        b.Connect(nav_out["position_velocity"], controller.GetInputPort("position_velocity"))
+        b.Connect(nav_out["imu"], controller.GetInputPort("imu"))
+    else:
+        b.Connect(pv_out, controller.GetInputPort("position_velocity"))
+        b.Connect(imu.get_output_port(), controller.GetInputPort("imu"))
     tracked = ref.get_output_port()
     replanner = None
     every = every_ticks * period
@@ -194,6 +234,12 @@ def build_closed_loop(plan, use_filter=None, trajectory=None):
         b.Connect(aero.GetOutputPort("wind_velocity"), air.get_input_port(0))
         b.Connect(aero.GetOutputPort("generalized_force"), air.get_input_port(1))
         loggers["air"] = _logger(b, "air", air.get_output_port(), air_ticks * period)
+    if estimator is not None:
+        nav = b.AddSystem(Multiplexer([6, nav_out["navigation"].size()]))
+        nav.set_name("logged_navigation")
+        b.Connect(nav_out["position_velocity"], nav.get_input_port(0))
+        b.Connect(nav_out["navigation"], nav.get_input_port(1))
+        loggers["navigation"] = _logger(b, "navigation", nav.get_output_port(), period)
     diagram = b.Build()
     diagram.set_name("vineyard_flight")
     return ClosedLoop(
@@ -205,12 +251,14 @@ def build_closed_loop(plan, use_filter=None, trajectory=None):
         loggers,
         period,
         traj.t_final,
-        traj.state([traj.t0])[0, :3],
+        x0,
         np.array(gains.mixer),
         replanner,
         aero,
         rotors,
         mission.vehicle.mass_kg * mission.vehicle.gravity_m_s2,
+        estimator,
+        gnss,
     )
 
 
@@ -232,9 +280,9 @@ class Flight:
             if not caching:
                 self.context.DisableCaching()
             loop.diagram.SetRandomContext(self.context, RandomGenerator(int(seed)))
-            loop.imu.set_seed(self.context, seed)
-            if loop.aerodynamics is not None:
-                loop.aerodynamics.set_seed(self.context, seed)
+            for sensor in (loop.imu, loop.aerodynamics, loop.gnss):
+                if sensor is not None:
+                    sensor.set_seed(self.context, seed)
             pctx = loop.plant.GetMyMutableContextFromRoot(self.context)
             q = np.zeros(7)
             if initial_rotation is not None:
@@ -244,6 +292,8 @@ class Flight:
             q[4:] = loop.x0 if initial_position is None else initial_position
             loop.plant.SetPositions(pctx, q)
             loop.plant.SetVelocities(pctx, np.zeros(6))
+            if loop.estimator is not None and loop.estimator.realistic:
+                loop.estimator.align(self.context, q[:4], q[4:], seed)
             start_rotors(loop.rotors, self.context, loop.hover_thrust_n / 4.0)
         ResetIntegratorFromFlags(self.sim, "runge_kutta2", loop.period)
         self.sim.get_mutable_integrator().set_fixed_step_mode(True)
@@ -381,11 +431,41 @@ def collect_log(loop: ClosedLoop, ctx):
             "heading_rate_rad_s": heading[:, 1],
             "pointing_command": pnt[:, :3],
             "thrust_direction_command": pnt[:, 3:6],
-            "measured_b1": imu[:, IMU.v1],
-            "measured_b2": imu[:, IMU.v2],
-            "measured_gyro": imu[:, IMU.gyro],
         }
     )
+    if loop.gnss is None:  # the paper's IMU
+        out.update(
+            {
+                "measured_b1": imu[:, IMU.v1],
+                "measured_b2": imu[:, IMU.v2],
+                "measured_gyro": imu[:, IMU.gyro],
+            }
+        )
+    else:
+        out.update(
+            {
+                "measured_specific_force": imu[:, INERTIAL.accel],
+                "measured_gyro": imu[:, INERTIAL.gyro],
+                "measured_magnetic_field": imu[:, INERTIAL.magnetometer],
+            }
+        )
+    if "navigation" in logs:  # the estimate, at the same instants as the flight's rows
+        nt, nav = logs["navigation"]
+        assert np.array_equal(nt, t)
+        E, k = ESTIMATOR_STATE, ESTIMATOR_STATE.position_velocity.start
+
+        def rows(s):
+            return nav[:, s.start - k : s.stop - k]
+
+        pv_out, nominal = rows(E.position_velocity), rows(E.nominal)
+        out["estimated_position"] = pv_out[:, 0:3]  # what the controller read
+        out["estimated_velocity"] = pv_out[:, 3:6]
+        out["estimated_quaternion_wxyz"] = rows(E.quaternion)
+        out["filter_position"] = nominal[:, 0:3]  # the filter's own, which sigma bounds
+        out["filter_velocity"] = nominal[:, 3:6]
+        out["filter_quaternion_wxyz"] = nominal[:, 6:10]
+        out["estimated_gyro_bias"] = nominal[:, 10:13]
+        out["estimation_sigma"] = rows(E.sigma)
     if "air" in logs:
         # As the re-planner's status below: a flight sample at t sees the air set at the
         # last update before t, logged at the air's first sample >= t (or in the context).

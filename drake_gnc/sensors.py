@@ -1,8 +1,12 @@
-"""Sensors (paper Sec. 3.4): the IMU's vector measurements and gyro.
+"""Sensors: the paper's IMU (Sec. 3.4: vector measurements and gyro) and the realistic
+navigation sensors (docs/estimator.md [sensors]): accelerometer, gyro with a drifting bias,
+magnetometer, GNSS.
 
-`imu_measurement` is the math (numba-compiled: it runs at every control tick); `Imu` its
-Drake wrapper. Its noise is `gaussian_noise`, a pure function of the flight's seed and the
-tick: a seed fixes the flight, and a copied Context goes on with the same noise.
+`imu_measurement` and `inertial_measurement` are the math (numba-compiled: they run at every
+control tick); `Imu`, `InertialSensors` and `Gnss` their Drake wrappers. Their noise is
+`gaussian_noise`, a pure function of the flight's seed and the tick (and of the stream: each
+sensor has its own): a seed fixes the flight, and a copied Context goes on with the same
+noise. The gyro's bias, a random walk, is state in the Context.
 
 Why not Drake's `RandomSource`: it keeps its generator in abstract state, so every tick it
 adds an unrestricted update, a copy of the whole diagram's state and the invalidation of
@@ -17,9 +21,10 @@ import math
 import numba
 import numpy as np
 from pydrake.systems.framework import BasicVector, LeafSystem
+from scipy import ndimage
 
 from drake_gnc.interrupts import deferred_sigint
-from drake_gnc.signals import IMU, PLANT_STATE
+from drake_gnc.signals import GNSS_FIX, IMU, INERTIAL, PLANT_STATE
 
 njit = functools.partial(numba.njit, cache=True)
 
@@ -29,6 +34,14 @@ def rotate_to_body(q, v):
     """R(q)^T v for a unit quaternion q = (w, x, y, z) of R (body to map): with u = -(x, y, z)
     and t = 2 u x v, it is v + w t + u x t."""
     u = -q[1:4]
+    t = 2.0 * np.cross(u, v)
+    return v + q[0] * t + np.cross(u, t)
+
+
+@njit
+def rotate_to_map(q, v):
+    """R(q) v: `rotate_to_body` with the conjugate."""
+    u = q[1:4]
     t = 2.0 * np.cross(u, v)
     return v + q[0] * t + np.cross(u, t)
 
@@ -132,4 +145,193 @@ class Imu(LeafSystem):
                 int(context.get_numeric_parameter(self._seed).GetAtIndex(0)),
                 round(context.get_time() / self.period_s),
             )
+        )
+
+
+# Independent noise streams of one seed: the counter is tick * _STREAMS + stream.
+_STREAMS = 4
+_INERTIAL, _GNSS, _START = 0, 1, 2
+
+
+@njit
+def inertial_measurement(state, accel_world, bias, r2, disturbance_world, sigma, noise):
+    """[sensors] The realistic IMU's sample: the accelerometer's specific force R^T (a + g e3)
+    (m/s^2; `accel_world` is a + g e3, the acceleration less gravity's), the gyro
+    R^T omega + b_g (rad/s) and the magnetometer R^T (r_2 + d) (d the local disturbance), each
+    with white noise of its std in sigma = (accel, gyro, magnetometer) times N(0, 1) samples
+    `noise` (9). Returns signals.INERTIAL."""
+    q = state[PLANT_STATE.quaternion]
+    out = np.empty(INERTIAL.size)
+    out[INERTIAL.accel] = rotate_to_body(q, accel_world) + sigma[0] * noise[0:3]
+    omega = state[PLANT_STATE.angular_velocity_world]
+    out[INERTIAL.gyro] = rotate_to_body(q, omega) + bias + sigma[1] * noise[3:6]
+    out[INERTIAL.magnetometer] = rotate_to_body(q, r2 + disturbance_world) + sigma[2] * noise[6:9]
+    return out
+
+
+@njit
+def row_disturbance(distance, origin, resolution, disturbance, reach, x, y):
+    """The magnetic disturbance at (x, y): `disturbance` (map frame) at a row, fading as
+    exp(-d / reach) with the distance d to the nearest row cell (the grid `distance`, m)."""
+    i = min(max(int((y - origin[1]) / resolution), 0), distance.shape[0] - 1)
+    j = min(max(int((x - origin[0]) / resolution), 0), distance.shape[1] - 1)
+    return disturbance * math.exp(-distance[i, j] / reach)
+
+
+@njit
+def inertial_sample(state, accel, bias, r2, field, sigma, walk, seed, tick, dt):
+    """The sample at tick `tick` and the gyro bias after it (a random walk of `walk` rad/s
+    per sqrt(s)); `field` = (distance grid, origin, resolution, disturbance, reach)."""
+    noise = gaussian_noise(seed, tick * _STREAMS + _INERTIAL, 12)
+    p = state[PLANT_STATE.position]
+    d = row_disturbance(field[0], field[1], field[2], field[3], field[4], p[0], p[1])
+    out = inertial_measurement(state, accel, bias, r2, d, sigma, noise[0:9])
+    return out, bias + walk * math.sqrt(dt) * noise[9:12]
+
+
+class InertialSensors(LeafSystem):
+    """The realistic IMU [sensors]: accelerometer, gyro with a bias random walk and
+    magnetometer, sampled on the controller's clock and held (ZOH), as `Imu` is.
+
+    Inputs: `plant_state` (signals.PLANT_STATE) and `plant_acceleration` (6: the plant's
+    generalized acceleration, angular then translational, map frame, rad/s^2 and m/s^2).
+    Output `measurement` (signals.INERTIAL, body frame). Parameter: the seed (`set_seed`);
+    the bias before the flight is drawn from it (std `gyro_bias_std`)."""
+
+    def __init__(self, sensors, gravity_m_s2, field, period_s):
+        super().__init__()
+        self.set_name("inertial_sensors")
+        self.period_s = period_s
+        self._g = gravity_m_s2
+        self._r2 = np.array(sensors.magnetic_direction) / np.linalg.norm(sensors.magnetic_direction)
+        self._sigma = np.array(
+            [
+                sensors.accel_noise_std_m_s2,
+                sensors.gyro_noise_std_rad_s,
+                sensors.magnetometer_noise_std,
+            ]
+        )
+        self._walk = sensors.gyro_bias_walk
+        self._bias_std = sensors.gyro_bias_std_rad_s
+        grid = field.grid
+        distance = ndimage.distance_transform_edt(grid.free) * grid.resolution
+        self._field = (
+            distance,
+            np.asarray(grid.origin, float),
+            float(grid.resolution),
+            np.asarray(sensors.magnetic_disturbance, float),
+            float(sensors.magnetic_disturbance_reach_m),
+        )
+        self._state = self.DeclareVectorInputPort("plant_state", PLANT_STATE.size)
+        self._accel = self.DeclareVectorInputPort("plant_acceleration", 6)
+        self._seed = self.DeclareNumericParameter(BasicVector([0.0]))
+        x0 = np.zeros(INERTIAL.size)
+        x0[INERTIAL.accel] = (0.0, 0.0, gravity_m_s2)
+        x0[INERTIAL.magnetometer] = self._r2
+        self._xd = self.DeclareDiscreteState(x0)
+        self._bias = self.DeclareDiscreteState(3)
+        self.DeclareInitializationDiscreteUpdateEvent(self._start)
+        self.DeclarePeriodicDiscreteUpdateEvent(period_s, 0.0, self._sample)
+        self.DeclareStateOutputPort("measurement", self._xd)
+        with deferred_sigint():
+            self._call(np.eye(1, PLANT_STATE.size)[0], np.zeros(6), np.zeros(3), 0, 0)
+
+    def set_seed(self, context, seed):
+        """Seed the noise of the simulation whose (root) context this is."""
+        mine = self.GetMyMutableContextFromRoot(context)
+        mine.get_mutable_numeric_parameter(self._seed).SetAtIndex(0, float(int(seed)))
+
+    def _call(self, state, accel, bias, seed, tick):
+        a = accel[3:6].copy()
+        a[2] += self._g
+        return inertial_sample(state, a, bias, self._r2, self._field, self._sigma, self._walk,
+                               seed, tick, self.period_s)  # fmt: skip
+
+    def _seed_of(self, context):
+        return int(context.get_numeric_parameter(self._seed).GetAtIndex(0))
+
+    def _start(self, context, discrete_state):
+        seed = self._seed_of(context)
+        bias = self._bias_std * gaussian_noise(seed, _START, 3)
+        self._write(context, discrete_state, bias, seed, 0)
+
+    def _sample(self, context, discrete_state):
+        bias = context.get_discrete_state(self._bias).get_value()
+        tick = round(context.get_time() / self.period_s)
+        self._write(context, discrete_state, bias, self._seed_of(context), tick)
+
+    def _write(self, context, discrete_state, bias, seed, tick):
+        out, bias = self._call(self._state.Eval(context), self._accel.Eval(context), bias,
+                               seed, tick)  # fmt: skip
+        discrete_state.get_mutable_vector(self._xd).SetFromVector(out)
+        discrete_state.get_mutable_vector(self._bias).SetFromVector(bias)
+
+
+class Gnss(LeafSystem):
+    """A GNSS receiver [sensors]: position and velocity fixes at `gnss_rate`, with white
+    noise of `gnss_position_std` and `gnss_velocity_std`, delivered `gnss_latency` after they
+    were taken (a whole number of control ticks, less than the fixes' period).
+
+    Input `plant_state` (signals.PLANT_STATE). Output `fix` (signals.GNSS_FIX): the last
+    delivered fix; before the flight, one taken at the start (sequence 1). Parameter: the
+    seed (`set_seed`)."""
+
+    def __init__(self, sensors, tick_s, fix_ticks, latency_ticks):
+        super().__init__()
+        self.set_name("gnss")
+        self._std = np.array(
+            [sensors.gnss_position_std_m] * 3 + [sensors.gnss_velocity_std_m_s] * 3
+        )
+        self.fix_period_s = fix_ticks * tick_s
+        self._state = self.DeclareVectorInputPort("plant_state", PLANT_STATE.size)
+        self._seed = self.DeclareNumericParameter(BasicVector([0.0]))
+        self._fix = self.DeclareDiscreteState(GNSS_FIX.size)
+        self._pending = self.DeclareDiscreteState(GNSS_FIX.size)
+        self.DeclareInitializationDiscreteUpdateEvent(self._start)
+        if latency_ticks == 0:
+            self.DeclarePeriodicDiscreteUpdateEvent(self.fix_period_s, 0.0, self._take_and_send)
+        else:
+            self.DeclarePeriodicDiscreteUpdateEvent(self.fix_period_s, 0.0, self._take)
+            self.DeclarePeriodicDiscreteUpdateEvent(
+                self.fix_period_s, latency_ticks * tick_s, self._send
+            )
+        self.DeclareStateOutputPort("fix", self._fix)
+
+    def set_seed(self, context, seed):
+        """Seed the noise of the simulation whose (root) context this is."""
+        mine = self.GetMyMutableContextFromRoot(context)
+        mine.get_mutable_numeric_parameter(self._seed).SetAtIndex(0, float(int(seed)))
+
+    def _measure(self, context, counter):
+        seed = int(context.get_numeric_parameter(self._seed).GetAtIndex(0))
+        x = self._state.Eval(context)
+        out = np.empty(GNSS_FIX.size)
+        out[GNSS_FIX.position] = x[PLANT_STATE.position]
+        out[GNSS_FIX.velocity] = x[PLANT_STATE.velocity]
+        out[:6] += self._std * gaussian_noise(seed, counter * _STREAMS + _GNSS, 6)
+        out[GNSS_FIX.time] = context.get_time()
+        return out
+
+    def _index(self, context):
+        return round(context.get_time() / self.fix_period_s) + 1  # 0: the fix before
+
+    def _start(self, context, discrete_state):
+        fix = self._measure(context, 0)
+        fix[GNSS_FIX.sequence] = 1.0
+        discrete_state.get_mutable_vector(self._fix).SetFromVector(fix)
+        discrete_state.get_mutable_vector(self._pending).SetFromVector(fix)
+
+    def _take(self, context, discrete_state):
+        fix = self._measure(context, self._index(context))
+        fix[GNSS_FIX.sequence] = self._index(context) + 1.0
+        discrete_state.get_mutable_vector(self._pending).SetFromVector(fix)
+
+    def _send(self, context, discrete_state):
+        pending = context.get_discrete_state(self._pending).get_value()
+        discrete_state.get_mutable_vector(self._fix).SetFromVector(pending)
+
+    def _take_and_send(self, context, discrete_state):
+        self._take(context, discrete_state)
+        discrete_state.get_mutable_vector(self._fix).SetFromVector(
+            discrete_state.get_vector(self._pending).get_value()
         )

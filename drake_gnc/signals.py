@@ -44,6 +44,43 @@ REFERENCE = layout("Reference", position=3, velocity=3, acceleration=3, jerk=3, 
 # unitless, and the gyro (rad/s, body frame).
 IMU = layout("Imu", v1=3, v2=3, gyro=3)
 
+# The realistic inertial sensors' output (body frame): the accelerometer's specific force
+# (m/s^2), the gyro (rad/s, with its bias) and the magnetometer (units of the field r_2).
+INERTIAL = layout("Inertial", accel=3, gyro=3, magnetometer=3)
+
+# The GNSS receiver's last delivered fix: position (m) and velocity (m/s), map frame, the
+# time it was taken (s) and its sequence number (1 for the fix held before the flight).
+GNSS_FIX = layout("GnssFix", position=3, velocity=3, time=1, sequence=1)
+
+# The estimator's state (estimator.estimator_tick). What the controller reads, the output
+# [smoothing]: the IMU's layout (R_hat^T r_1, R_hat^T r_2, bias-corrected gyro) and p_hat,
+# v_hat, with its quaternion (w, x, y, z). The filter's own estimate: its gyro bias
+# (rad/s), the error state's standard deviations (12: p m, v m/s, theta rad, b_g rad/s),
+# its nominal state (p, v, quaternion, b_g), the correction not yet passed to the output
+# (dp, dv, dtheta), the covariance (12 x 12, row-major). Then the started flag, the last
+# fix's sequence number and the head of the ring of past p, v estimates that follows (its
+# length is the system's).
+ESTIMATOR_STATE = layout(
+    "EstimatorState",
+    imu=IMU.size,
+    position_velocity=6,
+    quaternion=4,
+    gyro_bias=3,
+    sigma=12,
+    nominal=13,
+    residual=9,
+    covariance=144,
+    started=1,
+    fix_sequence=1,
+    ring_head=1,
+)
+ESTIMATOR_OUTPUTS = groups(
+    ESTIMATOR_STATE,
+    imu=("imu", "imu"),
+    position_velocity=("position_velocity", "position_velocity"),
+    navigation=("quaternion", "nominal"),
+)
+
 # The position/velocity sensor's output (map frame): m, m/s.
 POSITION_VELOCITY = layout("PositionVelocity", position=3, velocity=3)
 

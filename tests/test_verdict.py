@@ -26,7 +26,7 @@ from drake_gnc.controller import (
     heading_profile,
     make_gains,
 )
-from drake_gnc.diagram import build_closed_loop, simulate, tick_period
+from drake_gnc.diagram import HORIZON_TICKS, build_closed_loop, simulate, tick_period
 from drake_gnc.errors import FlightError
 from drake_gnc.flight import fly
 from drake_gnc.metrics import corridor_excursion_m, surroundings
@@ -349,13 +349,16 @@ def test_waypoint_speeds_agree_with_their_spacing(flat_plan):
 
 @pytest.mark.parametrize("rate,slow", [(500, 50), (300, 50), (300, 30), (1000, 10), (600, 25)])
 def test_every_slower_clock_falls_on_the_ticks(rate, slow):
-    """j (n P) and (j n) P are the same number for every j: n P is exact (the reals agree)."""
+    """Drake's event times, offset + j (n P), and the ticks (o + j n) P are the same numbers
+    (exact rationals, not 1 ulp apart) for every offset o and every j within the horizon."""
     n = rate // slow
-    P = tick_period(rate, (n,))
-    assert Fraction(n * P) == n * Fraction(P)
-    assert abs(P * rate - 1.0) < 1e-13
-    j = np.arange(200_000, dtype=float)
-    np.testing.assert_array_equal(j * (n * P), (j * n) * P)
+    P = tick_period(rate)
+    assert abs(P * rate - 1.0) < 1e-9
+    last = HORIZON_TICKS // n - 1
+    j = np.r_[np.arange(200_000), np.arange(last - 1000, last + 1)].astype(float)
+    for o in (0, 1, n - 1):
+        np.testing.assert_array_equal(o * P + j * (n * P), (o + j * n) * P)
+        assert Fraction((o + last * n) * P) == (o + last * n) * Fraction(P)
 
 
 def test_rate_that_does_not_divide_is_refused(tmp_path):
