@@ -114,6 +114,19 @@ class SensorConfig:
     magnetic_disturbance_reach_m: float = _f(
         0.5, "magnetic_disturbance_reach", lo=0.0, lo_open=True
     )
+    # The lidar the re-planner's obstacles are estimated from (docs/perception.md).
+    lidar_range_m: float = _f(8.0, "lidar_range", lo=0.0, lo_open=True, hi=200.0)
+    lidar_channels: float = _f(8.0, lo=2.0, hi=128.0, doc="beams spread over the vertical")
+    lidar_vertical_fov_deg: float = _f(30.0, "lidar_vertical_fov", lo=0.0, lo_open=True, hi=180.0)
+    lidar_horizontal_fov_deg: float = _f(
+        360.0, "lidar_horizontal_fov", lo=0.0, lo_open=True, hi=360.0, doc="centred on b_2"
+    )
+    lidar_resolution_deg: float = _f(2.0, "lidar_resolution", lo=0.05, hi=90.0, doc="azimuth step")
+    lidar_rate_hz: float = _f(10.0, "lidar_rate", lo=0.0, lo_open=True, hi=1000.0)
+    lidar_noise_std_m: float = _f(0.02, "lidar_noise_std", lo=0.0)
+    lidar_max_obstacle_radius_m: float = _f(
+        1.5, "lidar_max_obstacle_radius", lo=0.0, lo_open=True, doc="a larger fit is refused"
+    )
     # The estimator's output takes each GNSS correction over this time constant (PX4's
     # output predictor does the same): a step would jolt the controller (0: at once).
     output_time_constant_s: float = _f(0.2, "output_time_constant", lo=0.0, hi=10.0)
@@ -462,9 +475,12 @@ def _check_consistency(m: Mission):
                 "number: its updates must fall on the controller's ticks",
             )
     if m.sensors.model == "realistic":
-        ticks = m.sensors.rate_hz / m.sensors.gnss_rate_hz
-        if abs(ticks - round(ticks)) > 1e-9 * ticks or round(ticks) < 1:
-            raise InputError(p, "sensors.gnss_rate", "must be sensors.rate_hz over a whole number")
+        for key in ("gnss_rate", "lidar_rate"):
+            ticks = m.sensors.rate_hz / getattr(m.sensors, f"{key}_hz")
+            if abs(ticks - round(ticks)) > 1e-9 * ticks or round(ticks) < 1:
+                raise InputError(p, f"sensors.{key}", "must be sensors.rate_hz over a whole number")
+        if m.sensors.lidar_channels != round(m.sensors.lidar_channels):
+            raise InputError(p, "sensors.lidar_channels", "must be a whole number")
         latency = m.sensors.gnss_latency_s * m.sensors.rate_hz
         if abs(latency - round(latency)) > 1e-6:
             raise InputError(p, "sensors.gnss_latency", "must be a whole number of control ticks")

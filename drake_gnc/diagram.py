@@ -40,6 +40,7 @@ from drake_gnc.controller import add_controller, make_gains
 from drake_gnc.errors import FlightError
 from drake_gnc.estimator import Estimator, add_estimator
 from drake_gnc.interrupts import deferred_sigint
+from drake_gnc.perception import Lidar, Perception, World
 from drake_gnc.plant import add_quadrotor, start_rotors
 from drake_gnc.reference import make_reference_source
 from drake_gnc.replanner import Mode, RangeSensor, ReplannerSetup, add_replanner
@@ -76,6 +77,7 @@ class ClosedLoop:
     hover_thrust_n: float = 0.0
     estimator: object = None  # estimator.Estimator, with the realistic sensors or the ekf filter
     gnss: object = None  # sensors.Gnss, with the realistic sensors
+    lidar: object = None  # perception.Lidar, with the realistic sensors and obstacles
 
 
 def _logger(b, name, port, period):
@@ -165,7 +167,16 @@ def build_closed_loop(plan, use_filter=None, trajectory=None):
         estimator = Estimator(sens, mission.vehicle.gravity_m_s2, period, x0)
         nav_out = add_estimator(b, estimator)
         b.Connect(pv_out, estimator.GetInputPort("position_velocity"))
+    nav_mux = None
     if estimator is not None:
+        # The estimate (position, velocity, attitude, bias, sigma, nominal): logged, and the
+        # pose perception places the lidar's returns by.
+        nav_mux = b.AddSystem(
+            Multiplexer([nav_out["position_velocity"].size(), nav_out["navigation"].size()])
+        )
+        nav_mux.set_name("navigation")
+        b.Connect(nav_out["position_velocity"], nav_mux.get_input_port(0))
+        b.Connect(nav_out["navigation"], nav_mux.get_input_port(1))
         b.Connect(imu.get_output_port(), estimator.GetInputPort("imu"))
         b.Connect(nav_out["position_velocity"], controller.GetInputPort("position_velocity"))
         b.Connect(nav_out["imu"], controller.GetInputPort("imu"))
@@ -173,16 +184,24 @@ def build_closed_loop(plan, use_filter=None, trajectory=None):
         b.Connect(pv_out, controller.GetInputPort("position_velocity"))
         b.Connect(imu.get_output_port(), controller.GetInputPort("imu"))
     tracked = ref.get_output_port()
-    replanner = None
+    replanner = lidar = None
     every = every_ticks * period
     if mission.obstacles:
         # The re-planner between the reference and the controller.
         obstacles = plan.obstacles()
-        ranges = b.AddSystem(RangeSensor(obstacles))
-        b.Connect(plant.get_state_output_port(), ranges.GetInputPort("plant_state"))
+        if realistic:  # a lidar, and perception on the estimator's pose [lidar] [fit]
+            world = World.of(plan.field, obstacles)
+            lidar_ticks = round(sens.rate_hz / sens.lidar_rate_hz)
+            lidar = b.AddSystem(Lidar(sens, world, lidar_ticks * period))
+            b.Connect(plant.get_state_output_port(), lidar.GetInputPort("plant_state"))
+            ranges = b.AddSystem(Perception(lidar, world, sens, period))
+            b.Connect(lidar.GetOutputPort("scan"), ranges.GetInputPort("scan"))
+            b.Connect(nav_mux.get_output_port(), ranges.GetInputPort("navigation"))
+        else:
+            ranges = b.AddSystem(RangeSensor(obstacles))
+            b.Connect(plant.get_state_output_port(), ranges.GetInputPort("plant_state"))
         w = plan.waypoints
         setup = ReplannerSetup.build(
-            obstacles,
             plan.field,
             plan.trajectory,
             w.t[w.corner.astype(bool)],
@@ -192,7 +211,7 @@ def build_closed_loop(plan, use_filter=None, trajectory=None):
             every,
         )
         replanner, tracked = add_replanner(b, setup, ref.get_output_port())
-        b.Connect(ranges.GetOutputPort("ranges"), replanner.GetInputPort("ranges"))
+        b.Connect(ranges.GetOutputPort("sensed"), replanner.GetInputPort("sensed"))
     b.Connect(tracked, controller.GetInputPort("reference"))
     aero = None
     if mission.wind is not None:  # the air: wind, gusts and drag on the airframe
@@ -234,12 +253,8 @@ def build_closed_loop(plan, use_filter=None, trajectory=None):
         b.Connect(aero.GetOutputPort("wind_velocity"), air.get_input_port(0))
         b.Connect(aero.GetOutputPort("generalized_force"), air.get_input_port(1))
         loggers["air"] = _logger(b, "air", air.get_output_port(), air_ticks * period)
-    if estimator is not None:
-        nav = b.AddSystem(Multiplexer([6, nav_out["navigation"].size()]))
-        nav.set_name("logged_navigation")
-        b.Connect(nav_out["position_velocity"], nav.get_input_port(0))
-        b.Connect(nav_out["navigation"], nav.get_input_port(1))
-        loggers["navigation"] = _logger(b, "navigation", nav.get_output_port(), period)
+    if nav_mux is not None:
+        loggers["navigation"] = _logger(b, "navigation", nav_mux.get_output_port(), period)
     diagram = b.Build()
     diagram.set_name("vineyard_flight")
     return ClosedLoop(
@@ -259,6 +274,7 @@ def build_closed_loop(plan, use_filter=None, trajectory=None):
         mission.vehicle.mass_kg * mission.vehicle.gravity_m_s2,
         estimator,
         gnss,
+        lidar,
     )
 
 
@@ -280,7 +296,7 @@ class Flight:
             if not caching:
                 self.context.DisableCaching()
             loop.diagram.SetRandomContext(self.context, RandomGenerator(int(seed)))
-            for sensor in (loop.imu, loop.aerodynamics, loop.gnss):
+            for sensor in (loop.imu, loop.aerodynamics, loop.gnss, loop.lidar):
                 if sensor is not None:
                     sensor.set_seed(self.context, seed)
             pctx = loop.plant.GetMyMutableContextFromRoot(self.context)

@@ -21,10 +21,12 @@ How the particle of the paper becomes a reference the quadrotor can fly:
   in every derivative the reference hands back to it: no jump.
 
 The parts: the field (`cylinder_distance`, `apf_velocity`), the chain filter (`ChainFilter`),
-the episode's plan (`plan_episode`), and the mode machine: a pure `step(setup, state, ranges,
+the episode's plan (`plan_episode`), and the mode machine: a pure `step(setup, state, sensed,
 t) -> state` on an immutable `PlannerState`, with `reference_at` giving the reference a state
-plays. The Drake systems are thin wrappers: `Replanner` keeps its `PlannerState` in the
-Context (abstract state) and `RangeSensor` gives it the ranges.
+plays. What it senses (`Sensed`: the obstacles it knows of and the distances to them) comes
+from the paper's ideal `RangeSensor` or from perception.Perception's lidar estimates. The
+Drake systems are thin wrappers: `Replanner` keeps its `PlannerState` (with its world
+model, the obstacles sensed so far) in the Context.
 """
 
 from __future__ import annotations
@@ -355,17 +357,27 @@ def run_particle(start, target, obstacles, episode, cfg, dt=0.002, t_max=60.0):
 
 
 @dataclass(frozen=True)
+class Sensed:
+    """What the re-planner is given at an update: the obstacles it knows of (Obstacle, local
+    frame, standing on the ground; a list that only grows, in a fixed order) and the distance
+    from the vehicle to each one's surface (m). The paper's model hands it the true ones
+    (`RangeSensor`); the realistic one, perception.Perception's estimates."""
+
+    obstacles: tuple
+    ranges: tuple
+
+
+@dataclass(frozen=True)
 class ReplannerSetup:
     """What the re-planner knows before the flight (fixed for a diagram, shared by its
-    simulations): the obstacles it may sense, the field, the global reference and its
-    corners, its configuration and its period."""
+    simulations): the field, the global reference and its corners, the flight's height, its
+    configuration and its period. The obstacles it learns in flight (`Sensed`)."""
 
-    obstacles: tuple  # Obstacle, standing on the ground
     field: object  # terrain.Field: the corridors (inflated) and the rows' sight lines
     cfg: object  # config.ReplannerConfig
     global_reference: PiecewiseReference
     corner_times: np.ndarray  # s: the global trajectory's corners, where episodes aim
-    ceilings: tuple  # m, per obstacle: the highest a detour over it may fly
+    altitude_agl_m: float  # a detour over an obstacle flies at most max_climb above this
     barrier: float  # m kept from obstacle surfaces: vehicle.radius + safety_radius + clearance
     chain: ChainFilter  # over one period
     period_s: float  # s between updates
@@ -373,22 +385,18 @@ class ReplannerSetup:
     room: Room  # the inflated free space the carrot is kept in
 
     @classmethod
-    def build(
-        cls, obstacles, field, trajectory, corner_times, altitude_agl_m, barrier, cfg, period_s
-    ):
-        """From the obstacles on the ground, the field, the global trajectory
-        (riccati.MinSnapTrajectory) and its corners' times, the flight's height above the
-        ground (m) and the barrier (m)."""
+    def build(cls, field, trajectory, corner_times, altitude_agl_m, barrier, cfg, period_s):
+        """From the field, the global trajectory (riccati.MinSnapTrajectory) and its corners'
+        times, the flight's height above the ground (m) and the barrier (m)."""
         ts = np.arange(0.0, trajectory.t_final + _AHEAD_DT_S, _AHEAD_DT_S)
         p = trajectory.derivatives(ts)[:, :3]
         s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(p, axis=0), axis=1))])
         return cls(
-            tuple(obstacles),
             field,
             cfg,
             PiecewiseReference.from_trajectory(trajectory),
             np.asarray(corner_times, float),
-            tuple(c.base + altitude_agl_m + cfg.max_climb_m for c in obstacles),
+            float(altitude_agl_m),
             float(barrier),
             ChainFilter(cfg.max_speed_m_s, cfg.max_accel_m_s2, period_s),
             float(period_s),
@@ -410,6 +418,7 @@ class PlannerState:
     starts."""
 
     mode: Mode = Mode.IDLE
+    obstacles: tuple = ()  # Obstacle: the ones sensed so far (`Sensed`), as last sensed
     armed: tuple = ()  # per obstacle: may it still start or join an episode
     shift_s: float = 0.0  # the detours' delay of the global trajectory
     obstacle: int = -1  # of the last episode
@@ -440,7 +449,7 @@ class PlannerState:
 
 
 def initial_state(setup: ReplannerSetup) -> PlannerState:
-    return PlannerState(armed=(True,) * len(setup.obstacles))
+    return PlannerState()
 
 
 def reference_at(setup: ReplannerSetup, s: PlannerState, t):
@@ -455,11 +464,16 @@ def reference_at(setup: ReplannerSetup, s: PlannerState, t):
     return value
 
 
-def step(setup: ReplannerSetup, s: PlannerState, ranges, t) -> PlannerState:
-    """One update at time t, with the ranges sensed then (m, per obstacle): start or join an
-    episode for an obstacle in the way, then plan the segment the state plays until the next
-    update."""
-    s = _watch(setup, s, list(ranges), t)
+def step(setup: ReplannerSetup, s: PlannerState, sensed: Sensed, t) -> PlannerState:
+    """One update at time t, with what is sensed then (`Sensed`): take in the obstacles as
+    now sensed (a new one armed), start or join an episode for an obstacle in the way, then
+    plan the segment the state plays until the next update."""
+    if sensed.obstacles != s.obstacles:
+        grown = len(sensed.obstacles) - len(s.armed)
+        s = dataclasses.replace(
+            s, obstacles=tuple(sensed.obstacles), armed=s.armed + (True,) * grown
+        )
+    s = _watch(setup, s, list(sensed.ranges), t)
     if s.mode in (Mode.AVOIDING, Mode.BLOCKED, Mode.MERGING):
         s = _next_segment(setup, s, t)
     return s
@@ -474,15 +488,15 @@ def _watch(setup, s, ranges, t):
     detours) over the next 2 d_det of its length. So no obstacle that is in range and in the
     way is ever ignored: not after a merge, not on the leg after a corner, not the one an
     episode has just passed (only the running episode's own obstacles are disarmed)."""
-    n, d_det = len(setup.obstacles), setup.cfg.d_det_m
+    n, d_det = len(s.obstacles), setup.cfg.d_det_m
     armed = list(s.armed) if s.mode == Mode.AVOIDING else [True] * n
     hits = [i for i in range(n) if armed[i] and ranges[i] <= d_det]
     if hits and s.mode not in (Mode.AVOIDING, Mode.BLOCKED):
         ahead = _path_ahead(setup, t - s.shift_s, 2.0 * d_det)
-        hits = [i for i in hits if _threatens(setup, i, ahead)]
+        hits = [i for i in hits if _threatens(setup, s.obstacles[i], ahead)]
     if hits:  # one behind a vine row, in the next corridor, is no threat
         now = reference_at(setup, s, t)
-        hits = [i for i in hits if _in_sight(setup, now[0:2], i)]
+        hits = [i for i in hits if _in_sight(setup, now[0:2], s.obstacles[i])]
     if s.mode == Mode.AVOIDING:  # a second obstacle joins the running episode
         joined = [*s.in_corridor, *(i for i in hits if i not in s.in_corridor)]
         for i in hits:
@@ -509,12 +523,14 @@ def _start(setup, s, i, chain, t):
     # The corridor runs toward the target corner (the velocity turns at corners).
     h = math.hypot(target[0] - p[0], target[1] - p[1])
     d = ((target[0] - p[0]) / h, (target[1] - p[1]) / h) if h > 1e-6 else (1.0, 0.0)
-    c = setup.obstacles[i]
-    in_corridor = tuple(j for j in range(len(armed)) if j == i or _in_sight(setup, p[0:2], j))
-    episode = plan_episode(setup.field, c, p, d, setup.ceilings[i], setup.cfg, setup.barrier)
-    holding = [
-        j for j in in_corridor if cylinder_distance(target, setup.obstacles[j])[0] < setup.barrier
-    ]
+    obstacles = s.obstacles
+    c = obstacles[i]
+    in_corridor = tuple(
+        j for j in range(len(armed)) if j == i or _in_sight(setup, p[0:2], obstacles[j])
+    )
+    ceiling = c.base + setup.altitude_agl_m + setup.cfg.max_climb_m
+    episode = plan_episode(setup.field, c, p, d, ceiling, setup.cfg, setup.barrier)
+    holding = [j for j in in_corridor if cylinder_distance(target, obstacles[j])[0] < setup.barrier]
     if episode.mode != Mode.BLOCKED and holding:
         # The corner the detour must reach lies within an obstacle's barrier: the carrot
         # would stall short of it [room]. Say so now, not after the episode's 60 s.
@@ -534,7 +550,7 @@ def _start(setup, s, i, chain, t):
         )
         carrot = tuple(p)  # stop: the chain brakes onto here
     else:
-        reason, carrot = "", _carrot_outside(setup, chain, in_corridor)
+        reason, carrot = "", _carrot_outside(setup, chain, [obstacles[j] for j in in_corridor])
     return dataclasses.replace(
         s,
         mode=episode.mode,
@@ -561,7 +577,7 @@ def _carrot_outside(setup, chain, obstacles):
     p, ahead = np.asarray(chain[0:3]), np.asarray(setup.chain.carrot_for(chain))
     for k in np.linspace(1.0, 0.0, 21):
         q = p + k * (ahead - p)
-        if all(cylinder_distance(q, setup.obstacles[j])[0] >= setup.barrier for j in obstacles):
+        if all(cylinder_distance(q, c)[0] >= setup.barrier for c in obstacles):
             return tuple(q.tolist())
     return tuple(p.tolist())
 
@@ -603,7 +619,7 @@ def _next_segment(setup, s, t):
     else:
         v = (0.0, 0.0, 0.0)
         if mode == Mode.AVOIDING:
-            known = [setup.obstacles[k] for k in s.in_corridor]
+            known = [s.obstacles[k] for k in s.in_corridor]
             v = apf_velocity(carrot, target, known, s.episode, setup.cfg)
             v = setup.room.confine(carrot, v, _ROOM_MARGIN_M)
         coeffs, end = setup.chain.segment(z, carrot, v)
@@ -629,13 +645,13 @@ def _path_ahead(setup, t_global, length):
     return p[k0 : max(k1, k0 + 1)]
 
 
-def _threatens(setup, i, path):
-    """Whether the path (K, 3) passes within the barrier of obstacle i."""
-    return float(surface_distances(path, setup.obstacles[i]).min()) < setup.barrier
+def _threatens(setup, c: Obstacle, path):
+    """Whether the path (K, 3) passes within the barrier of obstacle c."""
+    return float(surface_distances(path, c).min()) < setup.barrier
 
 
-def _in_sight(setup, xy, i):
-    c = setup.obstacles[i]
+def _in_sight(setup, xy, c: Obstacle):
+    """Whether the straight line from xy to c's surface crosses no row."""
     d = math.hypot(c.x - xy[0], c.y - xy[1])
     if d <= c.radius:
         return True
@@ -647,7 +663,7 @@ def _in_sight(setup, xy, i):
 class Replanner(LeafSystem):
     """The re-planner (Sec. 2.3.3) between the global reference and the controller.
 
-    Inputs: `ranges` (N): sensed distances to the obstacles' surfaces (m);
+    Inputs: `sensed` (abstract `Sensed`): the obstacles known and the distances to them;
     `global_reference` (signals.REFERENCE): the global trajectory (m, s, map frame).
     Outputs: `reference` (signals.REFERENCE): the reference the controller tracks, the
     global one passed through while nothing is in the way; `status`
@@ -665,7 +681,7 @@ class Replanner(LeafSystem):
         super().__init__()
         self.set_name("replanner")
         self.setup, self.route_ports = setup, tuple(route_ports)
-        self._ranges = self.DeclareVectorInputPort("ranges", len(setup.obstacles))
+        self._sensed = self.DeclareAbstractInputPort("sensed", AbstractValue.Make(Sensed((), ())))
         self._global = self.DeclareVectorInputPort("global_reference", REFERENCE.size)
         self._state = self.DeclareAbstractState(AbstractValue.Make(initial_state(setup)))
         self._route = self.DeclareAbstractState(AbstractValue.Make(self.route_ports[0]))
@@ -698,7 +714,7 @@ class Replanner(LeafSystem):
 
     def _update(self, context, state):
         old = self._get(context)
-        new = step(self.setup, old, self._ranges.Eval(context), context.get_time())
+        new = step(self.setup, old, self._sensed.Eval(context), context.get_time())
         if new is old:  # watching, nothing in the way: Drake need not copy the state back
             return EventStatus.DidNothing()
         state.get_mutable_abstract_state(self._state).set_value(new)
@@ -730,11 +746,11 @@ def add_replanner(builder, setup: ReplannerSetup, global_reference):
 
 
 class RangeSensor(LeafSystem):
-    """Ideal ranges to the obstacles (the paper's assumption), computed when read: the
-    re-planner samples them.
+    """The paper's ideal range sensor: the true obstacles and the distance from the
+    vehicle's centre to each one's surface, computed when read (the re-planner samples them).
 
-    Input `plant_state` (signals.PLANT_STATE). Output `ranges` (N): distance from the
-    vehicle's centre to each obstacle's surface (m). A noisy range sensor can replace it."""
+    Input `plant_state` (signals.PLANT_STATE). Output `sensed` (abstract `Sensed`; m).
+    perception.Perception takes its place in the realistic model."""
 
     def __init__(self, obstacles):
         super().__init__()
@@ -742,13 +758,14 @@ class RangeSensor(LeafSystem):
         self.obstacles = tuple(obstacles)
         self._state = self.DeclareVectorInputPort("plant_state", PLANT_STATE.size)
         # Only the plant's state: no other change has to reach it.
-        self.DeclareVectorOutputPort(
-            "ranges",
-            len(self.obstacles),
-            self._ranges,
+        self.DeclareAbstractOutputPort(
+            "sensed",
+            lambda: AbstractValue.Make(Sensed((), ())),
+            self._sensed,
             prerequisites_of_calc={self.input_port_ticket(self._state.get_index())},
         )
 
-    def _ranges(self, context, out):
+    def _sensed(self, context, out):
         p = self._state.Eval(context)[PLANT_STATE.position].tolist()
-        out.SetFromVector([cylinder_distance(p, c)[0] for c in self.obstacles])
+        ranges = tuple(cylinder_distance(p, c)[0] for c in self.obstacles)
+        out.set_value(Sensed(self.obstacles, ranges))

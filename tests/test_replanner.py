@@ -105,7 +105,9 @@ def test_range_sensor_is_the_distance_to_each_surface():
         q = rng.normal(size=4)
         x = np.concatenate([q / np.linalg.norm(q), p, rng.normal(size=6)])  # attitude, rates
         sensor.GetInputPort("plant_state").FixValue(ctx, x)
-        got = sensor.GetOutputPort("ranges").Eval(ctx)
+        sensed = sensor.GetOutputPort("sensed").Eval(ctx)
+        assert sensed.obstacles == tuple(cs)  # the paper's: the true ones
+        got = sensed.ranges
         brute = [np.linalg.norm(sf - p, axis=1).min() for sf in surfaces]
         np.testing.assert_allclose(got, brute, atol=0.02)
 
@@ -356,18 +358,18 @@ def test_step_is_pure_and_needs_no_drake(flat_plan):
     """The mode machine alone, on numbers: an obstacle sensed ahead starts an episode; the
     state given to `step` is left as it was; the same state and ranges give the same result;
     the reference it plays starts where the global one is and stays continuous."""
-    from drake_gnc.replanner import ReplannerSetup, initial_state, reference_at, step
+    from drake_gnc.replanner import ReplannerSetup, Sensed, initial_state, reference_at, step
 
     plan, cfg = flat_plan, ReplannerConfig()
     ob = Obstacle(8.0, 1.25, 0.2, 1.5)
     w = plan.waypoints
     setup = ReplannerSetup.build(
-        [ob], plan.field, plan.trajectory, w.t[w.corner.astype(bool)], 2.0, BARRIER, cfg, 0.02
+        plan.field, plan.trajectory, w.t[w.corner.astype(bool)], 2.0, BARRIER, cfg, 0.02
     )
     s0 = initial_state(setup)
     g = setup.global_reference
     t = next(t for t in np.arange(0.0, 60.0, 0.02) if math.dist(g.values(t)[:2], (8.0, 1.25)) < 2.0)
-    ranges = [cylinder_distance(g.values(t)[:3], ob)[0]]
+    ranges = Sensed((ob,), (cylinder_distance(g.values(t)[:3], ob)[0],))
     s1 = step(setup, s0, ranges, t)
     assert s0 == initial_state(setup)
     assert s1.mode == Mode.AVOIDING and s1.episode.way == Way.OVER and s1.episodes == 1
@@ -377,7 +379,7 @@ def test_step_is_pure_and_needs_no_drake(flat_plan):
     for k in range(1, 200):
         tk = t + 0.02 * k
         here = reference_at(setup, s, tk)  # the end of the segment playing
-        s = step(setup, s, [cylinder_distance(here[:3], ob)[0]], tk)
+        s = step(setup, s, Sensed((ob,), (cylinder_distance(here[:3], ob)[0],)), tk)
         np.testing.assert_allclose(reference_at(setup, s, tk), here, atol=1e-9)
         assert np.linalg.norm(here[:3] - prev[:3]) < 0.02 * 1.01 * cfg.max_speed_m_s + 1e-9
         prev = here
@@ -391,16 +393,16 @@ def test_threat_test_is_the_distance_of_every_sample(flat_plan):
     w = flat_plan.waypoints
     obs = [Obstacle(8.0, 1.25, 0.2, 1.5), Obstacle(12.0, 4.1, 0.15, 3.7, base=0.3)]
     setup = ReplannerSetup.build(
-        obs, flat_plan.field, flat_plan.trajectory, w.t[w.corner.astype(bool)], 2.0, BARRIER,
+        flat_plan.field, flat_plan.trajectory, w.t[w.corner.astype(bool)], 2.0, BARRIER,
         ReplannerConfig(), 0.02,
     )  # fmt: skip
     rng = np.random.default_rng(7)
     for _ in range(200):
         path = rng.uniform([6, 0, 0], [14, 6, 5], (rng.integers(1, 9), 3))
-        for i, c in enumerate(obs):
+        for c in obs:
             each = [cylinder_distance(q, c)[0] for q in path]
             np.testing.assert_allclose(surface_distances(path, c), each, rtol=0, atol=1e-12)
-            assert _threatens(setup, i, path) == (min(each) < BARRIER)
+            assert _threatens(setup, c, path) == (min(each) < BARRIER)
 
 
 def _trapezoid(tmp_path, obstacles):
