@@ -358,8 +358,108 @@ def bench_campaign(runs=16):
             )
 
 
+def _realistic(field_name, wind_m_s, k_i=40.0, **sensors):
+    """A shipped field with issue 13's realistic world: RTK GNSS (2 cm, 10 Hz, 50 ms), the
+    realistic IMU, motor lag 30 ms, the controller's mass 10 % off, and a mean wind of
+    `wind_m_s` across the rows with 1 m/s Dryden gusts (none when 0)."""
+    from drake_gnc.config import parse_mission, read_yaml
+    from drake_gnc.planning import plan_mission
+
+    path = ROOT / "maps" / field_name / "mission.yaml"
+    data = read_yaml(path)
+    data["sensors"] = {"model": "realistic", **sensors}
+    data["vehicle"] = {"motor_time_constant": 0.03, "mass_error": 0.1}
+    data["controller"] = {"k_i": k_i}
+    plan = plan_mission(parse_mission(data, path))
+    if wind_m_s > 0.0:
+        across = plan.path.theta_rad + np.pi / 2  # perpendicular to the main lines
+        data["wind"] = {
+            "mean": [wind_m_s * np.cos(across), wind_m_s * np.sin(across), 0.0],
+            "gust_std": 1.0,
+        }
+        plan = plan_mission(parse_mission(data, path))
+    return plan
+
+
+def bench_realistic():
+    """Issue 13's figures: the realistic world on both shipped fields, with and without wind
+    (the max tracking error after 5 s against the true and the estimated position), the
+    paper's model with the estimator's attitude, the real-time factors, and the 170 deg
+    sweep with real rotors in the realistic model."""
+    import dataclasses
+
+    from drake_gnc.config import load_mission
+    from drake_gnc.flight import simulate_mission
+    from drake_gnc.planning import plan_mission
+    from drake_gnc.stability import attitude_sweep, random_axes
+
+    print("\nRealistic world: RTK GNSS, IMU, EKF, 30 ms motor lag, mass 10 % off (one seed)")
+    print(
+        f"{'field':>15} {'wind':>10} {'k_i':>4} {'done':>5} {'true mm':>8} {'est. mm':>8} "
+        f"{'nav mm':>7} {'clear m':>8} {'exc. m':>7} {'RTF':>6}"
+    )
+    for name in ("flat_rectangle", "tilted_hexagon"):
+        for wind, k_i in ((5.0, 40.0), (5.0, 0.0), (0.0, 40.0)):
+            o = simulate_mission(_realistic(name, wind, k_i).mission)
+            m = o.metrics()
+            label = "5 + gusts" if wind else "none"
+            print(
+                f"{name:>15} {label:>10} {k_i:>4.0f} {str(m['mission_completed']):>5} "
+                f"{1e3 * m['max_position_error_m']:>8.1f} "
+                f"{1e3 * m['max_estimated_position_error_m']:>8.1f} "
+                f"{1e3 * m['max_estimation_error_m']:>7.1f} "
+                f"{m['min_airframe_clearance_m']:>8.3f} {m['max_corridor_excursion_m']:>7.3f} "
+                f"{m['realtime_factor']:>6.1f}",
+                flush=True,
+            )
+    paper = load_mission(ROOT / "maps" / "flat_rectangle" / "mission.yaml")
+    print("\nThe paper's model on flat_rectangle: attitude from the Mahony filter or the EKF")
+    print(f"{'attitude':>10} {'max mm':>8} {'RMS mm':>8} {'RTF':>6}")
+    for filt in ("mahony", "ekf"):
+        m = dataclasses.replace(
+            paper, controller=dataclasses.replace(paper.controller, attitude_filter=filt)
+        )
+        r = simulate_mission(m).metrics()
+        print(
+            f"{filt:>10} {1e3 * r['max_position_error_m']:>8.3f} "
+            f"{1e3 * r['rms_position_error_m']:>8.3f} {r['realtime_factor']:>6.1f}",
+            flush=True,
+        )
+    print("\nReal-time factor, flat_rectangle, no wind (best of 3, interleaved)")
+    best = {"paper": 0.0, "realistic": 0.0}
+    plans = {
+        "paper": plan_mission(paper),
+        "realistic": plan_mission(
+            dataclasses.replace(
+                paper,
+                sensors=dataclasses.replace(paper.sensors, model="realistic"),
+                controller=dataclasses.replace(paper.controller, attitude_filter="ekf"),
+            )
+        ),  # fmt: skip
+    }
+    for _ in range(3):
+        for key, plan in plans.items():
+            best[key] = max(
+                best[key], simulate_mission(plan.mission, plan).metrics()["realtime_factor"]
+            )
+    print(f"{'paper':>10} {best['paper']:>6.1f}\n{'realistic':>10} {best['realistic']:>6.1f}")
+    print(f"{'ratio':>10} {best['realistic'] / best['paper']:>6.2f}")
+    n = 20
+    plan = _realistic("flat_rectangle", 0.0)
+    print(f"\n170 deg upsets about {n} random axes, realistic model, real rotors (30 ms lag)")
+    print(f"{'loop':>16} {'converged':>10} {'worst end error deg':>20}")
+    for attitude_only in (True, False):
+        cases = attitude_sweep(plan, random_axes(n), 170.0, attitude_only)
+        ok = sum(c.converged for c in cases)
+        worst = np.nanmax([c.final_attitude_error_deg for c in cases])
+        loop = "attitude alone" if attitude_only else "full loop"
+        print(f"{loop:>16} {f'{ok}/{n}':>10} {worst:>20.3f}", flush=True)
+
+
 if __name__ == "__main__":
-    which = sys.argv[1:] or ["riccati", "coverage", "flight", "replanner", "sweep", "campaign"]
+    which = sys.argv[1:] or [
+        "riccati", "coverage", "flight", "replanner", "sweep", "realistic", "campaign"
+    ]  # fmt: skip
     if "riccati" in which:
         bench_riccati()
     if "coverage" in which:
@@ -370,5 +470,7 @@ if __name__ == "__main__":
         bench_replanner()
     if "sweep" in which:
         bench_attitude_sweep()
+    if "realistic" in which:
+        bench_realistic()
     if "campaign" in which:
         bench_campaign()

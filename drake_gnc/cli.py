@@ -11,6 +11,7 @@ is never half-written.
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
 import tempfile
 import traceback
@@ -106,6 +107,15 @@ def main(argv=None):
         what = " ".join(f"{type(e).__name__}: {e}".split())
         print(f"internal error: {what} (traceback in {log}); no output written", file=sys.stderr)
         return 3
+
+
+def console_main():
+    """`drake-gnc` and `python -m drake_gnc`: `main`, then exit with its code. Once it has
+    returned the output is written (or was never begun), so a Ctrl-C while the interpreter
+    shuts down is ignored: it would kill the process by SIGINT and hide the exit code."""
+    code = main()
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    return code
 
 
 def internal_error_log(out: Path) -> Path:

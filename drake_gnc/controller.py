@@ -38,6 +38,8 @@ from drake_gnc.sensors import rotate_to_body
 from drake_gnc.signals import (
     CONTROLLER_OUTPUTS,
     CONTROLLER_STATE,
+    ESTIMATOR_OUTPUTS,
+    GNSS_FIX,
     IMU,
     POSITION_VELOCITY,
     REFERENCE,
@@ -71,6 +73,7 @@ GAINS = np.dtype(
         ("mixer", "f8", (4, 4)),  # its inverse: rotor thrusts = mixer @ (f, tau)
         ("rotor_max_thrust", "f8"),  # N per rotor
         ("use_filter", "b1"),  # the attitude filter (our improvement) feeds the law
+        ("rate_observer", "b1"),  # its rate observer alone filters the gyro (ekf attitude)
         ("filter_k_p", "f8"),  # 1/s, its vector gain
         ("filter_k_rate", "f8"),  # 1/s, its rate observer's gain
     ]
@@ -358,6 +361,16 @@ def allocate(g, f, tau):
 
 
 @njit
+def rate_observer_step(g, dt, Omega_hat, gyro_m, tau):
+    """[filter] The rate observer, one tick: Omega_hat' = J^-1 (tau - Omega_hat x J Omega_hat)
+    + k_rate (Omega_m - Omega_hat), driven by the torque the rotors gave."""
+    J = g.inertia
+    return Omega_hat + dt * (
+        (tau - np.cross(Omega_hat, J * Omega_hat)) / J + g.filter_k_rate * (gyro_m - Omega_hat)
+    )
+
+
+@njit
 def mahony_step(g, k_p, dt, q, Omega_hat, v1_m, v2_m, gyro_m, tau):
     """Our improvement: one step of a complementary attitude filter on the raw vectors
     [filter].
@@ -374,10 +387,7 @@ def mahony_step(g, k_p, dt, q, Omega_hat, v1_m, v2_m, gyro_m, tau):
     v1_hat, v2_hat = rotate_to_body(q, g.r1), rotate_to_body(q, g.r2)
     heading = dot(np.cross(v2_m, v2_hat), v1_hat) * g.heading_scale
     correction = np.cross(v1_m, v1_hat) + heading * v1_hat
-    J = g.inertia
-    Omega_hat = Omega_hat + dt * (
-        (tau - np.cross(Omega_hat, J * Omega_hat)) / J + g.filter_k_rate * (gyro_m - Omega_hat)
-    )
+    Omega_hat = rate_observer_step(g, dt, Omega_hat, gyro_m, tau)
     rate = Omega_hat + k_p * correction
     speed = math.sqrt(dot(rate, rate))
     if speed > 1e-15:
@@ -399,6 +409,8 @@ def mahony_step(g, k_p, dt, q, Omega_hat, v1_m, v2_m, gyro_m, tau):
 
 _STARTUP_S = 0.3  # s, time constant of the filter's start-up gain
 S = CONTROLLER_STATE
+NO_FIX = np.zeros(GNSS_FIX.size)  # what the paper's sensors give the estimator for a fix
+NO_PV = np.zeros(POSITION_VELOCITY.size)  # the realistic sensors' exact p, v: none
 
 
 @njit
@@ -420,6 +432,15 @@ def controller_tick(gains, x, imu, pv, ref, t, dt):
         )
         gyro_m = Omega_hat
         out[S.quaternion], out[S.rate_estimate] = q, Omega_hat
+    elif g.rate_observer:  # the attitude is the estimator's: only the rate is filtered here
+        tau = mat_vec(g.allocation[1:], x[S.rotors])
+        if x[S.filter_started] == 0.0:
+            Omega_hat = gyro_m.copy()
+            out[S.filter_started] = 1.0
+        else:
+            Omega_hat = rate_observer_step(g, dt, x[S.rate_estimate], gyro_m, tau)
+        gyro_m = Omega_hat
+        out[S.rate_estimate] = Omega_hat
     psi, psi_dot = x[S.heading], x[S.heading_rate]
     if x[S.heading_started] == 0.0:  # from the heading the vehicle has: no yaw step
         psi, psi_dot = measured_heading(g, imu[IMU.v1], imu[IMU.v2], ref), 0.0
@@ -446,11 +467,15 @@ def controller_tick(gains, x, imu, pv, ref, t, dt):
 
 @njit
 def integral_step(g, integral, pv, ref, dt):
-    """The position error's integral after one tick [integral]: clamped so that its force
-    k_i |integral| stays within max_integral (no wind-up), and zero when k_i is."""
+    """The position error's integral after one tick [integral]: held while the position
+    feedback's closing speed saturates (the vehicle is far off: an upset, a detour), clamped
+    so that its force k_i |integral| stays within max_integral, zero when k_i is."""
     if g.k_i <= 0.0:
         return integral
-    out = integral + dt * (pv[POSITION_VELOCITY.position] - ref[REFERENCE.position])
+    e_x = pv[POSITION_VELOCITY.position] - ref[REFERENCE.position]
+    if (g.k_x / g.k_v) * math.sqrt(dot(e_x, e_x)) >= g.max_closing:
+        return integral
+    out = integral + dt * e_x
     n = math.sqrt(dot(out, out)) * g.k_i
     if n > g.max_integral:
         out = out * (g.max_integral / n)
@@ -505,30 +530,39 @@ def make_gains(vehicle, controller, sensors, pointing_target, main_line_angle_ra
     g.allocation, g.mixer = allocation, np.linalg.inv(allocation)
     g.rotor_max_thrust = vehicle.rotor_max_thrust_n
     g.use_filter = controller.attitude_filter == "mahony"
+    g.rate_observer = controller.attitude_filter == "ekf"
     g.filter_k_p, g.filter_k_rate = controller.filter_k_p, controller.filter_k_rate
     return g
 
 
 class GeometricController(LeafSystem):
-    """Discrete-time (zero-order hold) vector-measurement SE(3) controller with its mixer.
+    """Discrete-time (zero-order hold) vector-measurement SE(3) controller with its mixer,
+    hosting the estimator when it has a `navigation` (estimator.Navigation) [host].
 
-    Inputs: `imu` (signals.IMU): measured directions (body frame, unitless) and gyro (rad/s,
-    body); `position_velocity` (signals.POSITION_VELOCITY): measured position (m) and
-    velocity (m/s), map frame; `reference` (signals.REFERENCE): position, velocity,
-    acceleration, jerk, snap (m, s), map frame. No input carries the attitude.
-    Output `state` (signals.CONTROLLER_STATE, held between ticks, a C++ state port): the
-    command, the pointing command, the filter's estimate, the heading and the rotor thrust
-    commands (N), which drive the rotors. Period `period_s` (diagram.tick_period)."""
+    Inputs: `imu` (signals.IMU: measured directions, body frame, unitless, and gyro, rad/s,
+    body; with the realistic sensors signals.INERTIAL: specific force, gyro, magnetometer);
+    `position_velocity` (signals.POSITION_VELOCITY): measured position (m) and velocity
+    (m/s), map frame, or with the realistic sensors `gnss` (signals.GNSS_FIX) instead;
+    `reference` (signals.REFERENCE): position, velocity, acceleration, jerk, snap (m, s), map
+    frame. No input carries the attitude. Outputs (held between ticks, C++ state ports):
+    `state` (signals.CONTROLLER_STATE): the command, the pointing command, the filter's
+    estimate, the heading and the rotor thrust commands (N), which drive the rotors; with a
+    navigation, `estimate` (signals.ESTIMATOR_STATE, then its ring). Period `period_s`
+    (diagram.tick_period)."""
 
-    def __init__(self, gains, period_s):
+    def __init__(self, gains, period_s, navigation=None):
         super().__init__()
         self.set_name("controller")
         self.gains = gains
         self._gains = np.array([gains], GAINS)  # what the compiled tick reads
         self._use_filter = bool(gains.use_filter)  # a record's field is slow to read
         self.period_s = period_s
+        self.navigation = navigation
         self._imu = self.DeclareVectorInputPort("imu", IMU.size)
-        self._pv = self.DeclareVectorInputPort("position_velocity", POSITION_VELOCITY.size)
+        if navigation is not None and navigation.realistic:
+            self._gnss = self.DeclareVectorInputPort("gnss", GNSS_FIX.size)
+        else:
+            self._pv = self.DeclareVectorInputPort("position_velocity", POSITION_VELOCITY.size)
         self._ref = self.DeclareVectorInputPort("reference", REFERENCE.size)
         hover = gains.mass * gains.gravity
         x0 = np.zeros(S.size)
@@ -540,6 +574,9 @@ class GeometricController(LeafSystem):
         self.DeclarePeriodicDiscreteUpdateEvent(period_s, 0.0, self._update)
         # State output ports are evaluated in C++: no Python on the plant's hot path.
         self.DeclareStateOutputPort("state", self._x)
+        if navigation is not None:
+            self._estimate = self.DeclareDiscreteState(navigation.x0)
+            self.DeclareStateOutputPort("estimate", self._estimate)
         # Compiled (or loaded from numba's cache) now, not inside the first timed ticks, for
         # the state as the ticks pass it: the Context's, read-only, and the first tick's copy.
         imu = np.zeros(IMU.size)
@@ -550,10 +587,48 @@ class GeometricController(LeafSystem):
                 x0.flags.writeable = writeable
                 controller_tick(self._gains, x0, imu, np.zeros(6), np.zeros(REFERENCE.size),
                                 0.0, period_s)  # fmt: skip
+                if navigation is not None:
+                    e0 = navigation.x0.copy()
+                    e0.flags.writeable = writeable
+                    navigation.step(self._gains, navigation.filters, x0, e0, imu, NO_FIX,
+                                    NO_PV, np.zeros(REFERENCE.size), 0.0, period_s)  # fmt: skip
+            x0.flags.writeable = True
+
+    def estimate(self, root_context):
+        """The hosted estimator's state (signals.ESTIMATOR_STATE, then its ring) in a
+        simulation's root context."""
+        mine = self.GetMyContextFromRoot(root_context)
+        return mine.get_discrete_state(self._estimate).get_value()
+
+    def align(self, root_context, quaternion_wxyz, position, seed):
+        """Start a simulation's estimate at its pre-flight alignment (Navigation.aligned)."""
+        mine = self.GetMyMutableContextFromRoot(root_context)
+        group = mine.get_mutable_discrete_state(self._estimate)
+        group.SetFromVector(
+            self.navigation.aligned(group.get_value(), quaternion_wxyz, position, seed)
+        )
 
     def _update(self, context, state):
         x = context.get_discrete_state(self._x).get_value()
         imu = self._imu.Eval(context)
+        nav = self.navigation
+        if nav is not None:  # [host] the estimate of now, then the law on it: one call
+            x_est, x_new = nav.step(
+                self._gains,
+                nav.filters,
+                x,
+                context.get_discrete_state(self._estimate).get_value(),
+                imu,
+                self._gnss.Eval(context) if nav.realistic else NO_FIX,
+                NO_PV if nav.realistic else self._pv.Eval(context),
+                self._ref.Eval(context),
+                context.get_time(),
+                self.period_s,
+            )
+            state.get_mutable_vector(self._estimate).SetFromVector(x_est)
+            state.get_mutable_vector(self._x).SetFromVector(x_new)
+            return
+        pv = self._pv.Eval(context)
         if self._use_filter and x[S.filter_started] == 0.0:
             x = x.copy()
             x[S.quaternion] = attitude_from_vectors(self.gains, imu[IMU.v1], imu[IMU.v2])
@@ -563,7 +638,7 @@ class GeometricController(LeafSystem):
                 self._gains,
                 x,
                 imu,
-                self._pv.Eval(context),
+                pv,
                 self._ref.Eval(context),
                 context.get_time(),
                 self.period_s,
@@ -571,7 +646,7 @@ class GeometricController(LeafSystem):
         )
 
 
-def add_controller(builder, gains, period_s):
+def add_controller(builder, gains, period_s, navigation=None):
     """Add the controller to a DiagramBuilder. Returns (controller, ports): the LeafSystem
     `controller` (its inputs, see `GeometricController`), and its held state split in C++ (a
     Demultiplexer, in the same diagram: cheaper than an exported port of a sub-diagram) into
@@ -579,10 +654,22 @@ def add_controller(builder, gains, period_s):
     torque tau (N m, body frame) the law asks for; `pointing` (6): b2_d and b3_d (unit, map
     frame); `filter` (8): the filter's rate estimate (rad/s, body), quaternion (w, x, y, z)
     and started flag; `heading` (3): psi (rad), psi' (rad/s), started flag; `rotors` (4):
-    rotor thrust commands (N); `integral` (3): the position error's integral (m s)."""
-    law = builder.AddSystem(GeometricController(gains, period_s))
-    parts = CONTROLLER_OUTPUTS
-    split = builder.AddSystem(Demultiplexer([p.stop - p.start for p in parts.values()]))
-    split.set_name("controller_outputs")
-    builder.Connect(law.GetOutputPort("state"), split.get_input_port())
-    return law, {name: split.get_output_port(i) for i, name in enumerate(parts)}
+    rotor thrust commands (N); `integral` (3): the position error's integral (m s). With a
+    `navigation`, its estimate split too (signals.ESTIMATOR_OUTPUTS): `estimate_imu`,
+    `estimate_imu` and `estimate_navigation` (position, velocity, attitude, bias, sigma,
+    nominal state)."""
+    law = builder.AddSystem(GeometricController(gains, period_s, navigation))
+    ports = {}
+    for port, prefix, parts in (
+        ("state", "", CONTROLLER_OUTPUTS),
+        ("estimate", "estimate_", ESTIMATOR_OUTPUTS if navigation is not None else None),
+    ):
+        if parts is None:
+            continue
+        sizes = [p.stop - p.start for p in parts.values()]
+        rest = law.GetOutputPort(port).size() - sum(sizes)
+        split = builder.AddSystem(Demultiplexer(sizes + ([rest] if rest else [])))
+        split.set_name(f"{port}_outputs" if prefix else "controller_outputs")
+        builder.Connect(law.GetOutputPort(port), split.get_input_port())
+        ports.update({prefix + name: split.get_output_port(i) for i, name in enumerate(parts)})
+    return law, ports

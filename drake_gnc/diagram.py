@@ -38,7 +38,7 @@ from pydrake.systems.primitives import (
 
 from drake_gnc.controller import add_controller, make_gains
 from drake_gnc.errors import FlightError
-from drake_gnc.estimator import Estimator, add_estimator
+from drake_gnc.estimator import Navigation
 from drake_gnc.interrupts import deferred_sigint
 from drake_gnc.perception import Lidar, Perception, World
 from drake_gnc.plant import add_quadrotor, start_rotors
@@ -75,7 +75,7 @@ class ClosedLoop:
     aerodynamics: object = None
     rotors: object = None  # plant.rotor_dynamics: limits, and lag (started at hover)
     hover_thrust_n: float = 0.0
-    estimator: object = None  # estimator.Estimator, with the realistic sensors or the ekf filter
+    navigation: object = None  # estimator.Navigation the controller hosts (realistic, or ekf)
     gnss: object = None  # sensors.Gnss, with the realistic sensors
     lidar: object = None  # perception.Lidar, with the realistic sensors and obstacles
 
@@ -146,43 +146,33 @@ def build_closed_loop(plan, use_filter=None, trajectory=None):
     plant, scene_graph, rotors = add_quadrotor(b, mission.vehicle)
     ref = b.AddSystem(make_reference_source(traj))
     gains = make_gains(mission.vehicle, ctrl, sens, plan.pointing_target(), plan.path.theta_rad)
-    controller, ctrl_out = add_controller(b, gains, period)
     x0 = traj.state([traj.t0])[0, :3]
-    gnss = estimator = nav_out = None
-    if realistic:  # the navigation sensors and the estimator [sensors]
+    navigation = None  # the estimator the controller hosts [host]
+    if realistic:
+        navigation = Navigation(sens, mission.vehicle.gravity_m_s2, period, x0, latency_ticks)
+    elif ctrl.attitude_filter == "ekf":  # on the paper's IMU: its attitude; p, v stay exact
+        navigation = Navigation(sens, mission.vehicle.gravity_m_s2, period, x0)
+    controller, ctrl_out = add_controller(b, gains, period, navigation)
+    gnss = navigation_out = None
+    if realistic:  # the navigation sensors [sensors]
         imu = b.AddSystem(InertialSensors(sens, mission.vehicle.gravity_m_s2, plan.field, period))
+        imu_out = imu.get_output_port()
         b.Connect(
             plant.get_generalized_acceleration_output_port(), imu.GetInputPort("plant_acceleration")
         )
         gnss = b.AddSystem(Gnss(sens, period, fix_ticks, latency_ticks))
         b.Connect(plant.get_state_output_port(), gnss.GetInputPort("plant_state"))
-        estimator = Estimator(sens, mission.vehicle.gravity_m_s2, period, x0, latency_ticks)
-        nav_out = add_estimator(b, estimator)
-        b.Connect(gnss.GetOutputPort("fix"), estimator.GetInputPort("gnss"))
-    else:
-        imu = b.AddSystem(Imu(sens, period))
-    b.Connect(plant.get_state_output_port(), imu.GetInputPort("plant_state"))
-    pv_out = None if realistic else _position_velocity_sensor(b, plant, sens, period)
-    if ctrl.attitude_filter == "ekf" and not realistic:
-        estimator = Estimator(sens, mission.vehicle.gravity_m_s2, period, x0)
-        nav_out = add_estimator(b, estimator)
-        b.Connect(pv_out, estimator.GetInputPort("position_velocity"))
-    nav_mux = None
-    if estimator is not None:
+        b.Connect(gnss.GetOutputPort("fix"), controller.GetInputPort("gnss"))
         # The estimate (position, velocity, attitude, bias, sigma, nominal): logged, and the
         # pose perception places the lidar's returns by.
-        nav_mux = b.AddSystem(
-            Multiplexer([nav_out["position_velocity"].size(), nav_out["navigation"].size()])
-        )
-        nav_mux.set_name("navigation")
-        b.Connect(nav_out["position_velocity"], nav_mux.get_input_port(0))
-        b.Connect(nav_out["navigation"], nav_mux.get_input_port(1))
-        b.Connect(imu.get_output_port(), estimator.GetInputPort("imu"))
-        b.Connect(nav_out["position_velocity"], controller.GetInputPort("position_velocity"))
-        b.Connect(nav_out["imu"], controller.GetInputPort("imu"))
+        navigation_out = ctrl_out["estimate_navigation"]
     else:
-        b.Connect(pv_out, controller.GetInputPort("position_velocity"))
-        b.Connect(imu.get_output_port(), controller.GetInputPort("imu"))
+        imu = b.AddSystem(Imu(sens, period))
+        imu_out = imu.get_output_port()
+        pv = _position_velocity_sensor(b, plant, sens, period)
+        b.Connect(pv, controller.GetInputPort("position_velocity"))
+    b.Connect(plant.get_state_output_port(), imu.GetInputPort("plant_state"))
+    b.Connect(imu_out, controller.GetInputPort("imu"))
     tracked = ref.get_output_port()
     replanner = lidar = None
     every = every_ticks * period
@@ -196,7 +186,7 @@ def build_closed_loop(plan, use_filter=None, trajectory=None):
             b.Connect(plant.get_state_output_port(), lidar.GetInputPort("plant_state"))
             ranges = b.AddSystem(Perception(lidar, world, sens, period))
             b.Connect(lidar.GetOutputPort("scan"), ranges.GetInputPort("scan"))
-            b.Connect(nav_mux.get_output_port(), ranges.GetInputPort("navigation"))
+            b.Connect(navigation_out, ranges.GetInputPort("navigation"))
         else:
             ranges = b.AddSystem(RangeSensor(obstacles))
             b.Connect(plant.get_state_output_port(), ranges.GetInputPort("plant_state"))
@@ -236,7 +226,7 @@ def build_closed_loop(plan, use_filter=None, trajectory=None):
         "pointing": ctrl_out["pointing"],
         "heading": ctrl_out["heading"],
         "rotors": rotors.get_output_port(),
-        "imu": imu.get_output_port(),
+        "imu": imu_out,
     }
     # Sized by the layout: a port of another size would not connect.
     assert list(logged) == list(FLIGHT_LOG._fields[:-1])
@@ -253,8 +243,8 @@ def build_closed_loop(plan, use_filter=None, trajectory=None):
         b.Connect(aero.GetOutputPort("wind_velocity"), air.get_input_port(0))
         b.Connect(aero.GetOutputPort("generalized_force"), air.get_input_port(1))
         loggers["air"] = _logger(b, "air", air.get_output_port(), air_ticks * period)
-    if nav_mux is not None:
-        loggers["navigation"] = _logger(b, "navigation", nav_mux.get_output_port(), period)
+    if navigation_out is not None:
+        loggers["navigation"] = _logger(b, "navigation", navigation_out, period)
     diagram = b.Build()
     diagram.set_name("vineyard_flight")
     return ClosedLoop(
@@ -272,7 +262,7 @@ def build_closed_loop(plan, use_filter=None, trajectory=None):
         aero,
         rotors,
         mission.vehicle.mass_kg * mission.vehicle.gravity_m_s2,
-        estimator,
+        navigation,
         gnss,
         lidar,
     )
@@ -308,8 +298,8 @@ class Flight:
             q[4:] = loop.x0 if initial_position is None else initial_position
             loop.plant.SetPositions(pctx, q)
             loop.plant.SetVelocities(pctx, np.zeros(6))
-            if loop.estimator is not None and loop.estimator.realistic:
-                loop.estimator.align(self.context, q[:4], q[4:], seed)
+            if loop.navigation is not None and loop.navigation.realistic:
+                loop.controller.align(self.context, q[:4], q[4:], seed)
             start_rotors(loop.rotors, self.context, loop.hover_thrust_n / 4.0)
         ResetIntegratorFromFlags(self.sim, "runge_kutta2", loop.period)
         self.sim.get_mutable_integrator().set_fixed_step_mode(True)

@@ -8,10 +8,11 @@ they were taken ([latency]); by the magnetometer's heading only ([heading]), so 
 disturbed field cannot tilt the estimate; and, with the paper's sensors, by its two measured
 directions ([paper]). Why an EKF and not a complementary filter: [choice].
 
-The math is plain functions compiled by numba; `Estimator` is the Drake system that makes
-one compiled call per tick. Its outputs have the layouts the controller already reads
+The math is plain functions compiled by numba. The controller runs it, in the same Python
+call as its own law ([host]: a system of its own would cost a third of the tick):
+`Navigation` is what it needs. Its outputs have the layouts the control law already reads
 (signals.IMU, signals.POSITION_VELOCITY): the directions R_hat^T r_i, the bias-corrected
-gyro, p_hat and v_hat. It never reads the plant's state; the controller reads only it.
+gyro, p_hat and v_hat. It reads the sensors alone, never the plant's state.
 """
 
 from __future__ import annotations
@@ -21,19 +22,17 @@ import math
 
 import numba
 import numpy as np
-from pydrake.systems.framework import LeafSystem
-from pydrake.systems.primitives import Demultiplexer
 
-from drake_gnc.controller import dot, triad
+from drake_gnc.controller import controller_tick, dot, triad
 from drake_gnc.interrupts import deferred_sigint
 from drake_gnc.sensors import gaussian_noise, rotate_to_body
-from drake_gnc.signals import ESTIMATOR_OUTPUTS, ESTIMATOR_STATE, GNSS_FIX, IMU, INERTIAL
+from drake_gnc.signals import ESTIMATOR_STATE, GNSS_FIX, IMU, INERTIAL
 
 njit = functools.partial(numba.njit, cache=True)
 
 E = ESTIMATOR_STATE
 N = 12  # error-state size
-_NOISE_FLOOR = 1e-4  # of the sensors' noises, in their units (m/s^2, rad/s, field)
+_NOISE_FLOOR = 1e-3  # of the sensors' noises, in their units (m/s^2, rad/s, field)
 _ALIGNMENT = 2**62  # the noise counter of the alignment's errors (far from the sensors')
 P_, V_, TH, BG = slice(0, 3), slice(3, 6), slice(6, 9), slice(9, 12)
 
@@ -150,34 +149,50 @@ def propagate(f, x_nav, P, inertial, dt):
         omega = inertial[INERTIAL.gyro] - b
     else:
         omega = inertial[IMU.gyro] - b
-    R = rotation(q)
-    # F = I + D, D's non-zero blocks: (p, v) dt I, (v, theta) -dt R [f]x, (theta, theta)
-    # -dt [omega]x, (theta, b_g) -dt I; F P F^T = P + D P + (D P)^T + D P D^T, with D P and
-    # D P D^T formed block by block (the dense product would cost ten times as much).
-    D = np.zeros((N, N))
+    # F = I + D, D's non-zero blocks: (p, v) dt I, (v, theta) A = -dt R [f]x, (theta,
+    # theta) B = -dt [omega]x, (theta, b_g) -dt I; F P F^T = P + D P + (D P)^T + D P D^T,
+    # with D P and D (D P)^T formed block by block (a dense product costs ten times more).
     Qd = np.zeros(N)
     out = x_nav.copy()
+    A = np.zeros((3, 3))
     if f.realistic:
         sf = inertial[INERTIAL.accel]
+        R = rotation(q)
         a = mm(R, sf.reshape(3, 1))[:, 0]
         a[2] -= f.gravity
         out[0:3] = p + dt * v + 0.5 * dt * dt * a
         out[3:6] = v + dt * a
-        for i in range(3):
-            D[i, 3 + i] = dt
-        D[V_, TH] = -dt * mm(R, skew(sf))
+        A = -dt * mm(R, skew(sf))
         Qd[V_] = (f.accel_std * dt) ** 2
     out[6:10] = quaternion_times_rotation(q, dt * omega)
-    D[TH, TH] = -dt * skew(omega)
-    for i in range(3):
-        D[6 + i, 9 + i] = -dt
+    B = -dt * skew(omega)
     Qd[TH] = (f.gyro_std * dt) ** 2
     Qd[BG] = f.bias_walk**2 * dt
-    DP = mm(D, P)  # mm skips D's zeros: 9 of its 12 rows are sparse
-    P = P + DP + DP.T + mm(D, DP.T.copy())
+    DP = _apply_D(A, B, dt, f.realistic, P)
+    DPDt = _apply_D(A, B, dt, f.realistic, DP.T.copy())
+    out_P = np.empty((N, N))
     for i in range(N):
-        P[i, i] += Qd[i]
-    return out, 0.5 * (P + P.T)
+        for j in range(i, N):
+            value = P[i, j] + DP[i, j] + DP[j, i] + 0.5 * (DPDt[i, j] + DPDt[j, i])
+            out_P[i, j] = value
+            out_P[j, i] = value
+        out_P[i, i] += Qd[i]
+    return out, out_P
+
+
+@njit
+def _apply_D(A, B, dt, realistic, M):
+    """D M for the propagation's D (see `propagate`), block by block."""
+    out = np.zeros((N, M.shape[1]))
+    for j in range(M.shape[1]):
+        for i in range(3):
+            if realistic:
+                out[i, j] = dt * M[3 + i, j]
+                out[3 + i, j] = A[i, 0] * M[6, j] + A[i, 1] * M[7, j] + A[i, 2] * M[8, j]
+            out[6 + i, j] = (
+                B[i, 0] * M[6, j] + B[i, 1] * M[7, j] + B[i, 2] * M[8, j] - dt * M[9 + i, j]
+            )
+    return out
 
 
 @njit
@@ -196,16 +211,22 @@ def sequential_update(P, H, innovation, noise_var):
     innovation y and independent noises of variances `noise_var` (m), one row at a time:
     the same as the batch update, with no matrix to invert."""
     dx, P = np.zeros(N), P.copy()
+    Ph = np.empty(N)
     for r in range(len(innovation)):
         h = H[r]
-        Ph = mm(P, h.reshape(N, 1))[:, 0]
-        s = dot(h, Ph) + noise_var[r]
-        k = Ph / s
-        dx += k * (innovation[r] - dot(h, dx))
         for i in range(N):
+            acc = 0.0
             for j in range(N):
-                P[i, j] -= k[i] * Ph[j]
-    return dx, 0.5 * (P + P.T)
+                acc += P[i, j] * h[j]
+            Ph[i] = acc
+        s = dot(h, Ph) + noise_var[r]
+        y = innovation[r] - dot(h, dx)
+        inv_s = 1.0 / s
+        for i in range(N):
+            dx[i] += Ph[i] * inv_s * y
+            for j in range(N):
+                P[i, j] -= Ph[i] * Ph[j] * inv_s  # symmetric to the bit
+    return dx, P
 
 
 @njit
@@ -292,10 +313,10 @@ def start_attitude(f, inertial):
 
 
 @njit
-def estimator_tick(filters, x, inertial, fix, pv, t, dt):
+def estimator_tick(filters, x, inertial, fix, t, dt):
     """One tick: the estimator's state x (signals.ESTIMATOR_STATE, then the ring of past p, v
     estimates) and its inputs to its next state. `fix` (signals.GNSS_FIX) is read with the
-    realistic sensors, `pv` (exact position and velocity) with the paper's; t is now (s)."""
+    realistic sensors; the paper's have none (p and v are not estimated); t is now (s)."""
     f = filters[0]
     out = x.copy()
     ring = out[E.size :].reshape(-1, 6)
@@ -339,12 +360,15 @@ def estimator_tick(filters, x, inertial, fix, pv, t, dt):
     out[E.ring_head] = head
     out[E.nominal] = nav
     out[E.residual] = residual
-    q_out = quaternion_times_rotation(nav[6:10], -residual[6:9])
+    # [smoothing] What the controller reads: the estimate less the correction not yet
+    # passed on.
     gyro = inertial[INERTIAL.gyro] if f.realistic else inertial[IMU.gyro]
+    q_out = quaternion_times_rotation(nav[6:10], -residual[6:9])
     out[E.imu][0:3] = rotate_to_body(q_out, f.r1)
     out[E.imu][3:6] = rotate_to_body(q_out, f.r2)
     out[E.imu][6:9] = gyro - nav[10:13]
-    out[E.position_velocity] = nav[0:6] - residual[0:6] if f.realistic else pv
+    if f.realistic:
+        out[E.position_velocity] = nav[0:6] - residual[0:6]
     out[E.quaternion] = q_out
     out[E.gyro_bias] = nav[10:13]
     out[E.covariance] = P.reshape(-1)
@@ -372,8 +396,10 @@ def make_filter(sensors, gravity_m_s2, period_s):
         gyro = math.sqrt(sensors.gyro_noise_variance)
         vector = math.sqrt(sensors.vector_noise_variance)
     f.gyro_std, f.vector_std = max(gyro, _NOISE_FLOOR), max(vector, _NOISE_FLOOR)
-    f.bias_walk = sensors.gyro_bias_walk
-    f.bias_std = sensors.gyro_bias_std_rad_s
+    # The paper's gyro has no bias: its filter estimates none (a bias it believed in would
+    # wander with the noise and tilt the estimate).
+    f.bias_walk = sensors.gyro_bias_walk if f.realistic else 0.0
+    f.bias_std = sensors.gyro_bias_std_rad_s if f.realistic else 0.0
     f.gnss_position_std = sensors.gnss_position_std_m
     f.gnss_velocity_std = sensors.gnss_velocity_std_m_s
     f.tilt_std = math.radians(sensors.alignment_tilt_std_deg)
@@ -384,53 +410,50 @@ def make_filter(sensors, gravity_m_s2, period_s):
     return f
 
 
-class Estimator(LeafSystem):
-    """The error-state EKF on the controller's clock (zero-order hold), a thin wrapper of
-    `estimator_tick`.
+@njit
+def navigate_and_control(gains, filters, x_ctrl, x_est, inertial, fix, pv, ref, t, dt):
+    """[host] One tick of the estimator, then of the controller on its estimate (with the
+    paper's sensors, on the exact p, v `pv`): (estimator's state, controller's state)."""
+    x_est = estimator_tick(filters, x_est, inertial, fix, t, dt)
+    if filters[0].realistic:
+        pv = x_est[E.position_velocity]
+    return x_est, controller_tick(gains, x_ctrl, x_est[E.imu], pv, ref, t, dt)
 
-    Inputs: `imu`, the IMU's held sample (signals.INERTIAL with the realistic sensors,
-    signals.IMU with the paper's); `gnss` (signals.GNSS_FIX, realistic) or
-    `position_velocity` (signals.POSITION_VELOCITY, the paper's exact sensor, passed on).
-    Output `state` (signals.ESTIMATOR_STATE, then the ring; a C++ state port), split by
-    `add_estimator`. Until its first tick it holds `start_position` (m), at rest and level.
-    With the realistic sensors the attitude starts from a pre-flight alignment
-    (`align`); with the paper's from the first sample's two directions (TRIAD)."""
+
+class Navigation:
+    """The estimator of one diagram, run by the controller that hosts it [host]: its model of
+    the sensors (`filters`), the state it starts from (`x0`: signals.ESTIMATOR_STATE, then the
+    ring of past p, v estimates; until the first tick it holds `start_position`, m, at rest
+    and level), and the alignment. Its per-simulation state lives in the host's Context. With
+    the realistic sensors the attitude starts from a pre-flight alignment (`aligned`); with
+    the paper's from the first sample's two directions (TRIAD)."""
+
+    step = staticmethod(navigate_and_control)
 
     def __init__(self, sensors, gravity_m_s2, period_s, start_position, latency_ticks=0):
-        super().__init__()
-        self.set_name("estimator")
         self.filter = make_filter(sensors, gravity_m_s2, period_s)
-        self._filters = np.array([self.filter], FILTER)
+        self.filters = np.array([self.filter], FILTER)
         self.realistic = bool(self.filter.realistic)
-        self.period_s = period_s
-        self._imu = self.DeclareVectorInputPort("imu", IMU.size)
-        if self.realistic:
-            self._aid = self.DeclareVectorInputPort("gnss", GNSS_FIX.size)
-        else:
-            self._aid = self.DeclareVectorInputPort("position_velocity", 6)
         ring = latency_ticks + 3  # the fix's lag in ticks: latency + the held sample's 1, + 1
         x0 = np.zeros(E.size + 6 * ring)
         x0[E.imu][0:3], x0[E.imu][3:6] = self.filter.r1, self.filter.r2
         x0[E.position_velocity][0:3] = start_position
         x0[E.quaternion] = (1.0, 0.0, 0.0, 0.0)
         x0[E.nominal] = np.r_[x0[E.position_velocity], x0[E.quaternion], np.zeros(3)]
-        self._x = self.DeclareDiscreteState(x0)
-        self.DeclarePeriodicDiscreteUpdateEvent(period_s, 0.0, self._update)
-        self.DeclareStateOutputPort("state", self._x)
+        self.x0 = x0
         imu = x0[E.imu].copy()
         with deferred_sigint():  # compiled (or loaded) now, not inside the first timed tick
             for writeable in (True, False):
                 x0.flags.writeable = writeable
-                estimator_tick(self._filters, x0, imu, np.zeros(GNSS_FIX.size), np.zeros(6),
-                               0.0, period_s)  # fmt: skip
+                estimator_tick(self.filters, x0, imu, np.zeros(GNSS_FIX.size), 0.0, period_s)
+        x0.flags.writeable = True
 
-    def align(self, root_context, quaternion_wxyz, position, seed):
-        """[alignment] Start a realistic simulation's estimate where a pre-flight alignment at
-        rest leaves it: the true attitude (w, x, y, z) turned by errors drawn from the seed
+    def aligned(self, x, quaternion_wxyz, position, seed):
+        """[alignment] The state `x` started where a pre-flight alignment at rest leaves a
+        realistic estimate: the true attitude (w, x, y, z) turned by errors drawn from the seed
         (std alignment_tilt_std about the body's x and y, alignment_heading_std about z);
         the true position (m) off by the mean of `alignment_fixes` fixes' noise; at rest."""
-        mine = self.GetMyMutableContextFromRoot(root_context)
-        x = mine.get_discrete_state(self._x).get_value().copy()
+        x = np.array(x, float)
         f = self.filter
         noise = gaussian_noise(seed, _ALIGNMENT, 6)
         error = noise[:3] * np.array([f.tilt_std, f.tilt_std, f.heading_std])
@@ -442,32 +465,4 @@ class Estimator(LeafSystem):
         x[E.quaternion] = q
         x[E.nominal] = np.r_[x[E.position_velocity], q, np.zeros(3)]
         x[E.imu][0:3], x[E.imu][3:6] = rotate_to_body(q, f.r1), rotate_to_body(q, f.r2)
-        mine.get_mutable_discrete_state(self._x).SetFromVector(x)
-
-    def _update(self, context, state):
-        state.get_mutable_vector(self._x).SetFromVector(
-            estimator_tick(
-                self._filters,
-                context.get_discrete_state(self._x).get_value(),
-                self._imu.Eval(context),
-                self._aid.Eval(context) if self.realistic else np.zeros(GNSS_FIX.size),
-                np.zeros(6) if self.realistic else self._aid.Eval(context),
-                context.get_time(),
-                self.period_s,
-            )
-        )
-
-
-def add_estimator(builder, estimator):
-    """Add the estimator and split its held state in C++ (a Demultiplexer): returns the
-    output ports `imu` (signals.IMU: R_hat^T r_1, R_hat^T r_2, bias-corrected gyro rad/s),
-    `position_velocity` (m, m/s, map frame) and `navigation` (19: quaternion, gyro bias rad/s,
-    the error state's standard deviations)."""
-    builder.AddSystem(estimator)
-    parts = ESTIMATOR_OUTPUTS
-    sizes = [p.stop - p.start for p in parts.values()]
-    rest = estimator.get_output_port().size() - sum(sizes)
-    split = builder.AddSystem(Demultiplexer([*sizes, rest]))
-    split.set_name("estimator_outputs")
-    builder.Connect(estimator.GetOutputPort("state"), split.get_input_port())
-    return {name: split.get_output_port(i) for i, name in enumerate(parts)}
+        return x

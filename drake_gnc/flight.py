@@ -62,7 +62,7 @@ class ProgressBar:
 
 
 # The log's map-frame points: the simulation's local frame is shifted back for the file.
-POINT_KEYS = ("position", "reference_position")
+POINT_KEYS = ("position", "reference_position", "estimated_position", "filter_position")
 
 
 def save_log(path, log, frame_origin=(0.0, 0.0, 0.0)):
@@ -71,7 +71,8 @@ def save_log(path, log, frame_origin=(0.0, 0.0, 0.0)):
     axes of interest)."""
     out = {k: np.asarray(v) for k, v in log.items() if k != "attitude"}
     for k in POINT_KEYS:
-        out[k] = out[k] + np.asarray(frame_origin)
+        if k in out:
+            out[k] = out[k] + np.asarray(frame_origin)
     np.savez_compressed(path, **out)
 
 

@@ -35,6 +35,27 @@ def tracking_figures(log, t_from=TRANSIENT_S):
     }
 
 
+def navigation_figures(log, t_from=TRANSIENT_S):
+    """With an estimator (docs/estimator.md), for t > t_from: the tracking error against the
+    position the controller read (the estimate), and the estimate's own errors: position
+    (m), attitude (deg, the angle of R_hat^T R). Empty without one."""
+    if "estimated_position" not in log:
+        return {}
+    w = log["t"] > t_from
+    x, x_hat = log["position"][w], log["estimated_position"][w]
+    q, q_hat = log["quaternion_wxyz"][w], log["estimated_quaternion_wxyz"][w]
+    q_hat = q_hat / np.linalg.norm(q_hat, axis=1, keepdims=True)
+    cos_half = np.clip(np.abs(np.einsum("ij,ij->i", q, q_hat)), 0.0, 1.0)
+    return {
+        "max_estimated_position_error_m": float(
+            np.linalg.norm(x_hat - log["reference_position"][w], axis=1).max()
+        ),
+        "max_estimation_error_m": float(np.linalg.norm(x_hat - x, axis=1).max()),
+        "rms_estimation_error_m": float(np.sqrt(np.mean(np.sum((x_hat - x) ** 2, axis=1)))),
+        "max_attitude_estimation_error_deg": float(np.degrees(2.0 * np.arccos(cos_half)).max()),
+    }
+
+
 def corridor_excursion_m(field, xy):
     """How far each point lies past the inflated free space (0 inside it), m: the distance
     transform of the inflated obstacles, read at the points' cells."""
@@ -117,4 +138,6 @@ def flight_metrics(plan, log, wall_s, seed, failure=None, around=None):
             "peak_yaw_rate_command_rad_s": float(np.abs(log["heading_rate_rad_s"]).max()),
         }
     )
+    if t[-1] > TRANSIENT_S:
+        m.update(navigation_figures(log))
     return m

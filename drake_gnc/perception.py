@@ -398,8 +398,8 @@ def update_tracks(tracks, points, channels, top_channel, gap_per_m, origin_xy, g
 class Perception(LeafSystem):
     """Obstacles from the lidar's returns [fit], for the re-planner.
 
-    Inputs: `scan` (the lidar's ranges, m); `navigation` (signals.ESTIMATOR_STATE's
-    `position_velocity` then `navigation` groups: the estimated pose). Output `sensed`
+    Inputs: `scan` (the lidar's ranges, m); `navigation` (signals.ESTIMATOR_OUTPUTS's
+    `navigation`: the estimated pose). Output `sensed`
     (abstract replanner.Sensed: the estimated cylinders, and the distance from the estimated
     position to each one's surface, m), a state output port, updated one control tick
     after each scan (when the estimator's pose is of the scan's instant). State: the tracks
@@ -415,8 +415,7 @@ class Perception(LeafSystem):
         self._gap_per_m = 2.0 * math.tan(half_v / max(sensors.lidar_channels - 1, 1))
         self._max_radius = sensors.lidar_max_obstacle_radius_m
         self._scan = self.DeclareVectorInputPort("scan", len(self.dirs))
-        # The estimator's position_velocity and navigation groups, consecutive in its state.
-        size = ESTIMATOR_OUTPUTS["navigation"].stop - ESTIMATOR_OUTPUTS["position_velocity"].start
+        size = ESTIMATOR_OUTPUTS["navigation"].stop - ESTIMATOR_OUTPUTS["navigation"].start
         self._nav = self.DeclareVectorInputPort("navigation", size)
         self._tracks = self.DeclareAbstractState(AbstractValue.Make(()))
         self._sensed = self.DeclareAbstractState(AbstractValue.Make(Sensed((), ())))

@@ -200,14 +200,24 @@ def flight_figures(plan, log):
     _finish(ax, "Fig. 11: trajectory in 3D", ("x (m)", "y (m)", "z (m)"))
     figs.append(("Trajectory in 3D (Fig. 11)", figure_png(fig)))
 
-    for key, name, num in (("measured_b1", "b_1 (up)", 12), ("measured_b2", "b_2 (magnetic)", 13)):
+    if "measured_b1" in d:  # the paper's IMU
+        measured = (
+            ("measured_b1", "b_1 (up)", "Fig. 12: measured vector b_1 (up)"),
+            ("measured_b2", "b_2 (magnetic)", "Fig. 13: measured vector b_2 (magnetic)"),
+        )
+    else:  # the realistic one: what takes the place of Figs. 12-13
+        measured = (
+            ("measured_specific_force", "f (m/s^2)", "Accelerometer: specific force"),
+            ("measured_magnetic_field", "m", "Magnetometer"),
+        )
+    for key, name, title in measured:
         fig, ax = plt.subplots(figsize=(8, 3.5), dpi=90)
         for k, c in enumerate("xyz"):
             ax.plot(t, d[key][:, k], lw=0.5, label=f"{name} {c}")
         ax.set_xlabel("t (s)")
         ax.legend(fontsize=7, ncol=3)
-        ax.set_title(f"Fig. {num}: measured vector {name}, body frame (noisy IMU)")
-        figs.append((f"Measured vector {name} (Fig. {num})", figure_png(fig)))
+        ax.set_title(f"{title}, body frame (noisy)")
+        figs.append((title, figure_png(fig)))
 
     fig, axs = plt.subplots(3, 1, figsize=(8, 6), dpi=90, sharex=True)
     for k, c in enumerate("xyz"):
@@ -259,6 +269,10 @@ def flight_figures(plan, log):
         axs[0].set_title("The air: mean wind with Dryden gusts, and the drag on the airframe")
         figs.append(("Wind and drag", figure_png(fig)))
 
+    figs.append(("Rotor thrusts against their limits", _rotor_figure(plan, d)))
+    if "estimated_position" in d:
+        figs.extend(_navigation_figures(d))
+
     err = np.linalg.norm(log["position"] - log["reference_position"], axis=1)
     fig, ax = plt.subplots(figsize=(8, 3.5), dpi=90)
     ax.semilogy(log["t"], np.maximum(err, 1e-7) * 1e3, lw=0.4)
@@ -267,6 +281,75 @@ def flight_figures(plan, log):
     ax.set_ylabel("|x - x_ref| (mm)")
     ax.set_title("Figs. 20-21: position error profile")
     figs.append(("Position error (Figs. 20-21)", figure_png(fig)))
+    return figs
+
+
+def _rotor_figure(plan, d):
+    """Each rotor's thrust command (the mixer's demand) and the thrust it gave, against the
+    limits [0, rotor_max_thrust]."""
+    top = plan.mission.vehicle.rotor_max_thrust_n
+    fig, ax = plt.subplots(figsize=(8, 3.5), dpi=90)
+    for k in range(4):
+        line = ax.plot(d["t"], d["rotor_thrust_demand"][:, k], lw=0.5, label=f"rotor {k} asked")
+        ax.plot(d["t"], d["rotor_thrust"][:, k], lw=0.8, ls="--", color=line[0].get_color())
+    for limit in (0.0, top):
+        ax.axhline(limit, color="black", lw=0.8)
+    ax.set_ylim(-0.05 * top, 1.05 * top)
+    _finish(ax, "Rotor thrusts: asked (solid) and given (dashed), within [0, max]",
+            ("t (s)", "thrust (N)"), ncol=4)  # fmt: skip
+    fig.tight_layout()
+    return figure_png(fig)
+
+
+def _attitude_errors(q, q_hat):
+    """R_hat^T R as a rotation vector (K, 3), body frame, rad: the estimate's attitude error
+    in the filter's own terms (R = R_hat Exp(dtheta))."""
+    from pydrake.common.eigen_geometry import AngleAxis, Quaternion
+
+    out = np.empty((len(q), 3))
+    for k, (a, b) in enumerate(zip(q, q_hat, strict=True)):
+        e = Quaternion(b / np.linalg.norm(b)).inverse().multiply(Quaternion(a / np.linalg.norm(a)))
+        aa = AngleAxis(e)
+        out[k] = aa.axis() * aa.angle()
+    return out
+
+
+def _navigation_figures(d):
+    """Estimated against true position and attitude, and the filter's errors within their
+    3-sigma bounds (docs/estimator.md)."""
+    t, figs = d["t"], []
+    fig, axs = plt.subplots(3, 1, figsize=(8, 6), dpi=90, sharex=True)
+    for k, c in enumerate("xyz"):
+        axs[k].plot(t, d["position"][:, k], color="tab:red", lw=0.8, label="true")
+        axs[k].plot(t, d["estimated_position"][:, k], color="tab:blue", lw=0.6, ls="--",
+                    label="estimated (what the controller read)")  # fmt: skip
+        axs[k].set_ylabel(f"{c} (m)")
+    axs[0].legend(fontsize=7)
+    axs[-1].set_xlabel("t (s)")
+    axs[0].set_title("Estimated and true position")
+    figs.append(("Estimated and true position", figure_png(fig)))
+
+    theta = _attitude_errors(d["quaternion_wxyz"], d["filter_quaternion_wxyz"])
+    errors = (
+        ("position (m)", d["position"] - d["filter_position"], 0),
+        ("velocity (m/s)", d["velocity"] - d["filter_velocity"], 3),
+        ("attitude (deg)", np.degrees(theta), 6),
+    )
+    fig, axs = plt.subplots(3, 3, figsize=(10, 7), dpi=90, sharex=True)
+    for row, (name, e, first) in enumerate(errors):
+        scale = 180.0 / np.pi if row == 2 else 1.0
+        for k, c in enumerate("xyz" if row < 2 else ("roll", "pitch", "yaw")):
+            bound = 3.0 * d["estimation_sigma"][:, first + k] * scale
+            ax = axs[row, k]
+            ax.fill_between(t, -bound, bound, color="tab:blue", alpha=0.2, lw=0, label="3 sigma")
+            ax.plot(t, e[:, k], color="tab:red", lw=0.5, label="error")
+            ax.set_title(f"{name}: {c}", fontsize=8)
+    axs[0, 0].legend(fontsize=7)
+    for ax in axs[-1]:
+        ax.set_xlabel("t (s)")
+    fig.suptitle("Estimator: true minus estimated, within the filter's 3-sigma bounds")
+    fig.tight_layout()
+    figs.append(("Estimation errors and their 3-sigma bounds", figure_png(fig)))
     return figs
 
 
@@ -283,6 +366,9 @@ _ROWS = (
     ("flight_time_s", "flight time (s)", "{:.1f}"),
     ("sim_wall_time_s", "simulation wall time (s)", "{:.2f}"),
     ("realtime_factor", "real-time factor", "{:.1f}"),
+    ("max_estimated_position_error_m", "max error from the estimated position (mm)", "mm"),
+    ("max_estimation_error_m", "max position estimation error (mm)", "mm"),
+    ("max_attitude_estimation_error_deg", "max attitude estimation error (deg)", "{:.2f}"),
     ("peak_torque_n_m", "peak torque x, y, z (N m)", "vec"),
     ("rms_torque_n_m", "RMS torque x, y, z (N m)", "vec"),
     ("seed", "noise seed", "{}"),

@@ -179,13 +179,19 @@ def row_disturbance(distance, origin, resolution, disturbance, reach, x, y):
 
 
 @njit
-def inertial_sample(state, accel, bias, r2, field, sigma, walk, seed, tick, dt):
-    """The sample at tick `tick` and the gyro bias after it (a random walk of `walk` rad/s
-    per sqrt(s)); `field` = (distance grid, origin, resolution, disturbance, reach)."""
+def inertial_sample(state, accel, gravity, bias, r2, field, disturbance, sigma, walk, seed,
+                    tick, dt):  # fmt: skip
+    """The sample at tick `tick` from the plant's state and generalized acceleration `accel`
+    (6), and the gyro bias after it (a random walk of `walk` rad/s per sqrt(s)); `field`
+    the rows' distance grid (m), `disturbance` = (origin x, y, resolution, the field at a
+    row (3), reach)."""
     noise = gaussian_noise(seed, tick * _STREAMS + _INERTIAL, 12)
     p = state[PLANT_STATE.position]
-    d = row_disturbance(field[0], field[1], field[2], field[3], field[4], p[0], p[1])
-    out = inertial_measurement(state, accel, bias, r2, d, sigma, noise[0:9])
+    d = row_disturbance(field, disturbance[0:2], disturbance[2], disturbance[3:6],
+                        disturbance[6], p[0], p[1])  # fmt: skip
+    a = accel[3:6].copy()
+    a[2] += gravity
+    out = inertial_measurement(state, a, bias, r2, d, sigma, noise[0:9])
     return out, bias + walk * math.sqrt(dt) * noise[9:12]
 
 
@@ -195,8 +201,9 @@ class InertialSensors(LeafSystem):
 
     Inputs: `plant_state` (signals.PLANT_STATE) and `plant_acceleration` (6: the plant's
     generalized acceleration, angular then translational, map frame, rad/s^2 and m/s^2).
-    Output `measurement` (signals.INERTIAL, body frame). Parameter: the seed (`set_seed`);
-    the bias before the flight is drawn from it (std `gyro_bias_std`)."""
+    Output `measurement` (signals.INERTIAL, body frame, a C++ state port). State: that
+    sample, and the gyro's bias (`bias`). Parameter: the seed (`set_seed`); the bias before
+    the flight is drawn from it (std `gyro_bias_std`)."""
 
     def __init__(self, sensors, gravity_m_s2, field, period_s):
         super().__init__()
@@ -214,13 +221,15 @@ class InertialSensors(LeafSystem):
         self._walk = sensors.gyro_bias_walk
         self._bias_std = sensors.gyro_bias_std_rad_s
         grid = field.grid
-        distance = ndimage.distance_transform_edt(grid.free) * grid.resolution
-        self._field = (
-            distance,
-            np.asarray(grid.origin, float),
-            float(grid.resolution),
-            np.asarray(sensors.magnetic_disturbance, float),
-            float(sensors.magnetic_disturbance_reach_m),
+        self._field = ndimage.distance_transform_edt(grid.free) * grid.resolution
+        self._disturbance = np.array(
+            [
+                *grid.origin,
+                grid.resolution,
+                *sensors.magnetic_disturbance,
+                sensors.magnetic_disturbance_reach_m,
+            ],
+            float,
         )
         self._state = self.DeclareVectorInputPort("plant_state", PLANT_STATE.size)
         self._accel = self.DeclareVectorInputPort("plant_acceleration", 6)
@@ -228,11 +237,11 @@ class InertialSensors(LeafSystem):
         x0 = np.zeros(INERTIAL.size)
         x0[INERTIAL.accel] = (0.0, 0.0, gravity_m_s2)
         x0[INERTIAL.magnetometer] = self._r2
-        self._xd = self.DeclareDiscreteState(x0)
+        self._x = self.DeclareDiscreteState(x0)
         self._bias = self.DeclareDiscreteState(3)
         self.DeclareInitializationDiscreteUpdateEvent(self._start)
         self.DeclarePeriodicDiscreteUpdateEvent(period_s, 0.0, self._sample)
-        self.DeclareStateOutputPort("measurement", self._xd)
+        self.DeclareStateOutputPort("measurement", self._x)
         with deferred_sigint():
             self._call(np.eye(1, PLANT_STATE.size)[0], np.zeros(6), np.zeros(3), 0, 0)
 
@@ -241,29 +250,29 @@ class InertialSensors(LeafSystem):
         mine = self.GetMyMutableContextFromRoot(context)
         mine.get_mutable_numeric_parameter(self._seed).SetAtIndex(0, float(int(seed)))
 
-    def _call(self, state, accel, bias, seed, tick):
-        a = accel[3:6].copy()
-        a[2] += self._g
-        return inertial_sample(state, a, bias, self._r2, self._field, self._sigma, self._walk,
-                               seed, tick, self.period_s)  # fmt: skip
+    def bias(self, root_context):
+        """The gyro's true bias (rad/s) in a simulation's root context (for the tests)."""
+        mine = self.GetMyContextFromRoot(root_context)
+        return mine.get_discrete_state(self._bias).get_value()
 
-    def _seed_of(self, context):
-        return int(context.get_numeric_parameter(self._seed).GetAtIndex(0))
+    def _call(self, state, accel, bias, seed, tick):
+        return inertial_sample(state, accel, self._g, bias, self._r2, self._field,
+                               self._disturbance, self._sigma, self._walk, seed, tick,
+                               self.period_s)  # fmt: skip
 
     def _start(self, context, discrete_state):
-        seed = self._seed_of(context)
-        bias = self._bias_std * gaussian_noise(seed, _START, 3)
-        self._write(context, discrete_state, bias, seed, 0)
+        seed = int(context.get_numeric_parameter(self._seed).GetAtIndex(0))
+        self._write(context, discrete_state, self._bias_std * gaussian_noise(seed, _START, 3), 0)
 
     def _sample(self, context, discrete_state):
         bias = context.get_discrete_state(self._bias).get_value()
-        tick = round(context.get_time() / self.period_s)
-        self._write(context, discrete_state, bias, self._seed_of(context), tick)
+        self._write(context, discrete_state, bias, round(context.get_time() / self.period_s))
 
-    def _write(self, context, discrete_state, bias, seed, tick):
+    def _write(self, context, discrete_state, bias, tick):
+        seed = int(context.get_numeric_parameter(self._seed).GetAtIndex(0))
         out, bias = self._call(self._state.Eval(context), self._accel.Eval(context), bias,
                                seed, tick)  # fmt: skip
-        discrete_state.get_mutable_vector(self._xd).SetFromVector(out)
+        discrete_state.get_mutable_vector(self._x).SetFromVector(out)
         discrete_state.get_mutable_vector(self._bias).SetFromVector(bias)
 
 

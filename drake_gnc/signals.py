@@ -74,11 +74,12 @@ ESTIMATOR_STATE = layout(
     fix_sequence=1,
     ring_head=1,
 )
+# The estimate's output ports (controller.add_controller): what the control law read, and
+# the navigation solution for the log and for perception.
 ESTIMATOR_OUTPUTS = groups(
     ESTIMATOR_STATE,
     imu=("imu", "imu"),
-    position_velocity=("position_velocity", "position_velocity"),
-    navigation=("quaternion", "nominal"),
+    navigation=("position_velocity", "nominal"),
 )
 
 # The position/velocity sensor's output (map frame): m, m/s.

@@ -83,10 +83,12 @@ def attitude_sweep(
     if t_s is None:
         t_s = 12.0 if attitude_only else 45.0
     m = plan.mission
+    # The paper's noise off; the realistic sensors keep theirs (GNSS's alone moves the end
+    # state by centimetres, and a filter fed noise-free sensors is not the one that flies).
     quiet = dataclasses.replace(m.sensors, vector_noise_variance=0.0, gyro_noise_variance=0.0)
     ctrl = m.controller
-    if attitude_only:
-        ctrl = dataclasses.replace(ctrl, k_x=1e-9, k_v=1e-9)
+    if attitude_only:  # nor the integral's force: R_d must stay constant
+        ctrl = dataclasses.replace(ctrl, k_x=1e-9, k_v=1e-9, k_i=0.0)
     mission = dataclasses.replace(m, sensors=quiet, controller=ctrl)
     plan_q = dataclasses.replace(plan, mission=mission)
     ref = hover_trajectory(plan_q, t_s, height_agl_m)

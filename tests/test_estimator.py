@@ -159,11 +159,11 @@ def test_estimator_is_consistent(realistic_plan):
         for t_s in (10.0, 20.0, 30.0):
             flight.advance(round(t_s / loop.period))
             ctx = flight.context
-            x_est = loop.estimator.GetMyContextFromRoot(ctx).get_discrete_state(0).get_value()
+            x_est = loop.controller.estimate(ctx)
             plant_state = loop.plant.get_state_output_port().Eval(
                 loop.plant.GetMyContextFromRoot(ctx)
             )
-            bias = loop.imu.GetMyContextFromRoot(ctx).get_discrete_state(1).get_value()
+            bias = loop.imu.bias(ctx)
             nominal = x_est[E.nominal]
             R_true = _quat_to_R(plant_state[PLANT_STATE.quaternion])
             R_hat = _quat_to_R(nominal[6:10])
@@ -192,19 +192,17 @@ def test_same_seed_same_realistic_flight(realistic_plan):
     assert not np.array_equal(a["estimated_position"], c["estimated_position"])
 
 
-def test_controller_reads_only_the_estimator(realistic_plan):
-    """The wiring: the controller's measured inputs come from the estimator, whose inputs
-    are the inertial sensors and the GNSS receiver; nothing else reads the plant for it."""
+def test_controller_reads_only_the_sensors(realistic_plan):
+    """The wiring: the controller, which hosts the estimator, reads the inertial sensors,
+    the GNSS receiver and the reference, and nothing else: no port carries the plant's
+    state to it."""
     loop = build_closed_loop(realistic_plan, trajectory=hover_trajectory(realistic_plan, 5.0))
     feeds = {}
     for (dst, i), (src, _) in loop.diagram.connection_map().items():
-        feeds[(dst.get_name(), dst.get_input_port(i).get_name())] = src.get_name()
-    assert feeds[("controller", "imu")] == "estimator_outputs"
-    assert feeds[("controller", "position_velocity")] == "estimator_outputs"
-    assert feeds[("estimator_outputs", "u0")] == "estimator"
-    assert feeds[("estimator", "imu")] == "inertial_sensors"
-    assert feeds[("estimator", "gnss")] == "gnss"
-    assert loop.estimator.num_input_ports() == 2
+        if dst.get_name() == "controller":
+            feeds[dst.get_input_port(i).get_name()] = src.get_name()
+    assert feeds == {"imu": "inertial_sensors", "gnss": "gnss", "reference": "reference"}
+    assert loop.imu.get_output_port().size() == INERTIAL.size  # force, rates, field
 
 
 def test_gnss_latency_is_compensated():
@@ -234,7 +232,7 @@ def test_paper_sensors_with_the_ekf_attitude_hover(realistic_plan):
     m = dataclasses.replace(m, controller=dataclasses.replace(m.controller, attitude_filter="ekf"))
     plan = plan_mission(m)
     loop = build_closed_loop(plan, trajectory=hover_trajectory(plan, 10.0))
-    assert loop.estimator is not None and not loop.estimator.realistic
+    assert loop.navigation is not None and not loop.navigation.realistic
     log, _ = simulate(loop, t_final=10.0)
     p0 = plan.waypoints.position[0]
     assert np.linalg.norm(log["position"][-1] - p0) < 2e-3
@@ -242,3 +240,35 @@ def test_paper_sensors_with_the_ekf_attitude_hover(realistic_plan):
     s[2] = 0.0
     s /= np.linalg.norm(s)
     assert math.degrees(math.acos(np.clip(log["b2"][-1] @ s, -1, 1))) < 1.0
+
+
+def test_realistic_flight_folder_shows_the_estimator(tmp_path):
+    """A realistic flight's folder: metrics with the navigation figures (tracking against
+    the estimate, the estimate's own errors, each from the log), the log's estimate and
+    sigma, and the report's figures of them and of the rotors against their limits."""
+    import json
+
+    from drake_gnc.flight import simulate_mission, write_flight
+
+    outcome = simulate_mission(_mission(), t_final=8.0)
+    write_flight(outcome, tmp_path / "out")
+    m = json.loads((tmp_path / "out" / "metrics.json").read_text())
+    log = np.load(tmp_path / "out" / "log.npz")
+    k = log["t"] > 5.0
+    est = log["estimated_position"][k]
+    assert m["max_estimation_error_m"] == pytest.approx(
+        np.linalg.norm(est - log["position"][k], axis=1).max()
+    )
+    assert m["max_estimated_position_error_m"] == pytest.approx(
+        np.linalg.norm(est - log["reference_position"][k], axis=1).max()
+    )
+    assert 0.0 < m["max_attitude_estimation_error_deg"] < 2.0
+    assert log["estimation_sigma"].shape == (len(log["t"]), 12)
+    html = (tmp_path / "out" / "report.html").read_text()
+    for title in (
+        "Estimation errors and their 3-sigma bounds",
+        "Estimated and true position",
+        "Rotor thrusts against their limits",
+        "Accelerometer: specific force",
+    ):
+        assert title in html

@@ -126,7 +126,7 @@ def _hover_perception(field, cylinders, position, scans=5, noise=0.0):
     state[PLANT_STATE.quaternion] = (1.0, 0.0, 0.0, 0.0)
     state[PLANT_STATE.position] = position
     b.Connect(b.AddSystem(ConstantVectorSource(state)).get_output_port(), lidar.get_input_port())
-    k = ESTIMATOR_OUTPUTS["position_velocity"].start
+    k = ESTIMATOR_OUTPUTS["navigation"].start
     nav = np.zeros(ESTIMATOR_OUTPUTS["navigation"].stop - k)
     nav[0:3] = position
     nav[ESTIMATOR_STATE.quaternion.start - k] = 1.0
