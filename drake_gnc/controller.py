@@ -34,7 +34,7 @@ from pydrake.systems.primitives import Demultiplexer
 
 from drake_gnc.interrupts import deferred_sigint
 from drake_gnc.plant import allocation_matrix
-from drake_gnc.sensors import rotate_to_body
+from drake_gnc.sensors import quaternion_times_rotation, rotate_to_body
 from drake_gnc.signals import (
     CONTROLLER_OUTPUTS,
     CONTROLLER_STATE,
@@ -388,22 +388,7 @@ def mahony_step(g, k_p, dt, q, Omega_hat, v1_m, v2_m, gyro_m, tau):
     heading = dot(np.cross(v2_m, v2_hat), v1_hat) * g.heading_scale
     correction = np.cross(v1_m, v1_hat) + heading * v1_hat
     Omega_hat = rate_observer_step(g, dt, Omega_hat, gyro_m, tau)
-    rate = Omega_hat + k_p * correction
-    speed = math.sqrt(dot(rate, rate))
-    if speed > 1e-15:
-        half = 0.5 * speed * dt
-        k = math.sin(half) / speed
-        a, b, c, d = math.cos(half), rate[0] * k, rate[1] * k, rate[2] * k
-        w, x, y, z = q[0], q[1], q[2], q[3]
-        q = np.array(
-            [
-                w * a - x * b - y * c - z * d,
-                w * b + x * a + y * d - z * c,
-                w * c - x * d + y * a + z * b,
-                w * d + x * c - y * b + z * a,
-            ]
-        )
-        q = q / math.sqrt(dot(q, q))
+    q = quaternion_times_rotation(q, dt * (Omega_hat + k_p * correction))
     return q, Omega_hat, rotate_to_body(q, g.r1), rotate_to_body(q, g.r2)
 
 

@@ -25,7 +25,7 @@ import numpy as np
 
 from drake_gnc.controller import controller_tick, dot, triad
 from drake_gnc.interrupts import deferred_sigint
-from drake_gnc.sensors import gaussian_noise, rotate_to_body
+from drake_gnc.sensors import gaussian_noise, quaternion_times_rotation, rotate_to_body
 from drake_gnc.signals import ESTIMATOR_STATE, GNSS_FIX, IMU, INERTIAL
 
 njit = functools.partial(numba.njit, cache=True)
@@ -76,26 +76,6 @@ def mm(A, B):
 @njit
 def skew(w):
     return np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
-
-
-@njit
-def quaternion_times_rotation(q, w):
-    """q * Exp(w) for a rotation vector w (rad, body frame), normalised."""
-    angle = math.sqrt(dot(w, w))
-    if angle < 1e-15:
-        return q
-    k = math.sin(0.5 * angle) / angle
-    a, b, c, d = math.cos(0.5 * angle), w[0] * k, w[1] * k, w[2] * k
-    x0, x1, x2, x3 = q[0], q[1], q[2], q[3]
-    out = np.array(
-        [
-            x0 * a - x1 * b - x2 * c - x3 * d,
-            x0 * b + x1 * a + x2 * d - x3 * c,
-            x0 * c - x1 * d + x2 * a + x3 * b,
-            x0 * d + x1 * c - x2 * b + x3 * a,
-        ]
-    )
-    return out / math.sqrt(dot(out, out))
 
 
 @njit

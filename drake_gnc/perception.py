@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import numba
 import numpy as np
 from pydrake.common.value import AbstractValue
-from pydrake.systems.framework import BasicVector, LeafSystem
+from pydrake.systems.framework import LeafSystem
 from scipy import ndimage
 from scipy.optimize import least_squares
 from scipy.sparse import coo_matrix
@@ -34,7 +34,7 @@ from drake_gnc.controller import dot
 from drake_gnc.estimator import rotation
 from drake_gnc.interrupts import deferred_sigint
 from drake_gnc.replanner import Sensed, cylinder_distance
-from drake_gnc.sensors import gaussian_noise
+from drake_gnc.sensors import SeededSystem, gaussian_noise
 from drake_gnc.signals import ESTIMATOR_OUTPUTS, ESTIMATOR_STATE, PLANT_STATE
 
 njit = functools.partial(numba.njit, cache=True)
@@ -205,7 +205,7 @@ def lidar_scan(state, dirs, far, noise_std, world, seed, counter):
     return out
 
 
-class Lidar(LeafSystem):
+class Lidar(SeededSystem):
     """A scanning lidar on the body [lidar]: every beam of `beam_directions`, from the true
     pose, at `lidar_rate`, held between scans.
 
@@ -222,7 +222,6 @@ class Lidar(LeafSystem):
         self._world = (world.clearance, world.origin, world.resolution, world.heights,
                        world.dem, world.cylinders)  # fmt: skip
         self._state = self.DeclareVectorInputPort("plant_state", PLANT_STATE.size)
-        self._seed = self.DeclareNumericParameter(BasicVector([0.0]))
         self._scan = self.DeclareDiscreteState(np.full(len(self.dirs), np.nan))
         self.DeclarePeriodicDiscreteUpdateEvent(period_s, 0.0, self._update)
         self.DeclareStateOutputPort("scan", self._scan)
@@ -231,13 +230,8 @@ class Lidar(LeafSystem):
         with deferred_sigint():
             lidar_scan(x, self.dirs[:1], 1.0, 0.0, self._world, 0, 0)
 
-    def set_seed(self, context, seed):
-        """Seed the noise of the simulation whose (root) context this is."""
-        mine = self.GetMyMutableContextFromRoot(context)
-        mine.get_mutable_numeric_parameter(self._seed).SetAtIndex(0, float(int(seed)))
-
     def _update(self, context, state):
-        seed = int(context.get_numeric_parameter(self._seed).GetAtIndex(0))
+        seed = self.seed(context)
         scan_index = round(context.get_time() / self.period_s)
         state.get_mutable_vector(self._scan).SetFromVector(
             lidar_scan(

@@ -39,11 +39,24 @@ def rotate_to_body(q, v):
 
 
 @njit
-def rotate_to_map(q, v):
-    """R(q) v: `rotate_to_body` with the conjugate."""
-    u = q[1:4]
-    t = 2.0 * np.cross(u, v)
-    return v + q[0] * t + np.cross(u, t)
+def quaternion_times_rotation(q, w):
+    """q * Exp(w) for a rotation vector w (rad, body frame), normalised: a body-frame
+    rotation applied to the attitude (the estimator's and the Mahony filter's integration)."""
+    angle = math.sqrt(w[0] * w[0] + w[1] * w[1] + w[2] * w[2])
+    if angle < 1e-15:
+        return q
+    k = math.sin(0.5 * angle) / angle
+    a, b, c, d = math.cos(0.5 * angle), w[0] * k, w[1] * k, w[2] * k
+    x0, x1, x2, x3 = q[0], q[1], q[2], q[3]
+    out = np.array(
+        [
+            x0 * a - x1 * b - x2 * c - x3 * d,
+            x0 * b + x1 * a + x2 * d - x3 * c,
+            x0 * c - x1 * d + x2 * a + x3 * b,
+            x0 * d + x1 * c - x2 * b + x3 * a,
+        ]
+    )
+    return out / math.sqrt(out[0] ** 2 + out[1] ** 2 + out[2] ** 2 + out[3] ** 2)
 
 
 _GOLDEN = np.uint64(0x9E3779B97F4A7C15)
@@ -98,7 +111,25 @@ def imu_measurement(state, r1, r2, sigma_vector, sigma_gyro, noise):
     return out
 
 
-class Imu(LeafSystem):
+class SeededSystem(LeafSystem):
+    """A system whose noise is drawn from the simulation's seed: a numeric parameter of its
+    Context (per simulation, as Drake's rules ask), set by `set_seed`."""
+
+    def __init__(self):
+        super().__init__()
+        self._seed = self.DeclareNumericParameter(BasicVector([0.0]))
+
+    def set_seed(self, context, seed):
+        """Seed the noise of the simulation whose (root) context this is."""
+        mine = self.GetMyMutableContextFromRoot(context)
+        mine.get_mutable_numeric_parameter(self._seed).SetAtIndex(0, float(int(seed)))
+
+    def seed(self, context):
+        """The seed in this system's own context."""
+        return int(context.get_numeric_parameter(self._seed).GetAtIndex(0))
+
+
+class Imu(SeededSystem):
     """Noisy IMU vector measurements, sampled on the controller's clock and held (ZOH).
 
     Input `plant_state` (signals.PLANT_STATE). Parameter: the noise's seed (`set_seed`, a
@@ -118,7 +149,6 @@ class Imu(LeafSystem):
         self._sigma_gyro = math.sqrt(sensors.gyro_noise_variance)
         self.period_s = 1.0 / sensors.rate_hz if period_s is None else period_s
         self._state = self.DeclareVectorInputPort("plant_state", PLANT_STATE.size)
-        self._seed = self.DeclareNumericParameter(BasicVector([0.0]))
         x0 = np.zeros(IMU.size)
         x0[IMU.v1], x0[IMU.v2] = self._r1, self._r2  # level, until initialisation samples it
         self._xd = self.DeclareDiscreteState(x0)
@@ -129,11 +159,6 @@ class Imu(LeafSystem):
         with deferred_sigint():  # Ctrl-C inside numba's compiler would break the compile
             imu_sample(np.eye(1, PLANT_STATE.size)[0], self._r1, self._r2, 0.0, 0.0, 0, 0)
 
-    def set_seed(self, context, seed):
-        """Seed the noise of the simulation whose (root) context this is."""
-        mine = self.GetMyMutableContextFromRoot(context)
-        mine.get_mutable_numeric_parameter(self._seed).SetAtIndex(0, float(int(seed)))
-
     def _sample(self, context, discrete_state):
         discrete_state.get_mutable_vector(self._xd).SetFromVector(
             imu_sample(
@@ -142,7 +167,7 @@ class Imu(LeafSystem):
                 self._r2,
                 self._sigma_vector,
                 self._sigma_gyro,
-                int(context.get_numeric_parameter(self._seed).GetAtIndex(0)),
+                self.seed(context),
                 round(context.get_time() / self.period_s),
             )
         )
@@ -195,7 +220,7 @@ def inertial_sample(state, accel, gravity, bias, r2, field, disturbance, sigma, 
     return out, bias + walk * math.sqrt(dt) * noise[9:12]
 
 
-class InertialSensors(LeafSystem):
+class InertialSensors(SeededSystem):
     """The realistic IMU [sensors]: accelerometer, gyro with a bias random walk and
     magnetometer, sampled on the controller's clock and held (ZOH), as `Imu` is.
 
@@ -233,7 +258,6 @@ class InertialSensors(LeafSystem):
         )
         self._state = self.DeclareVectorInputPort("plant_state", PLANT_STATE.size)
         self._accel = self.DeclareVectorInputPort("plant_acceleration", 6)
-        self._seed = self.DeclareNumericParameter(BasicVector([0.0]))
         x0 = np.zeros(INERTIAL.size)
         x0[INERTIAL.accel] = (0.0, 0.0, gravity_m_s2)
         x0[INERTIAL.magnetometer] = self._r2
@@ -244,11 +268,6 @@ class InertialSensors(LeafSystem):
         self.DeclareStateOutputPort("measurement", self._x)
         with deferred_sigint():
             self._call(np.eye(1, PLANT_STATE.size)[0], np.zeros(6), np.zeros(3), 0, 0)
-
-    def set_seed(self, context, seed):
-        """Seed the noise of the simulation whose (root) context this is."""
-        mine = self.GetMyMutableContextFromRoot(context)
-        mine.get_mutable_numeric_parameter(self._seed).SetAtIndex(0, float(int(seed)))
 
     def bias(self, root_context):
         """The gyro's true bias (rad/s) in a simulation's root context (for the tests)."""
@@ -261,7 +280,7 @@ class InertialSensors(LeafSystem):
                                self.period_s)  # fmt: skip
 
     def _start(self, context, discrete_state):
-        seed = int(context.get_numeric_parameter(self._seed).GetAtIndex(0))
+        seed = self.seed(context)
         self._write(context, discrete_state, self._bias_std * gaussian_noise(seed, _START, 3), 0)
 
     def _sample(self, context, discrete_state):
@@ -269,14 +288,14 @@ class InertialSensors(LeafSystem):
         self._write(context, discrete_state, bias, round(context.get_time() / self.period_s))
 
     def _write(self, context, discrete_state, bias, tick):
-        seed = int(context.get_numeric_parameter(self._seed).GetAtIndex(0))
+        seed = self.seed(context)
         out, bias = self._call(self._state.Eval(context), self._accel.Eval(context), bias,
                                seed, tick)  # fmt: skip
         discrete_state.get_mutable_vector(self._x).SetFromVector(out)
         discrete_state.get_mutable_vector(self._bias).SetFromVector(bias)
 
 
-class Gnss(LeafSystem):
+class Gnss(SeededSystem):
     """A GNSS receiver [sensors]: position and velocity fixes at `gnss_rate`, with white
     noise of `gnss_position_std` and `gnss_velocity_std`, delivered `gnss_latency` after they
     were taken (a whole number of control ticks, less than the fixes' period).
@@ -293,7 +312,6 @@ class Gnss(LeafSystem):
         )
         self.fix_period_s = fix_ticks * tick_s
         self._state = self.DeclareVectorInputPort("plant_state", PLANT_STATE.size)
-        self._seed = self.DeclareNumericParameter(BasicVector([0.0]))
         self._fix = self.DeclareDiscreteState(GNSS_FIX.size)
         self._pending = self.DeclareDiscreteState(GNSS_FIX.size)
         self.DeclareInitializationDiscreteUpdateEvent(self._start)
@@ -306,13 +324,8 @@ class Gnss(LeafSystem):
             )
         self.DeclareStateOutputPort("fix", self._fix)
 
-    def set_seed(self, context, seed):
-        """Seed the noise of the simulation whose (root) context this is."""
-        mine = self.GetMyMutableContextFromRoot(context)
-        mine.get_mutable_numeric_parameter(self._seed).SetAtIndex(0, float(int(seed)))
-
     def _measure(self, context, counter):
-        seed = int(context.get_numeric_parameter(self._seed).GetAtIndex(0))
+        seed = self.seed(context)
         x = self._state.Eval(context)
         out = np.empty(GNSS_FIX.size)
         out[GNSS_FIX.position] = x[PLANT_STATE.position]

@@ -20,11 +20,10 @@ from dataclasses import dataclass
 
 import numba
 import numpy as np
-from pydrake.systems.framework import BasicVector, LeafSystem
 from scipy.linalg import cholesky, expm, solve_discrete_lyapunov
 
 from drake_gnc.interrupts import deferred_sigint
-from drake_gnc.sensors import gaussian_noise, rotate_to_body
+from drake_gnc.sensors import SeededSystem, gaussian_noise, rotate_to_body
 from drake_gnc.signals import PLANT_STATE
 
 njit = functools.partial(numba.njit, cache=True)
@@ -140,7 +139,7 @@ def aero_step(state, x, mean, Phi, G, C, M, rotor_drag, parasitic_drag, seed, ti
     return x_next, wind, force
 
 
-class Aerodynamics(LeafSystem):
+class Aerodynamics(SeededSystem):
     """Wind (mean + Dryden gusts) and the drag it puts on the airframe, sampled on the
     controller's clock and held (ZOH), as the rotor commands are.
 
@@ -160,7 +159,6 @@ class Aerodynamics(LeafSystem):
         self._rotor_drag = np.array(vehicle.rotor_drag_n_s_m, float)
         self._parasitic = float(vehicle.parasitic_drag_n_s2_m2)
         self._state = self.DeclareVectorInputPort("plant_state", PLANT_STATE.size)
-        self._seed = self.DeclareNumericParameter(BasicVector([0.0]))
         self._filter = self.DeclareDiscreteState(5)
         self._wind = self.DeclareDiscreteState(self._mean)
         self._force = self.DeclareDiscreteState(6)
@@ -172,11 +170,6 @@ class Aerodynamics(LeafSystem):
             level = np.eye(1, PLANT_STATE.size)[0]
             self._advance(level, np.zeros(5), 0, 0)
             drag_force(level[:4], np.zeros(3), np.zeros(3), self._rotor_drag, self._parasitic)
-
-    def set_seed(self, context, seed):
-        """Seed the gusts of the simulation whose (root) context this is."""
-        mine = self.GetMyMutableContextFromRoot(context)
-        mine.get_mutable_numeric_parameter(self._seed).SetAtIndex(0, float(int(seed)))
 
     def air(self, root_context):
         """[wind_velocity (3), generalized_force (6)] held now in this simulation."""
@@ -204,9 +197,6 @@ class Aerodynamics(LeafSystem):
             tick,
         )
 
-    def _seed_of(self, context):
-        return int(context.get_numeric_parameter(self._seed).GetAtIndex(0))
-
     def _write(self, discrete_state, x, wind, force):
         discrete_state.get_mutable_vector(self._filter).SetFromVector(x)
         discrete_state.get_mutable_vector(self._wind).SetFromVector(wind)
@@ -216,7 +206,7 @@ class Aerodynamics(LeafSystem):
 
     def _start(self, context, discrete_state):
         # The gusts start stationary: the filter's state drawn from its steady covariance.
-        seed = self._seed_of(context)
+        seed = self.seed(context)
         x0 = self._model.P0 @ gaussian_noise(seed + WIND_STREAM, 1 << 50, 5)
         wind = self._mean + self._model.M @ (self._model.C @ x0)
         q = self._state.Eval(context)
@@ -234,5 +224,5 @@ class Aerodynamics(LeafSystem):
         tick = round(context.get_time() / self.period_s)
         self._write(
             discrete_state,
-            *self._advance(self._state.Eval(context), x, self._seed_of(context), tick),
+            *self._advance(self._state.Eval(context), x, self.seed(context), tick),
         )
