@@ -4,9 +4,13 @@ reference (C++ TrajectorySource) -> [re-planner (Python, its state in the Contex
 the range sensor's 50 Hz)] -> controller with its mixer (numba-compiled, 500 Hz, ZOH) -> rotor
 limits (C++ Saturation) -> propellers (C++) -> plant (C++ MultibodyPlant) -> IMU
 (numba-compiled, its noise a function of the seed and the tick) and position/velocity sensor
-(C++ MatrixGain) -> controller. Every periodic event falls on the controller's ticks
-(`tick_period`), so the simulator takes no extra steps; all per-simulation values are in the
-Context (`Flight`).
+(C++ MatrixGain) -> controller. With `sensors.model: realistic` (docs/estimator.md) the
+sensors are the inertial sensors (accelerometer, gyro with bias, magnetometer) and a GNSS
+receiver, which the controller reads through the estimator it runs; the re-planner's
+obstacles come from a lidar and perception (docs/perception.md); a `wind` section adds the
+air (docs/wind.md). Every periodic event falls on the controller's ticks (`tick_period`),
+so the simulator takes no extra steps; all per-simulation values are in the Context
+(`Flight`).
 
 Integrator: fixed-step second-order Runge-Kutta at the controller's period (2 ms). The input is
 held between controller samples, so the step cannot usefully exceed it; at that step RK2's
