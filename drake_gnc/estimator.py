@@ -280,14 +280,10 @@ def initial_covariance(f):
 
 
 @njit
-def start_attitude(f, inertial):
-    """The attitude at the start from one IMU sample: levelled by the accelerometer (at rest
-    it sees "up") or the paper's first direction, headed by the magnetic field (TRIAD)."""
-    if f.realistic:
-        up, mag = inertial[INERTIAL.accel], inertial[INERTIAL.magnetometer]
-    else:
-        up, mag = inertial[IMU.v1], inertial[IMU.v2]
-    T_b = triad(up, mag)
+def start_attitude(f, imu):
+    """The paper's IMU's attitude at the start, from its first sample's two directions
+    (TRIAD); the realistic estimator starts from its alignment instead [alignment]."""
+    T_b = triad(imu[IMU.v1], imu[IMU.v2])
     T_r = triad(np.array([0.0, 0.0, 1.0]), f.r2)
     return quaternion_of(mm(T_r.T.copy(), T_b))
 
