@@ -640,9 +640,8 @@ def add_controller(builder, gains, period_s, navigation=None):
     frame); `filter` (8): the filter's rate estimate (rad/s, body), quaternion (w, x, y, z)
     and started flag; `heading` (3): psi (rad), psi' (rad/s), started flag; `rotors` (4):
     rotor thrust commands (N); `integral` (3): the position error's integral (m s). With a
-    `navigation`, its estimate split too (signals.ESTIMATOR_OUTPUTS): `estimate_imu`,
-    `estimate_imu` and `estimate_navigation` (position, velocity, attitude, bias, sigma,
-    nominal state)."""
+    `navigation`, its estimate split too (signals.ESTIMATOR_OUTPUTS): `estimate_imu` and
+    `estimate_navigation` (position, velocity, attitude, bias, sigma, nominal state)."""
     law = builder.AddSystem(GeometricController(gains, period_s, navigation))
     ports = {}
     for port, prefix, parts in (

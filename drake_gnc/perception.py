@@ -23,7 +23,6 @@ import numba
 import numpy as np
 from pydrake.common.value import AbstractValue
 from pydrake.systems.framework import LeafSystem
-from scipy import ndimage
 from scipy.optimize import least_squares
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
@@ -79,7 +78,7 @@ class World:
     @classmethod
     def of(cls, field, obstacles):
         grid, terrain = field.grid, field.terrain
-        clearance = ndimage.distance_transform_edt(grid.free) * grid.resolution
+        clearance = field.row_distance_m()
         if terrain.flat:
             heights, dem = np.zeros((2, 2)), np.array([0.0, 0.0, 1.0, 1.0, 1.0])
         else:

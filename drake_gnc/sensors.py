@@ -21,7 +21,6 @@ import math
 import numba
 import numpy as np
 from pydrake.systems.framework import BasicVector, LeafSystem
-from scipy import ndimage
 
 from drake_gnc.interrupts import deferred_sigint
 from drake_gnc.signals import GNSS_FIX, IMU, INERTIAL, PLANT_STATE
@@ -246,7 +245,7 @@ class InertialSensors(SeededSystem):
         self._walk = sensors.gyro_bias_walk
         self._bias_std = sensors.gyro_bias_std_rad_s
         grid = field.grid
-        self._field = ndimage.distance_transform_edt(grid.free) * grid.resolution
+        self._field = field.row_distance_m()
         self._disturbance = np.array(
             [
                 *grid.origin,

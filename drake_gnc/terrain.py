@@ -371,12 +371,23 @@ class Field:
     frame_origin: np.ndarray = field(default_factory=lambda: np.zeros(3))
     georef: object = None
     boundary: object = None  # shapely Polygon of the field's edge, local frame, if given
+    _row_distance: np.ndarray | None = field(default=None, init=False, repr=False, compare=False)
 
     def centroid(self):
         """Centroid (x, y) of the field's free cells: the paper's polygon centroid S_p."""
         i, j = np.nonzero(self.grid.free)
         x, y = self.grid.cell_centres(i, j)
         return float(x.mean()), float(y.mean())
+
+    def row_distance_m(self):
+        """Distance (m) from each cell of the grid to the nearest row or field-edge cell (0
+        inside one): what the lidar's beams trace and the magnetometer's disturbance fades
+        with. Computed once per field."""
+        if self._row_distance is None:
+            self._row_distance = (
+                ndimage.distance_transform_edt(self.grid.free) * self.grid.resolution
+            )
+        return self._row_distance
 
     def to_map(self, points):
         """Local-frame points (..., 3) or (..., 2) in the map frame."""

@@ -20,6 +20,7 @@ from drake_gnc.planning import plan_mission
 from drake_gnc.sensors import Gnss, InertialSensors
 from drake_gnc.signals import ESTIMATOR_STATE, GNSS_FIX, INERTIAL, PLANT_STATE
 from drake_gnc.stability import hover_trajectory
+from drake_gnc.terrain import Field, OccupancyGrid, Terrain
 
 ROOT = __import__("pathlib").Path(__file__).resolve().parents[1]
 G = 9.81
@@ -84,10 +85,8 @@ def test_gyro_bias_is_a_random_walk_of_its_rate():
     white noise's 2 std^2 / 500."""
     sens = SensorConfig(model="realistic", gyro_bias_walk=0.01, gyro_noise_std_rad_s=0.002)
     period = 0.002
-    grid = type("G", (), {})()
-    grid.free, grid.resolution, grid.origin = np.ones((4, 4), bool), 1.0, (0.0, 0.0)
-    field = type("F", (), {"grid": grid})()
-    imu = InertialSensors(sens, G, field, period)
+    grid = OccupancyGrid(np.ones((4, 4), bool), 1.0, np.zeros(2))
+    imu = InertialSensors(sens, G, Field(grid, grid, Terrain(), 0.0), period)
     state = np.zeros(PLANT_STATE.size)
     state[PLANT_STATE.quaternion] = (1.0, 0.0, 0.0, 0.0)
     diagram, log = _sensor_diagram(
