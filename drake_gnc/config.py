@@ -249,6 +249,19 @@ class Mission:
     replanner: ReplannerConfig = ReplannerConfig()
     verdict: VerdictConfig = VerdictConfig()
     wind: WindConfig | None = None
+    # Battery sorties (docs/sorties.md): seconds of flight per battery, take-off to landing
+    # (None: one sortie, unlimited), the share of it kept in reserve, the pad's battery swap,
+    # and home, the take-off and landing point [x, y] (map frame; None: the first corner).
+    endurance_s: float | None = None
+    endurance_reserve: float = _f(0.2, "endurance_reserve", lo=0.0, hi=0.9)
+    battery_swap_s: float = _f(120.0, "battery_swap", lo=0.0)
+    home: tuple | None = None
+
+    @property
+    def sorties(self):
+        """Flown from home in sorties (take-off, coverage, landing), not from the first corner
+        in mid-air as the paper flies."""
+        return self.endurance_s is not None or self.home is not None
 
     def with_seed(self, seed: int) -> Mission:
         return dataclasses.replace(self, seed=int(seed))
@@ -266,6 +279,7 @@ _SECTIONS = {
 
 
 _PATHS = ("map", "dem", "field")
+_OPTIONAL = ("crs", "origin_lla", "endurance", "home")  # null by default, parsed one by one
 
 
 def _yaml_key(f):
@@ -366,15 +380,16 @@ def parse_mission(data: dict, path) -> Mission:
     """Validate a mission's mapping as read from `path` (relative paths resolve beside it)."""
     path = Path(path)
     data = dict(data)
-    special = (*_PATHS, "crs", "origin_lla", "pointing_target", "obstacles", "seed", *_SECTIONS)
+    special = (*_PATHS, *_OPTIONAL, "pointing_target", "obstacles", "seed", *_SECTIONS)
     plain = {k: v for k, v in data.items() if k not in special}
     values = _parse_fields(
         Mission,
         plain,
         path,
         "",
-        skip=("path", *_PATHS, "crs", "origin_lla", "pointing_target", "obstacles", "seed")
-        + tuple(_SECTIONS),
+        skip=("path", *_PATHS, *_OPTIONAL, "pointing_target", "obstacles", "seed")
+        + tuple(_SECTIONS)
+        + ("endurance_s",),
     )
     given = [k for k in ("map", "field") if data.get(k) is not None]
     if not given:
@@ -403,6 +418,12 @@ def parse_mission(data: dict, path) -> Mission:
         if not -180.0 <= lon <= 180.0:
             raise InputError(path, "origin_lla[1]", "longitude must be in [-180, 180] deg")
         values["origin_lla"] = (lat, lon, alt)
+    if data.get("endurance") is not None:
+        values["endurance_s"] = _number(path, "endurance", data["endurance"])
+        if values["endurance_s"] <= 0:
+            raise InputError(path, "endurance", "must be > 0 (s of flight per battery)")
+    if data.get("home") is not None:
+        values["home"] = _vector(path, "home", data["home"], 2)
     if "pointing_target" in data:
         pt = data["pointing_target"]
         values["pointing_target"] = (

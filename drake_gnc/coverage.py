@@ -399,7 +399,7 @@ def grid_path(grid: OccupancyGrid, a, b, margin_m=5.0):
         margin *= 3
     x, y = grid.cell_centres(path[:, 0], path[:, 1])
     pts = [a, *np.column_stack([x, y])[1:-1], b]
-    return _shortcut(grid, pts)
+    return shortcut(grid, pts)
 
 
 def _dijkstra_window(grid, window, start, goal):
@@ -410,21 +410,12 @@ def _dijkstra_window(grid, window, start, goal):
     gi, gj = goal[0] - i0, goal[1] - j0
     free = free.copy()
     free[si, sj] = free[gi, gj] = True  # the ends sit on the inflated boundary
-    idx = np.arange(H * W).reshape(H, W)
-    rows, cols, wts = [], [], []
-    for di, dj in ((0, 1), (1, 0), (1, 1), (1, -1)):
-        r1, c0, c1 = H - di, max(0, -dj), W - max(0, dj)
-        src = (slice(0, r1), slice(c0, c1))
-        dst = (slice(di, r1 + di), slice(c0 + dj, c1 + dj))
-        ok = free[src] & free[dst]
-        rows.append(idx[src][ok])
-        cols.append(idx[dst][ok])
-        wts.append(np.full(ok.sum(), np.hypot(di, dj)))
-    r, c, wt = np.concatenate(rows), np.concatenate(cols), np.concatenate(wts)
+    r, c, wt = grid_graph(free)
     g = csr_matrix(
         (np.concatenate([wt, wt]), (np.concatenate([r, c]), np.concatenate([c, r]))),
         shape=(H * W, H * W),
     )
+    idx = np.arange(H * W).reshape(H, W)
     dist, pred = dijkstra(g, indices=idx[si, sj], return_predecessors=True)
     if not np.isfinite(dist[idx[gi, gj]]):
         return None
@@ -436,7 +427,30 @@ def _dijkstra_window(grid, window, start, goal):
     return np.column_stack([path // W + i0, path % W + j0])
 
 
-def _shortcut(grid, pts):
+def grid_graph(free, corner_cutting=True):
+    """The 8-connected graph of the free cells (row-major node numbers): (rows, cols, lengths
+    in cells), each edge once. Without `corner_cutting` a diagonal step needs both cells beside
+    it free, so the straight line between the two centres stays in free cells."""
+    H, W = free.shape
+    idx = np.arange(H * W).reshape(H, W)
+    rows, cols, wts = [], [], []
+    for di, dj in ((0, 1), (1, 0), (1, 1), (1, -1)):
+        r1, c0, c1 = H - di, max(0, -dj), W - max(0, dj)
+        src = (slice(0, r1), slice(c0, c1))
+        dst = (slice(di, r1 + di), slice(c0 + dj, c1 + dj))
+        ok = free[src] & free[dst]
+        if di and dj and not corner_cutting:
+            ok &= (
+                free[(slice(di, r1 + di), slice(c0, c1))]
+                & free[(slice(0, r1), slice(c0 + dj, c1 + dj))]
+            )
+        rows.append(idx[src][ok])
+        cols.append(idx[dst][ok])
+        wts.append(np.full(ok.sum(), np.hypot(di, dj)))
+    return np.concatenate(rows), np.concatenate(cols), np.concatenate(wts)
+
+
+def shortcut(grid, pts):
     """Line-of-sight shortening of a grid path (keeps it collision-free)."""
     out, i = [pts[0]], 0
     while i < len(pts) - 1:

@@ -43,6 +43,7 @@ from pydrake.systems.primitives import (
 from drake_gnc.controller import add_controller, make_gains
 from drake_gnc.errors import FlightError
 from drake_gnc.estimator import Navigation
+from drake_gnc.flight_log import MemoryLog
 from drake_gnc.interrupts import deferred_sigint
 from drake_gnc.perception import Lidar, Perception, World
 from drake_gnc.plant import add_quadrotor, start_rotors
@@ -148,7 +149,7 @@ def build_closed_loop(plan, use_filter=None, trajectory=None):
     traj = plan.trajectory if trajectory is None else trajectory
     b = DiagramBuilder()
     plant, scene_graph, rotors = add_quadrotor(b, mission.vehicle)
-    ref = b.AddSystem(make_reference_source(traj))
+    ref = b.AddSystem(make_reference_source(plan.reference if trajectory is None else traj))
     gains = make_gains(mission.vehicle, ctrl, sens, plan.pointing_target(), plan.path.theta_rad)
     x0 = traj.state([traj.t0])[0, :3]
     navigation = None  # the estimator the controller hosts [host]
@@ -275,21 +276,22 @@ def build_closed_loop(plan, use_filter=None, trajectory=None):
 class Flight:
     """One simulation of a ClosedLoop: its own Simulator and Context (all per-simulation state
     is in the Context), started from rest at `initial_position` (default: the first
-    way-point) with attitude `initial_rotation` (default I, Eq. 45). Several flights of one
-    diagram may run side by side; `clone` continues one as it would have gone on.
-    `caching=False` runs with Drake's cache disabled: slower, and by Drake's rule the same
-    numbers."""
+    way-point) with attitude `initial_rotation` (default I, Eq. 45) at `start_time_s` (a
+    sortie's take-off; default 0). Several flights of one diagram may run side by side;
+    `clone` continues one as it would have gone on. `caching=False` runs with Drake's cache
+    disabled: slower, and by Drake's rule the same numbers."""
 
     def __init__(self, loop: ClosedLoop, seed=0, initial_rotation=None, initial_position=None,
-                 caching=True, _context=None):  # fmt: skip
+                 caching=True, start_time_s=0.0, _context=None):  # fmt: skip
         self.loop = loop
         self.sim = Simulator(loop.diagram, _context) if _context else Simulator(loop.diagram)
         self.context = self.sim.get_mutable_context()
-        self.checked = 0  # flight-log samples already checked
+        self.last_t = -math.inf  # the last instant taken from the loggers (take_log)
         if _context is None:
             if not caching:
                 self.context.DisableCaching()
             loop.diagram.SetRandomContext(self.context, RandomGenerator(int(seed)))
+            self.context.SetTime(round(start_time_s / loop.period) * loop.period)
             for sensor in (loop.imu, loop.aerodynamics, loop.gnss, loop.lidar):
                 if sensor is not None:
                     sensor.set_seed(self.context, seed)
@@ -308,13 +310,13 @@ class Flight:
         ResetIntegratorFromFlags(self.sim, "runge_kutta2", loop.period)
         self.sim.get_mutable_integrator().set_fixed_step_mode(True)
         # A clone's initialisation events have run already: run again, they would sample anew.
-        # (Its loggers do log its first instant a second time: `collect_log` keeps one.)
+        # (Its loggers do log its first instant a second time: `take_log` keeps one.)
         self.sim.Initialize(InitializeParams(suppress_initialization_events=_context is not None))
 
     def clone(self):
         """A flight that continues from this one's Context (copied) exactly as it would."""
         other = Flight(self.loop, _context=self.context.Clone())
-        other.checked = self.checked
+        other.last_t = self.last_t
         return other
 
     @property
@@ -328,64 +330,73 @@ class Flight:
         if ticks > self.ticks:
             self.sim.AdvanceTo(ticks * self.loop.period)
 
-    def check(self, checks):
-        """Check the samples logged since the last check (verdict.FlightChecks)."""
-        log = self.loop.loggers["flight"].FindLog(self.context)
-        D = log.data()[:, self.checked :].T
-        _, R = _attitudes(D[:, FLIGHT_LOG.state][:, PLANT_STATE.quaternion])
-        checks.check(
-            log.sample_times()[self.checked :],
-            D[:, FLIGHT_LOG.state][:, PLANT_STATE.position],
-            D[:, FLIGHT_LOG.reference][:, REFERENCE.position],
-            D[:, FLIGHT_LOG.command],
-            R[:, :, 1],
-            D[:, FLIGHT_LOG.pointing][:, :3],
-        )
-        self.checked += len(D)
+    def take_log(self):
+        """The log (`collect_log`) of the instants logged since the last call, which the
+        loggers then forget: a flight of hours holds a second of samples at a time."""
+        chunk = collect_log(self.loop, self.context)
+        for logger in self.loop.loggers.values():
+            logger.FindMutableLog(self.context).Clear()
+        new = chunk["t"] > self.last_t
+        if not new.all():
+            chunk = {k: v[new] for k, v in chunk.items()}
+        if len(chunk["t"]):
+            self.last_t = float(chunk["t"][-1])
+        return chunk
 
     def planner_state(self):
         """The re-planner's state (replanner.PlannerState), None without one."""
         planner = self.loop.replanner
         return planner.planner_state(self.context) if planner is not None else None
 
-    def run(self, t_final=None, progress=None, checks=None):
-        """Fly to t_final (default: the trajectory's end plus the detours' delay) in chunks of
-        about 1 s; returns (log dict, wall time s). Stops with FlightError at the first sample
-        that breaks one of `checks` (default: NaN and divergence only) or when the re-planner
-        gives up. Ctrl-C is taken between chunks (interrupts.deferred_sigint)."""
+    def run(self, t_final=None, progress=None, checks=None, sink=None, landing_s=None,
+            sortie=1):  # fmt: skip
+        """Fly to t_final, or else to `landing_s` (default: the trajectory's end) plus the
+        detours' delay, in chunks of about 1 s; returns (log, wall time s), the log being
+        `sink`'s (default: a MemoryLog), to which each chunk goes with its `sortie`. Stops
+        with FlightError at the first sample that breaks one of `checks` (default: NaN and
+        divergence only) or when the re-planner gives up. Ctrl-C is taken between chunks
+        (interrupts.deferred_sigint)."""
         checks = FlightChecks() if checks is None else checks
+        sink = MemoryLog() if sink is None else sink
         loop = self.loop
         chunk = max(round(1.0 / loop.period), 1)
-        end = math.ceil((loop.t_final if t_final is None else t_final) / loop.period - 1e-9)
+        landing = loop.t_final if landing_s is None else landing_s
+        end = math.ceil((landing if t_final is None else t_final) / loop.period - 1e-9)
         wall0 = time.perf_counter()
         with deferred_sigint() as interrupted:
             try:
                 while self.ticks < end:
                     self.advance(min(self.ticks + chunk, end))
                     interrupted()
-                    self.check(checks)
+                    log = self.take_log()
+                    log["sortie"] = np.full(len(log["t"]), sortie, np.int64)
+                    try:
+                        checks.check_log(log)
+                    except FlightError as e:
+                        # The samples up to the failure (its own included) go with it, for
+                        # the report: the flight ends there, not at the end of the chunk.
+                        if e.t_s is not None:
+                            n = int(np.searchsorted(log["t"], e.t_s, side="right"))
+                            log = {k: v[:n] for k, v in log.items()}
+                        sink.append(log)
+                        raise
+                    sink.append(log)
                     t = self.context.get_time()
                     state = self.planner_state()
                     if state is not None:
                         if state.mode == Mode.BLOCKED:
                             raise FlightError(f"mission not completed: {state.blocked_reason}")
                         if t_final is None:  # the detours' delay lengthens the flight
-                            t_end = loop.t_final + state.shift_s
+                            t_end = landing + state.shift_s
                             if state.mode not in (Mode.IDLE, Mode.RESUMED):  # on a detour
                                 t_end = max(t_end, t + 2.0)
                             end = math.ceil(t_end / loop.period - 1e-9)
                     if progress:
                         progress(t, end * loop.period, time.perf_counter() - wall0)
             except FlightError as e:
-                # The log up to the failure (its sample included) goes with the error, for the
-                # report: the flight ends there, not at the end of the chunk that found it.
-                log = collect_log(loop, self.context)
-                if e.t_s is not None:
-                    n = int(np.searchsorted(log["t"], e.t_s, side="right"))
-                    log = {key: value[:n] for key, value in log.items()}
-                e.log, e.wall_s = log, time.perf_counter() - wall0
+                e.log, e.wall_s = sink.result(), time.perf_counter() - wall0
                 raise
-        return collect_log(loop, self.context), time.perf_counter() - wall0
+        return sink.result(), time.perf_counter() - wall0
 
 
 def simulate(loop: ClosedLoop, seed=0, t_final=None, initial_rotation=None,
@@ -398,15 +409,33 @@ def simulate(loop: ClosedLoop, seed=0, t_final=None, initial_rotation=None,
 
 def _attitudes(quat):
     """The plant's quaternions (K, 4) normalised, and their rotations R (K, 3, 3, body to
-    map)."""
+    map): the rotation of a unit quaternion, written out for all samples at once (Drake's
+    Quaternion(q).rotation() one sample at a time costs more than a control tick's
+    simulation; a test checks the two agree)."""
     quat = quat / np.linalg.norm(quat, axis=1, keepdims=True)
-    R = np.array([Quaternion(q).rotation() for q in quat]).reshape(len(quat), 3, 3)
-    return quat, R
+    return quat, quaternion_rotations(quat)
+
+
+def quaternion_rotations(quat):
+    """R (K, 3, 3) of unit quaternions (K, 4) [w, x, y, z]."""
+    w, x, y, z = quat.T
+    R = np.empty((len(quat), 3, 3))
+    R[:, 0, 0] = 1 - 2 * (y * y + z * z)
+    R[:, 0, 1] = 2 * (x * y - w * z)
+    R[:, 0, 2] = 2 * (x * z + w * y)
+    R[:, 1, 0] = 2 * (x * y + w * z)
+    R[:, 1, 1] = 1 - 2 * (x * x + z * z)
+    R[:, 1, 2] = 2 * (y * z - w * x)
+    R[:, 2, 0] = 2 * (x * z - w * y)
+    R[:, 2, 1] = 2 * (y * z + w * x)
+    R[:, 2, 2] = 1 - 2 * (x * x + y * y)
+    return R
 
 
 def _samples(log):
-    """(times, rows) of a VectorLog, each instant once: a Simulator started on a cloned
-    Context logs its first instant again."""
+    """(times, rows) of a VectorLog, each instant once (a Simulator started on a cloned
+    Context logs its first instant again), copied by the mask: the arrays Drake returns view
+    the log's own buffer, which `Flight.take_log` clears and the next samples overwrite."""
     t = log.sample_times()
     once = np.r_[True, np.diff(t) > 0.0]
     return t[once], log.data().T[once]

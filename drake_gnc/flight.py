@@ -20,14 +20,15 @@ from pathlib import Path
 import numpy as np
 
 from drake_gnc.config import load_mission
-from drake_gnc.diagram import build_closed_loop, simulate
+from drake_gnc.diagram import Flight, build_closed_loop
 from drake_gnc.errors import FlightError
 from drake_gnc.files import atomic_folder
+from drake_gnc.flight_log import MemoryLog, StreamedLog, save_log
 from drake_gnc.metrics import flight_metrics, surroundings
 from drake_gnc.planning import plan_mission, write_plan
 from drake_gnc.replay import write_replay
 from drake_gnc.report import write_report
-from drake_gnc.verdict import FlightChecks
+from drake_gnc.verdict import TRANSIENT_S, FlightChecks
 
 
 @dataclasses.dataclass
@@ -61,21 +62,6 @@ class ProgressBar:
         self.stream.flush()
 
 
-# The log's map-frame points: the simulation's local frame is shifted back for the file.
-POINT_KEYS = ("position", "reference_position", "estimated_position", "filter_position")
-
-
-def save_log(path, log, frame_origin=(0.0, 0.0, 0.0)):
-    """log.npz: the time series at the controller's sample times, positions in the map frame
-    (the rotation matrices are left out: `quaternion_wxyz` holds the attitude, `b2`, `b3` its
-    axes of interest)."""
-    out = {k: np.asarray(v) for k, v in log.items() if k != "attitude"}
-    for k in POINT_KEYS:
-        if k in out:
-            out[k] = out[k] + np.asarray(frame_origin)
-    np.savez_compressed(path, **out)
-
-
 def diagram_picture(diagram, folder):
     """diagram.dot always; diagram.svg when Graphviz's dot is on PATH. Returns the SVG."""
     dot = diagram.GetGraphvizString(max_depth=1)
@@ -106,47 +92,115 @@ class Outcome:
         )
 
 
-def simulate_mission(mission, plan=None, loop=None, progress=None, t_final=None) -> Outcome:
+def simulate_mission(mission, plan=None, loop=None, progress=None, t_final=None,
+                     sink=None) -> Outcome:  # fmt: skip
     """Plan (unless `plan` is given), build (unless `loop` is: a diagram of the same mission
-    may fly again, its state is in a new Context) and fly `mission`. Raises InputError on bad
-    input; a flight that breaks a rule comes back with its `failure`."""
+    may fly again, its state is in a new Context) and fly `mission`, every sortie from its
+    take-off (docs/sorties.md), the log into `sink` (default: memory). Raises InputError on
+    bad input; a flight that breaks a rule comes back with its `failure`."""
     plan = plan_mission(mission) if plan is None else plan
     loop = build_closed_loop(plan) if loop is None else loop
     checks = FlightChecks.for_flight(plan, loop.mixer, surroundings(plan))
-    failure = None
-    try:
-        log, wall = simulate(
-            loop, seed=mission.seed, t_final=t_final, progress=progress, checks=checks
-        )
-    except FlightError as e:
-        if e.log is None:
-            raise
-        failure, log, wall = str(e), e.log, e.wall_s
+    sink = MemoryLog() if sink is None else sink
+    failure, wall, log = None, 0.0, {}
+    flown_before = 0.0
+    total = sum(s.flight_time_s for s in plan.sorties)
+    for s in plan.sorties:
+        if t_final is not None and s.t_takeoff_s >= t_final:
+            break
+        pad = plan.waypoints.position[np.searchsorted(plan.waypoints.t, s.t_takeoff_s)]
+        rotation = facing(plan, pad) if mission.sorties else None  # the paper's: I (Eq. 45)
+        flight = Flight(loop, mission.seed, rotation, pad, start_time_s=s.t_takeoff_s)
+        end = t_final if t_final is not None and t_final < s.t_landing_s else None
+        try:
+            log, w = flight.run(end, _sortie_progress(progress, s, flown_before, total, wall),
+                                replace_transient(checks, s), sink,
+                                s.t_landing_s, s.index)  # fmt: skip
+        except FlightError as e:
+            if e.log is None:
+                raise
+            failure, log, w = str(e), e.log, e.wall_s
+        wall += w
+        flown = float(log["t"][-1]) - s.t_takeoff_s if len(log.get("t", ())) else 0.0
+        flown_before += flown
+        if failure is None and mission.endurance_s is not None and flown > mission.endurance_s:
+            failure = (
+                f"battery: sortie {s.index} flew {flown:.1f} s, more than the endurance "
+                f"{mission.endurance_s:g} s"
+            )
+        if failure is not None:
+            break
     return Outcome(plan, loop, log, wall, failure, checks.surroundings)
+
+
+def _sortie_progress(progress, sortie, flown_before, total_s, wall_before):
+    """The progress bar over all sorties, fed by one sortie's flight."""
+    if progress is None:
+        return None
+
+    def report(t, t_end, wall):
+        progress(
+            flown_before + t - sortie.t_takeoff_s,
+            total_s + t_end - sortie.t_landing_s,
+            wall_before + wall,
+        )
+
+    return report
+
+
+def replace_transient(checks, sortie):
+    """The checks of one sortie: its accuracy window opens TRANSIENT_S after its take-off."""
+    return dataclasses.replace(checks, transient_s=sortie.t_takeoff_s + TRANSIENT_S)
+
+
+def facing(plan, position):
+    """The attitude of a vehicle set down on the pad at `position`: level, b2 towards the
+    pointing target (Sec. 3.4) across the ground, so a sortie starts with no yaw to make up."""
+    d = plan.pointing_target()[:2] - np.asarray(position)[:2]
+    yaw = float(np.arctan2(-d[0], d[1])) if np.hypot(*d) > 1e-9 else 0.0
+    c, s = np.cos(yaw), np.sin(yaw)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def _write_folder(outcome: Outcome, tmp: Path, metrics=None):
+    """The flight's files into the (temporary) folder `tmp`; returns (metrics, replay's
+    size in bytes)."""
+    plan, log = outcome.plan, outcome.log
+    metrics = outcome.metrics() if metrics is None else dict(metrics)
+    write_plan(plan, tmp, log)
+    save_log(tmp / "log.npz", log, plan.field.frame_origin)
+    t0 = time.perf_counter()
+    svg = diagram_picture(outcome.loop.diagram, tmp)
+    replay_bytes = write_replay(tmp / "replay.html", plan, log)
+    write_report(tmp / "report.html", plan, log, metrics, svg)
+    metrics["report_build_time_s"] = time.perf_counter() - t0
+    metrics["replay_bytes"] = replay_bytes
+    (tmp / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
+    return metrics, replay_bytes
 
 
 def write_flight(outcome: Outcome, out, metrics=None) -> FlightResult:
     """The flight's folder (DIR of `fly`), written atomically; returns its FlightResult.
     `metrics`: the outcome's, when the caller has computed them already."""
-    plan, log = outcome.plan, outcome.log
-    metrics = outcome.metrics() if metrics is None else dict(metrics)
     with atomic_folder(out) as tmp:
-        write_plan(plan, tmp, log)
-        save_log(tmp / "log.npz", log, plan.field.frame_origin)
-        t0 = time.perf_counter()
-        svg = diagram_picture(outcome.loop.diagram, tmp)
-        replay_bytes = write_replay(tmp / "replay.html", plan, log)
-        write_report(tmp / "report.html", plan, log, metrics, svg)
-        metrics["report_build_time_s"] = time.perf_counter() - t0
-        metrics["replay_bytes"] = replay_bytes
-        (tmp / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
+        metrics, replay_bytes = _write_folder(outcome, tmp, metrics)
     return FlightResult(Path(out), metrics, replay_bytes, metrics["report_build_time_s"])
 
 
 def fly(mission_path, out, seed=None, progress=None, t_final=None) -> FlightResult:
     """The project's main job (DESIGN.md): MISSION.yaml -> DIR. Raises InputError on bad
-    input before anything is written."""
+    input before anything is written. The log streams to disk inside the temporary folder as
+    the flight goes (StreamedLog): memory stays bounded however long the flight."""
     mission = load_mission(mission_path)
     if seed is not None:
         mission = dataclasses.replace(mission, seed=int(seed))
-    return write_flight(simulate_mission(mission, progress=progress, t_final=t_final), out)
+    plan = plan_mission(mission)
+    with atomic_folder(out) as tmp:
+        raw = tmp / "log.stream"
+        outcome = simulate_mission(
+            mission, plan, progress=progress, t_final=t_final, sink=StreamedLog(raw)
+        )
+        metrics, replay_bytes = _write_folder(outcome, tmp)
+        outcome.log = None
+        shutil.rmtree(raw)
+    return FlightResult(Path(out), metrics, replay_bytes, metrics["report_build_time_s"])

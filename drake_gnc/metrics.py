@@ -19,11 +19,19 @@ def angle_deg(a, b):
     return np.degrees(np.arccos(np.clip(c, -1.0, 1.0)))
 
 
-def tracking_figures(log, t_from=TRANSIENT_S):
-    """Max/RMS position error, max pointing error, peak/RMS torque per axis, for t > t_from
-    (the thrust's peak, over the whole flight, is in `flight_metrics`)."""
-    t = log["t"]
-    w = t > t_from
+def settled(log, takeoff_s=(0.0,)):
+    """The samples after each sortie's take-over transient: t over its take-off time
+    (`takeoff_s`, per sortie from 1) plus TRANSIENT_S."""
+    takeoff = np.asarray(takeoff_s, float)
+    sortie = np.asarray(log["sortie"]) - 1 if "sortie" in log else np.zeros(len(log["t"]), int)
+    return np.asarray(log["t"]) - takeoff[sortie] > TRANSIENT_S
+
+
+def tracking_figures(log, window=None):
+    """Max/RMS position error, max pointing error, peak/RMS torque per axis, over the samples
+    of `window` (default: `settled`; the thrust's peak, over the whole flight, is in
+    `flight_metrics`)."""
+    w = settled(log) if window is None else window
     err = np.linalg.norm(log["position"][w] - log["reference_position"][w], axis=1)
     tau = log["torque"][w]
     return {
@@ -35,13 +43,14 @@ def tracking_figures(log, t_from=TRANSIENT_S):
     }
 
 
-def navigation_figures(log, t_from=TRANSIENT_S):
-    """With an estimator (docs/estimator.md), for t > t_from: the tracking error against the
-    position the controller read (the estimate), and the estimate's own errors: position
-    (m), attitude (deg, the angle of R_hat^T R). Empty without one."""
+def navigation_figures(log, window=None):
+    """With an estimator (docs/estimator.md), over `window` (as tracking_figures): the
+    tracking error against the position the controller read (the estimate), and the
+    estimate's own errors: position (m), attitude (deg, the angle of R_hat^T R). Empty
+    without one."""
     if "estimated_position" not in log:
         return {}
-    w = log["t"] > t_from
+    w = settled(log) if window is None else window
     x, x_hat = log["position"][w], log["estimated_position"][w]
     q, q_hat = log["quaternion_wxyz"][w], log["estimated_quaternion_wxyz"][w]
     q_hat = q_hat / np.linalg.norm(q_hat, axis=1, keepdims=True)
@@ -82,7 +91,7 @@ def flight_metrics(plan, log, wall_s, seed, failure=None, around=None):
     """`metrics.json` (DESIGN.md), every figure from the log. The mission is completed only
     when the flight broke none of the verdict's rules (`failure` is None: simulate checked
     them as it flew) and ended at the last way-point."""
-    t = log["t"]
+    t = np.asarray(log["t"])
     last = plan.waypoints.position[-1]
     final_err = float(np.linalg.norm(log["position"][-1] - last))
     around = surroundings(plan) if around is None else around
@@ -98,10 +107,13 @@ def flight_metrics(plan, log, wall_s, seed, failure=None, around=None):
     if failure is None and not reached:
         failure = f"ended at t = {t[-1]:.2f} s, before the mission's end"
     m = {"mission_completed": bool(reached), "failure": failure}
-    track = tracking_figures(log) if t[-1] > TRANSIENT_S else {}
+    window = settled(log, [s.t_takeoff_s for s in plan.sorties])
+    track = tracking_figures(log, window) if window.any() else {}
     # The hull's clearance plus its radius: the centre's, to the nearest obstacle surface.
     clear = hull["obstacles"] + around.radius_m if around.cylinders else None
     exc = corridor_excursion_m(plan.field, log["position"][:, :2])
+    sorties = sortie_figures(plan, log, window, airframe)
+    flown = float(sum(s["flight_time_s"] for s in sorties))
     step = max(len(t) // 20000, 1)
     m.update(
         {
@@ -119,9 +131,9 @@ def flight_metrics(plan, log, wall_s, seed, failure=None, around=None):
                 plan.field.grid, log["position"][::step, :2], plan.mission.swath_width_m
             ),
             "path_length_m": float(plan.path.length_m),
-            "flight_time_s": float(t[-1] - t[0]),
+            "flight_time_s": flown,
             "sim_wall_time_s": float(wall_s),
-            "realtime_factor": float((t[-1] - t[0]) / wall_s) if wall_s > 0 else None,
+            "realtime_factor": flown / wall_s if wall_s > 0 else None,
             "seed": int(seed),
             "final_waypoint_error_m": final_err,
             "peak_torque_n_m": track.get("peak_torque_n_m"),
@@ -138,6 +150,33 @@ def flight_metrics(plan, log, wall_s, seed, failure=None, around=None):
             "peak_yaw_rate_command_rad_s": float(np.abs(log["heading_rate_rad_s"]).max()),
         }
     )
-    if t[-1] > TRANSIENT_S:
-        m.update(navigation_figures(log))
+    if window.any():
+        m.update(navigation_figures(log, window))
+    m["sorties"] = sorties
     return m
+
+
+def sortie_figures(plan, log, window, airframe):
+    """Per sortie flown: its take-off and last sample (s), flown time, how far from its
+    planned landing point it ended, and its worst tracking error and airframe clearance."""
+    out = []
+    sortie = np.asarray(log["sortie"])
+    bounds = np.flatnonzero(np.diff(sortie)) + 1
+    for a, b in zip(np.r_[0, bounds], np.r_[bounds, len(sortie)], strict=True):
+        s = plan.sorties[int(sortie[a]) - 1]
+        landing = plan.waypoints.position[np.searchsorted(plan.waypoints.t, s.t_landing_s)]
+        w = np.asarray(window[a:b])
+        err = np.linalg.norm(log["position"][a:b] - log["reference_position"][a:b], axis=1)
+        out.append(
+            {
+                "sortie": s.index,
+                "t_takeoff_s": s.t_takeoff_s,
+                "t_end_s": float(log["t"][b - 1]),
+                "flight_time_s": float(log["t"][b - 1]) - s.t_takeoff_s,
+                "planned_flight_time_s": s.flight_time_s,
+                "landing_error_m": float(np.linalg.norm(log["position"][b - 1] - landing)),
+                "max_position_error_m": float(err[w].max()) if w.any() else None,
+                "min_airframe_clearance_m": float(airframe[a:b].min()),
+            }
+        )
+    return out

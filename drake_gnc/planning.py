@@ -16,15 +16,17 @@ import numpy as np
 from drake_gnc.config import Mission
 from drake_gnc.coverage import CoveragePath, plan_coverage
 from drake_gnc.errors import InputError, NothingToCover
+from drake_gnc.reference import PiecewiseReference
 from drake_gnc.riccati import (
     MinSnapTrajectory,
     corridor_deviation,
     default_weights,
-    sample_times,
+    knot_sample_times,
     solve_min_snap,
 )
+from drake_gnc.sorties import TOUCHDOWN_GAP_M, Sortie, piece_time, plan_sorties
 from drake_gnc.terrain import Field, load_field
-from drake_gnc.waypoints import Waypoints, make_waypoints
+from drake_gnc.waypoints import Waypoints, make_waypoints, sortie_waypoints
 
 
 @dataclass
@@ -36,12 +38,20 @@ class Plan:
     trajectory: MinSnapTrajectory
     weights: tuple  # S, Q, R
     x0: np.ndarray
-    samples_t: np.ndarray
+    reference: PiecewiseReference  # the trajectory's exact pieces, position to snap
+    samples_t: np.ndarray  # the way-points' times and the intervals' mid-points
     samples_X: np.ndarray  # (K, 12)
     samples_U: np.ndarray  # (K, 3)
     corridor_deviation_m: float
     planning_margin_m: float  # kept inside the inflated free space by the coverage path
     trajectory_time_s: float
+    sorties: list  # sorties.Sortie, in flight order (one when the mission has no endurance)
+    sortie_figures: dict | None = None  # transit and its lower bound (flown from home)
+
+    def dense(self, max_points=20_000):
+        """(t, positions (K, 3)) of the trajectory, evenly in time, for plots."""
+        t = np.linspace(self.trajectory.t0, self.trajectory.t_final, max_points)
+        return t, self.reference.evaluate(t, slice(0, 3))
 
     def obstacles(self):
         """The mission's obstacles in the local frame, standing on the DEM's ground."""
@@ -86,13 +96,113 @@ def check_obstacles(mission: Mission, field):
 # boundary would take it out. The first margin whose trajectory stays inside is flown; where
 # no margin leaves room for a path, the path on the boundary itself (0) is the last try.
 PLANNING_MARGINS_M = (0.1, 0.2, 0.3, 0.0)
+_CHECK_BLOCK = 1_000_000  # trajectory samples checked at a time
+
+
+def home_position(mission: Mission, field):
+    """Home (local frame, m) from the mission's `home`, checked: on the map, in the free space
+    the airframe's centre may take (inflated by vehicle.radius + safety_radius). None when the
+    mission gives none."""
+    if mission.home is None:
+        return None
+    home = np.array(mission.home, float) - field.frame_origin[:2]
+    x0, x1, y0, y1 = field.grid.extent
+    if not (x0 <= home[0] <= x1 and y0 <= home[1] <= y1):
+        raise InputError(mission.path, "home", f"{list(mission.home)} is off the map")
+    if not field.grid.is_free(home[:1], home[1:])[0]:
+        raise InputError(
+            mission.path, "home", f"{list(mission.home)} is inside a vine row or off the field"
+        )
+    if not field.inflated.is_free(home[:1], home[1:])[0]:
+        raise InputError(
+            mission.path,
+            "home",
+            f"{list(mission.home)} is nearer than vehicle.radius + safety_radius "
+            f"({field.inflation_m:.3f} m) to a row or the field's edge",
+        )
+    return home
+
+
+def touchdown_height(field, xy, radius_m):
+    """The centre's height (m) at rest on the pad at xy: the hull's sphere TOUCHDOWN_GAP_M
+    over the ground's tangent plane."""
+    h, e = field.terrain.height, 0.05
+    x, y = float(xy[0]), float(xy[1])
+    gx = (h(x + e, y) - h(x - e, y)) / (2 * e)
+    gy = (h(x, y + e) - h(x, y - e)) / (2 * e)
+    return float(h(x, y)) + (radius_m + TOUCHDOWN_GAP_M) * float(np.sqrt(1 + gx * gx + gy * gy))
+
+
+def _sorties(mission, field, path, roomy, home):
+    """The sorties and their way-points (a mission without endurance and home: the paper's one
+    flight from the first corner, in mid-air)."""
+    v, T = mission.cruise_speed_m_s, mission.waypoint_interval_s
+    if not mission.sorties:
+        wps = make_waypoints(path.vertices, field.terrain, mission.altitude_agl_m, v, T)
+        one = Sortie(1, 0, path.n_main_segments - 1, path.vertices, list(path.kinds), 0.0)
+        one.t_landing_s = one.flight_time_s = float(wps.t[-1])
+        return [one], wps, None
+    home = path.vertices[0] if home is None else home
+    z_pad = touchdown_height(field, home, mission.vehicle.radius_m)
+    climb = mission.altitude_agl_m + float(field.terrain.height(*home)) - z_pad
+    if climb <= 0.0:
+        raise InputError(
+            mission.path,
+            "altitude_agl",
+            f"must be over the airframe's height at rest on the pad "
+            f"({z_pad - float(field.terrain.height(*home)):.3f} m) to take off",
+        )
+    climb_s = piece_time(climb, v, T)
+    usable = np.inf
+    if mission.endurance_s is not None:
+        usable = mission.endurance_s * (1.0 - mission.endurance_reserve)
+    sorties, figures = plan_sorties(
+        path, roomy, field.inflated, home, usable, climb_s, v, T, mission.path
+    )
+    wps = sortie_waypoints(
+        sorties, field.terrain, z_pad, mission.altitude_agl_m, v, T, mission.battery_swap_s
+    )
+    return sorties, wps, figures
+
+
+def _first_exit(plan_reference, field, t0, t1, rate_hz):
+    """The first dense sample (t, x, y) of the trajectory outside the inflated free space,
+    None when there is none; checked in blocks (hours of flight in bounded memory)."""
+    n = int(np.ceil((t1 - t0) * rate_hz)) + 1
+    for a in range(0, n, _CHECK_BLOCK):
+        t = np.minimum(t0 + np.arange(a, min(a + _CHECK_BLOCK, n)) / rate_hz, t1)
+        p = plan_reference.evaluate(t, slice(0, 2))
+        outside = ~field.inflated.is_free(p[:, 0], p[:, 1])
+        if outside.any():
+            k = int(np.argmax(outside))
+            return t[k], p[k, 0], p[k, 1]
+    return None
+
+
+def _max_deviation(reference, wps, t0, t1, rate_hz):
+    """Largest horizontal distance (m) of the dense trajectory from the way-points' polyline,
+    each sample against its own piece (riccati.corridor_deviation)."""
+    vertices = wps.position[wps.corner, :2]
+    corner_count = np.cumsum(wps.corner) - 1
+    n = int(np.ceil((t1 - t0) * rate_hz)) + 1
+    worst = 0.0
+    for a in range(0, n, _CHECK_BLOCK):
+        t = np.minimum(t0 + np.arange(a, min(a + _CHECK_BLOCK, n)) / rate_hz, t1)
+        k = np.clip(np.searchsorted(wps.t, t, side="right") - 1, 0, len(wps.t) - 2)
+        piece = np.minimum(corner_count[k], len(vertices) - 2)
+        dev, _ = corridor_deviation(reference.evaluate(t, slice(0, 2)), vertices, piece)
+        worst = max(worst, dev)
+    return worst
 
 
 def plan_mission(mission: Mission) -> Plan:
     field = load_field(mission)
     check_obstacles(mission, field)
+    home = home_position(mission, field)
     tc = mission.trajectory
     S, Q, R = default_weights(tc.s_position, tc.s_velocity, tc.s_acceleration, tc.q, tc.r)
+    # Dense checks at about a quarter cell between samples at 1.5 times the cruise speed.
+    rate = float(np.clip(6.0 * mission.cruise_speed_m_s / field.grid.resolution, 10.0, 100.0))
     margins = list(PLANNING_MARGINS_M)
     while margins:
         margin = margins.pop(0)
@@ -104,33 +214,27 @@ def plan_mission(mission: Mission) -> Plan:
                 raise InputError(mission.map, "image", f"nothing to cover: {e}") from None
             margins = [0.0]  # a wider margin fits no better
             continue
-        wps = make_waypoints(
-            path.vertices,
-            field.terrain,
-            mission.altitude_agl_m,
-            mission.cruise_speed_m_s,
-            mission.waypoint_interval_s,
-        )
+        sorties, wps, figures = _sorties(mission, field, path, roomy, home)
         x0 = np.zeros(12)
         x0[:3] = wps.position[0]
         t_start = time.perf_counter()
         traj = solve_min_snap(wps.t, wps.Y, x0, S, Q, R)
         t_solve = time.perf_counter() - t_start
-        t = sample_times(traj, 100.0)
-        D = traj.derivatives(t)
-        outside = ~field.inflated.is_free(D[:, 0], D[:, 1])
-        if not outside.any():
+        reference = PiecewiseReference.from_trajectory(traj)
+        exit_at = _first_exit(reference, field, traj.t0, traj.t_final, rate)
+        if exit_at is None:
             break
     else:  # a plan that would take the airframe into a row is not flown
-        k = int(np.argmax(outside))
+        t, x, y = exit_at
         raise InputError(
             mission.path,
             "trajectory",
             f"the planned trajectory leaves the free space inflated by vehicle.radius + "
-            f"safety_radius ({field.inflation_m:.3f} m) at ({D[k, 0]:.2f}, {D[k, 1]:.2f}) m, "
-            f"t = {t[k]:.2f} s: widen the corridors or lower the radii",
+            f"safety_radius ({field.inflation_m:.3f} m) at ({x:.2f}, {y:.2f}) m, "
+            f"t = {t:.2f} s: widen the corridors or lower the radii",
         )
-    dev, _ = corridor_deviation(D[:, :2], path.vertices)
+    t = knot_sample_times(traj)
+    D = traj.derivatives(t)
     return Plan(
         mission=mission,
         field=field,
@@ -139,12 +243,15 @@ def plan_mission(mission: Mission) -> Plan:
         trajectory=traj,
         weights=(S, Q, R),
         x0=x0,
+        reference=reference,
         samples_t=t,
         samples_X=D[:, :12],
         samples_U=D[:, 12:],
-        corridor_deviation_m=dev,
+        corridor_deviation_m=_max_deviation(reference, wps, traj.t0, traj.t_final, rate),
         planning_margin_m=margin,
         trajectory_time_s=t_solve,
+        sorties=sorties,
+        sortie_figures=figures,
     )
 
 
@@ -183,7 +290,44 @@ def plan_summary(plan: Plan) -> dict:
         },
         "pointing_target": plan.field.to_map(plan.pointing_target()).tolist(),
         "georeference": georeference_summary(plan.field),
+        "sorties": sortie_summary(plan),
     }
+
+
+def sortie_summary(plan: Plan) -> dict:
+    """plan.json's `sorties`: the endurance, the transits against their lower bound, and each
+    sortie's segments, times and lengths (positions in the map frame)."""
+    m = plan.mission
+    out = {
+        "from_home": m.sorties,
+        "endurance_s": m.endurance_s,
+        "endurance_reserve": m.endurance_reserve if m.endurance_s is not None else None,
+        "battery_swap_s": m.battery_swap_s if len(plan.sorties) > 1 else None,
+        "count": len(plan.sorties),
+    }
+    if plan.sortie_figures is not None:
+        f = plan.sortie_figures
+        out.update(
+            {
+                "home": plan.field.to_map(plan.sorties[0].polyline[0]).tolist(),
+                "transit_m": f["transit_m"],
+                "transit_lower_bound_m": f["transit_lower_bound_m"],
+                "min_sorties": f["min_sorties"],
+            }
+        )
+    out["each"] = [
+        {
+            "sortie": s.index,
+            "main_segments": [s.first + 1, s.last + 1],
+            "t_takeoff_s": s.t_takeoff_s,
+            "t_landing_s": s.t_landing_s,
+            "flight_time_s": s.flight_time_s,
+            "path_length_m": float(np.linalg.norm(np.diff(s.polyline, axis=0), axis=1).sum()),
+            "transit_m": s.transit_m,
+        }
+        for s in plan.sorties
+    ]
+    return out
 
 
 def georeference_summary(field):
@@ -208,22 +352,25 @@ def write_plan(plan: Plan, folder, log=None):
     w = plan.waypoints
     to_map = plan.field.to_map
     rows = np.column_stack(
-        [w.t, to_map(w.position), w.velocity, w.acceleration, w.corner.astype(int)]
+        [w.t, to_map(w.position), w.velocity, w.acceleration, w.corner.astype(int), w.sortie]
     )
     np.savetxt(
         folder / "waypoints.csv",
         rows,
         delimiter=",",
-        header="t,x,y,z,vx,vy,vz,ax,ay,az,corner",
+        header="t,x,y,z,vx,vy,vz,ax,ay,az,corner,sortie",
         comments="",
-        fmt=["%.6f"] * 10 + ["%d"],
+        fmt=["%.6f"] * 10 + ["%d", "%d"],
     )
     S, Q, R = plan.weights
     x0, Y, X = plan.x0.copy(), w.Y.copy(), plan.samples_X.copy()
     for a in (x0, Y, X):
         a[..., :3] = to_map(a[..., :3])
-    np.savez(
+    pieces = plan.reference.shifted(plan.field.frame_origin)
+    np.savez_compressed(
         folder / "trajectory.npz",
+        breaks=pieces.breaks,
+        coeffs=pieces.coeffs,
         t0=np.float64(plan.trajectory.t0),
         x0=x0,
         t_wp=w.t,

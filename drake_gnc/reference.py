@@ -44,6 +44,27 @@ class PiecewiseReference:
                 out[:, 3 * d : 3 * d + 3, m] = c[:, m + d, :] * f
         return cls(np.asarray(traj.knots, float).copy(), out)
 
+    def evaluate(self, t, rows=slice(None)):
+        """The values at the times t (K,): (K, rows), by Horner's rule on each time's piece,
+        held beyond the ends (vectorised: the planner's checks and the plots sample hours of
+        flight)."""
+        t = np.clip(np.asarray(t, float), self.breaks[0], self.breaks[-1])
+        k = np.clip(np.searchsorted(self.breaks, t, side="right") - 1, 0, len(self.coeffs) - 1)
+        tau = (t - self.breaks[k])[:, None]
+        c = self.coeffs[:, rows, :]
+        out = c[k, :, -1].copy()
+        for m in range(c.shape[2] - 2, -1, -1):
+            out *= tau
+            out += c[k, :, m]
+        return out
+
+    def shifted(self, offset):
+        """The same reference with its position rows moved by `offset` (3,): to the map frame
+        and back."""
+        c = self.coeffs.copy()
+        c[:, REFERENCE.position, 0] += np.asarray(offset, float)
+        return PiecewiseReference(self.breaks.copy(), c)
+
     def values(self, t):
         """The 15 values at t (signals.REFERENCE), held beyond the ends (as Drake's
         PiecewisePolynomial does)."""

@@ -14,11 +14,20 @@ import numpy as np  # noqa: E402
 
 from drake_gnc.metrics import TRANSIENT_S  # noqa: E402
 
+_MAP_PIXELS = 1200  # the map drawn at most this many pixels a side (a figure shows fewer)
+
 
 def _map_axes(ax, field):
     g = field.grid
     x0, x1, y0, y1 = g.extent
-    shade = np.where(g.free, 1.0, 0.0) - 0.25 * (g.free & ~field.inflated.free)
+    f = max(1, -(-max(g.shape) // _MAP_PIXELS))
+    # Every f-th cell: a row narrower than f cells would vanish from a block average's
+    # threshold, but not from the free share a block keeps here (grey between).
+    h, w = (np.array(g.shape) // f) * f
+    free = g.free[:h, :w].reshape(h // f, f, w // f, f).mean(axis=(1, 3))
+    roomy = field.inflated.free[:h, :w].reshape(h // f, f, w // f, f).mean(axis=(1, 3))
+    shade = free - 0.25 * (free - roomy)
+    x1, y1 = x0 + w * g.resolution, y0 + h * g.resolution
     ax.imshow(
         shade,
         origin="lower",
@@ -26,7 +35,7 @@ def _map_axes(ax, field):
         cmap="gray",
         vmin=0,
         vmax=1,
-        interpolation="nearest",
+        interpolation="nearest" if f == 1 else "antialiased",
     )
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
@@ -98,9 +107,8 @@ def plot_plan(plan, out_png):
     v = plan.path.vertices
     for (a, b), kind in zip(zip(v[:-1], v[1:], strict=True), plan.path.kinds, strict=True):
         ax.plot([a[0], b[0]], [a[1], b[1]], color="black" if kind == "main" else "red", lw=1.2)
-    ax.plot(
-        plan.samples_X[:, 0], plan.samples_X[:, 1], color="tab:blue", lw=0.8, label="trajectory"
-    )
+    _, xyz = plan.dense()
+    ax.plot(xyz[:, 0], xyz[:, 1], color="tab:blue", lw=0.8, label="trajectory")
     w = plan.waypoints
     ax.scatter(
         w.position[~w.corner, 0],

@@ -246,14 +246,30 @@ def sample_times(traj: MinSnapTrajectory, rate_hz=100.0):
     return np.unique(np.round(np.concatenate([t, traj.t_wp, [traj.t_final]]), 12))
 
 
-def corridor_deviation(positions_xy, path_vertices_xy):
-    """Largest horizontal distance of the trajectory samples from the coverage polyline, m."""
+def knot_sample_times(traj: MinSnapTrajectory):
+    """The knots and every interval's mid-point, in order (the plan file's samples)."""
+    k = np.asarray(traj.knots, float)
+    t = np.empty(2 * len(k) - 1)
+    t[0::2], t[1::2] = k, 0.5 * (k[:-1] + k[1:])
+    return t
+
+
+def corridor_deviation(positions_xy, vertices_xy, piece):
+    """Largest horizontal distance (m) of trajectory samples from the polyline they fly:
+    sample i is measured against its own piece `piece[i]` (vertices k -> k + 1) and the two
+    beside it (a smoothed corner cuts from one piece to the next), not against every piece:
+    a trajectory that strays into the next corridor has strayed, however near that
+    corridor's own line is. Returns (max, per-sample distances)."""
     p = np.asarray(positions_xy, float)[:, :2]
-    v = np.asarray(path_vertices_xy, float)
+    v = np.asarray(vertices_xy, float)[:, :2]
+    n_pieces = max(len(v) - 1, 1)
     best = np.full(len(p), np.inf)
-    for a, b in zip(v[:-1], v[1:], strict=True):
+    for side in (-1, 0, 1):
+        k = np.clip(np.asarray(piece) + side, 0, n_pieces - 1)
+        a, b = v[k], v[np.minimum(k + 1, len(v) - 1)]
         d = b - a
-        L2 = float(d @ d)
-        s = np.clip(((p - a) @ d) / L2, 0.0, 1.0) if L2 > 0 else np.zeros(len(p))
+        L2 = np.einsum("ij,ij->i", d, d)
+        s = np.einsum("ij,ij->i", p - a, d) / np.where(L2 > 0, L2, 1.0)
+        s = np.clip(np.where(L2 > 0, s, 0.0), 0.0, 1.0)
         best = np.minimum(best, np.linalg.norm(p - (a + s[:, None] * d), axis=1))
-    return float(best.max()), best
+    return float(best.max()) if len(best) else 0.0, best

@@ -375,9 +375,12 @@ class Field:
 
     def centroid(self):
         """Centroid (x, y) of the field's free cells: the paper's polygon centroid S_p."""
-        i, j = np.nonzero(self.grid.free)
+        free = self.grid.free
+        n = free.sum()
+        j = np.arange(free.shape[1]) @ free.sum(axis=0) / n  # mean column and row, exactly
+        i = np.arange(free.shape[0]) @ free.sum(axis=1) / n
         x, y = self.grid.cell_centres(i, j)
-        return float(x.mean()), float(y.mean())
+        return float(x), float(y)
 
     def row_distance_m(self):
         """Distance (m) from each cell of the grid to the nearest row or field-edge cell (0

@@ -124,6 +124,18 @@ class FlightChecks:
             max_pointing_error_deg=v.max_pointing_error_deg,
         )
 
+    def check_log(self, log):
+        """`check` on rows of a flight log (diagram.collect_log's keys)."""
+        command = np.column_stack([log["thrust"], log["torque"]])
+        self.check(
+            log["t"],
+            log["position"],
+            log["reference_position"],
+            command,
+            log["b2"],
+            log["pointing_command"],
+        )
+
     def check(self, t, position, reference, command, b2, pointing):
         """Raise FlightError at the first sample of this chunk that breaks a rule (the earliest
         of all rules; at one sample, the first rule listed). Arrays are (K, n) rows of the

@@ -9,6 +9,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from drake_gnc.reference import PiecewiseReference
+from drake_gnc.riccati import solve_min_snap
+
 ROOT = Path(__file__).resolve().parents[1]
 FLAT = ROOT / "maps" / "flat_rectangle"
 
@@ -35,14 +38,28 @@ def test_plan_writes_design_files(tmp_path):
     assert r.returncode == 0, r.stderr
     with open(out / "waypoints.csv") as f:
         rows = list(csv.reader(f))
-    assert rows[0] == "t,x,y,z,vx,vy,vz,ax,ay,az,corner".split(",")
+    assert rows[0] == "t,x,y,z,vx,vy,vz,ax,ay,az,corner,sortie".split(",")
     data = np.array(rows[1:], float)
     assert data[0, 10] == 1 and data[-1, 10] == 1
+    assert np.all(data[:, 11] == 1)  # no endurance: one sortie
     npz = np.load(out / "trajectory.npz")
-    assert sorted(npz.files) == sorted(["t0", "x0", "t_wp", "Y", "S", "Q", "R", "t", "X", "U"])
+    design = ["t0", "x0", "t_wp", "Y", "S", "Q", "R", "t", "X", "U"]
+    assert sorted(npz.files) == sorted([*design, "breaks", "coeffs"])
     assert npz["X"].shape[1] == 12 and npz["U"].shape[1] == 3
-    assert np.all(np.isin(npz["t_wp"], npz["t"]))
-    assert np.diff(npz["t"]).max() <= 0.01 + 1e-9
+    # Samples at the way-points and the intervals' mid-points only (hours of flight stay small).
+    knots = (
+        np.concatenate([[npz["t0"]], npz["t_wp"]]) if npz["t0"] < npz["t_wp"][0] else npz["t_wp"]
+    )
+    assert np.array_equal(npz["t"], np.sort(np.r_[knots, 0.5 * (knots[:-1] + knots[1:])]))
+    # The exact pieces reproduce the generator solved afresh from the file's own inputs
+    # (evaluated through its matrix exponentials, not the pieces) at random times, to 1e-9.
+    traj = solve_min_snap(npz["t_wp"], npz["Y"], npz["x0"], npz["S"], npz["Q"], npz["R"],
+                          t0=float(npz["t0"]))  # fmt: skip
+    pieces = PiecewiseReference(npz["breaks"], npz["coeffs"])
+    tt = np.random.default_rng(0).uniform(traj.t0, traj.t_final, 500)
+    assert np.abs(pieces.evaluate(tt) - traj.derivatives(tt)).max() < 1e-9
+    D = traj.derivatives(npz["t"])
+    assert np.abs(npz["X"] - D[:, :12]).max() < 1e-9 and np.abs(npz["U"] - D[:, 12:]).max() < 1e-9
     assert (out / "plan.png").stat().st_size > 1000
     assert (out / "plan.json").exists()
 

@@ -195,7 +195,8 @@ def test_closed_loop_three_cylinders(three_cylinders):
     starts = np.flatnonzero(np.diff(avoiding.astype(int)) == 1) + 1
     ends = np.flatnonzero(np.diff(avoiding.astype(int)) == -1) + 1
     lag = 5.0 * 0.39 * cfg.max_speed_m_s / cfg.max_accel_m_s2  # 5 / w of the chain filter
-    v_global = np.linalg.norm(plan.samples_X[:, 3:6], axis=1).max()
+    dense = np.linspace(plan.trajectory.t0, plan.trajectory.t_final, 50_000)
+    v_global = np.linalg.norm(plan.reference.evaluate(dense, slice(3, 6)), axis=1).max()
     t = log["t"]
     for a, b in zip(starts, ends, strict=True):
         assert speed[a:b].max() <= v_global

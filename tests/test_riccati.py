@@ -58,7 +58,7 @@ def test_shipped_scenarios_match_kkt_and_pass_waypoints(scenario):
     res = np.abs(plan.trajectory.residuals)
     assert res[:, :3].max() < 0.01 and res[:, 3:6].max() < 0.05
     # The trajectory stays where the airframe's centre may go (the plan refuses otherwise).
-    X = plan.samples_X
+    _, X = plan.dense(50_000)
     assert plan.field.inflated.is_free(X[:, 0], X[:, 1]).all()
 
 
