@@ -456,14 +456,69 @@ def bench_realistic():
         print(f"{loop:>16} {f'{ok}/{n}':>10} {worst:>20.3f}", flush=True)
 
 
+def _command(*args):
+    """Run `python -m drake_gnc ARGS` as a user would: (wall s, peak resident MB, exit code)."""
+    import os
+    import subprocess
+
+    t0 = time.perf_counter()
+    p = subprocess.Popen([sys.executable, "-m", "drake_gnc", *map(str, args)],
+                         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)  # fmt: skip
+    _, status, usage = os.wait4(p.pid, 0)
+    return time.perf_counter() - t0, usage.ru_maxrss / 1024.0, os.waitstatus_to_exitcode(status)
+
+
+def _folder_mb(folder, names=None):
+    files = [f for f in Path(folder).iterdir() if names is None or f.name in names]
+    return sum(f.stat().st_size for f in files) / 1e6
+
+
+def bench_scale():
+    """Whole commands at real size: `plan` of a 10 ha block (330 m x 303 m, 0.1 m cells) and
+    `fly` of the shipped hectare in sorties (maps/hectare_sorties)."""
+    import tempfile
+
+    sys.path.insert(0, str(ROOT / "maps"))
+    import make_maps
+
+    print("\nWhole commands at real size (wall, peak resident memory, what they write)")
+    print(f"{'command':>34} {'wall s':>8} {'peak MB':>8} {'output MB':>10} {'exit':>5}")
+    with tempfile.TemporaryDirectory() as tmp:
+        make_maps.RES = 0.1
+        rows = np.arange(2.5, 303.0 - 2.5, 2.5)
+        make_maps.write_scenario("ten_ha", [(0, 0), (330, 0), (330, 303), (0, 303)], 0.0, rows,
+                                 6.0, (0.01, 0.0, 0.0), root=tmp)  # fmt: skip
+        mission = Path(tmp) / "ten_ha" / "mission.yaml"
+        for label, extra in (
+            ("plan 10 ha", ""),
+            ("plan 10 ha, 20-min sorties", "endurance: 1500\n"),
+        ):
+            if extra:
+                mission.write_text(mission.read_text() + extra)
+            out = Path(tmp) / "out"
+            wall, peak, code = _command("plan", mission, "--out", out)
+            print(f"{label:>34} {wall:>8.1f} {peak:>8.0f} {_folder_mb(out):>10.1f} {code:>5}",
+                  flush=True)  # fmt: skip
+        out = Path(tmp) / "hectare"
+        wall, peak, code = _command(
+            "fly", ROOT / "maps" / "hectare_sorties" / "mission.yaml", "--out", out
+        )
+        print(f"{'fly hectare_sorties':>34} {wall:>8.1f} {peak:>8.0f} {_folder_mb(out):>10.1f} "
+              f"{code:>5}")  # fmt: skip
+        for name in ("log.npz", "replay.html", "report.html"):
+            print(f"{'  ' + name:>34} {'':>8} {'':>8} {_folder_mb(out, [name]):>10.1f}")
+
+
 if __name__ == "__main__":
     which = sys.argv[1:] or [
-        "riccati", "coverage", "flight", "replanner", "sweep", "realistic", "campaign"
+        "riccati", "coverage", "scale", "flight", "replanner", "sweep", "realistic", "campaign"
     ]  # fmt: skip
     if "riccati" in which:
         bench_riccati()
     if "coverage" in which:
         bench_coverage()
+    if "scale" in which:
+        bench_scale()
     if "flight" in which:
         bench_flight()
     if "replanner" in which:

@@ -94,8 +94,14 @@ class _Beam:
         # The samples the path flies: those of the kept segments (a free stretch shorter than
         # a segment, where a line crosses a corridor, covers nothing).
         self.flown = np.zeros_like(self.free)
-        for i, a, b in self.segments:
-            self.flown[i, np.searchsorted(self.u, a) : np.searchsorted(self.u, b, "right")] = True
+        if self.segments:
+            i, a, b = (np.array(c) for c in zip(*self.segments, strict=True))
+            lo, hi = np.searchsorted(self.u, a), np.searchsorted(self.u, b, "right")
+            # Each segment's run of samples as +1 at its start and -1 past its end, summed.
+            marks = np.zeros((self.free.shape[0], self.free.shape[1] + 1), np.int32)
+            np.add.at(marks, (i, lo), 1)
+            np.add.at(marks, (i, hi), -1)
+            self.flown = np.cumsum(marks, axis=1)[:, :-1] > 0
 
     def _cut(self, min_len):
         f = np.pad(self.free, ((0, 0), (1, 1)))

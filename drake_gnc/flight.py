@@ -48,7 +48,8 @@ class ProgressBar:
         self._last = -1e9
 
     def __call__(self, t, t_end, wall):
-        if not self.tty and t < t_end and t - self._last < 20.0:
+        # Not a terminal (a log file): a line every 20 s of flight, at most about 40 a flight.
+        if not self.tty and t < t_end and t - self._last < max(20.0, t_end / 40.0):
             return
         self._last = t
         rtf = t / wall if wall > 0 else float("inf")

@@ -75,7 +75,9 @@ def save_log(path, log, frame_origin=(0.0, 0.0, 0.0)):
     the map frame. Written a block of rows at a time, so a log of any length (a StreamedLog's
     maps) passes through bounded memory; `np.load` reads it as any npz."""
     origin = np.asarray(frame_origin, float)
-    with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_DEFLATED) as zf:
+    # Deflate's fastest level: the noisy doubles of a log shrink little more at higher levels,
+    # and an hour's log (a gigabyte raw) would take a minute to write.
+    with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_DEFLATED, compresslevel=1) as zf:
         for key, value in log.items():
             if key in _NOT_SAVED:
                 continue

@@ -165,34 +165,26 @@ def _sorties(mission, field, path, roomy, home):
     return sorties, wps, figures
 
 
-def _first_exit(plan_reference, field, t0, t1, rate_hz):
-    """The first dense sample (t, x, y) of the trajectory outside the inflated free space,
-    None when there is none; checked in blocks (hours of flight in bounded memory)."""
-    n = int(np.ceil((t1 - t0) * rate_hz)) + 1
-    for a in range(0, n, _CHECK_BLOCK):
-        t = np.minimum(t0 + np.arange(a, min(a + _CHECK_BLOCK, n)) / rate_hz, t1)
-        p = plan_reference.evaluate(t, slice(0, 2))
-        outside = ~field.inflated.is_free(p[:, 0], p[:, 1])
-        if outside.any():
-            k = int(np.argmax(outside))
-            return t[k], p[k, 0], p[k, 1]
-    return None
-
-
-def _max_deviation(reference, wps, t0, t1, rate_hz):
-    """Largest horizontal distance (m) of the dense trajectory from the way-points' polyline,
-    each sample against its own piece (riccati.corridor_deviation)."""
+def _dense_check(reference, field, wps, t0, t1, rate_hz):
+    """The trajectory sampled densely, in blocks (hours of flight in bounded memory): its
+    first sample (t, x, y) outside the inflated free space (None when there is none), and its
+    largest horizontal distance (m) from the way-points' polyline, each sample against its
+    own piece (riccati.corridor_deviation)."""
     vertices = wps.position[wps.corner, :2]
     corner_count = np.cumsum(wps.corner) - 1
     n = int(np.ceil((t1 - t0) * rate_hz)) + 1
     worst = 0.0
     for a in range(0, n, _CHECK_BLOCK):
         t = np.minimum(t0 + np.arange(a, min(a + _CHECK_BLOCK, n)) / rate_hz, t1)
+        p = reference.evaluate(t, slice(0, 2))
+        outside = ~field.inflated.is_free(p[:, 0], p[:, 1])
+        if outside.any():
+            k = int(np.argmax(outside))
+            return (t[k], p[k, 0], p[k, 1]), None
         k = np.clip(np.searchsorted(wps.t, t, side="right") - 1, 0, len(wps.t) - 2)
         piece = np.minimum(corner_count[k], len(vertices) - 2)
-        dev, _ = corridor_deviation(reference.evaluate(t, slice(0, 2)), vertices, piece)
-        worst = max(worst, dev)
-    return worst
+        worst = max(worst, corridor_deviation(p, vertices, piece)[0])
+    return None, worst
 
 
 def plan_mission(mission: Mission) -> Plan:
@@ -221,7 +213,7 @@ def plan_mission(mission: Mission) -> Plan:
         traj = solve_min_snap(wps.t, wps.Y, x0, S, Q, R)
         t_solve = time.perf_counter() - t_start
         reference = PiecewiseReference.from_trajectory(traj)
-        exit_at = _first_exit(reference, field, traj.t0, traj.t_final, rate)
+        exit_at, deviation = _dense_check(reference, field, wps, traj.t0, traj.t_final, rate)
         if exit_at is None:
             break
     else:  # a plan that would take the airframe into a row is not flown
@@ -247,7 +239,7 @@ def plan_mission(mission: Mission) -> Plan:
         samples_t=t,
         samples_X=D[:, :12],
         samples_U=D[:, 12:],
-        corridor_deviation_m=_max_deviation(reference, wps, traj.t0, traj.t_final, rate),
+        corridor_deviation_m=deviation,
         planning_margin_m=margin,
         trajectory_time_s=t_solve,
         sorties=sorties,

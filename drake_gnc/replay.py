@@ -23,6 +23,7 @@ from pydrake.geometry import (
     Sphere,
 )
 from pydrake.math import RigidTransform, RotationMatrix
+from pydrake.perception import PointCloud
 from pydrake.systems.framework import DiagramBuilder
 from scipy import ndimage
 
@@ -33,9 +34,14 @@ TERRAIN_RGBA = Rgba(0.55, 0.75, 0.35, 1.0)  # the browser test looks for this gr
 VINE_RGBA = Rgba(0.12, 0.38, 0.10, 1.0)
 
 
+MAX_TERRAIN_SIDE = 150  # terrain vertices a side at most: a block's replay stays small
+MAX_VINE_BOXES = 4000
+
+
 def terrain_mesh(field, spacing_m=0.5):
     """Vertices (3, N) and faces (3, M) of the ground over the map, from the DEM."""
     x0, x1, y0, y1 = field.grid.extent
+    spacing_m = max(spacing_m, max(x1 - x0, y1 - y0) / MAX_TERRAIN_SIDE)
     xs = np.linspace(x0, x1, max(int((x1 - x0) / spacing_m), 1) + 1)
     ys = np.linspace(y0, y1, max(int((y1 - y0) / spacing_m), 1) + 1)
     X, Y = np.meshgrid(xs, ys)
@@ -50,12 +56,21 @@ def terrain_mesh(field, spacing_m=0.5):
 
 def vine_mesh(field):
     """Boxes over the occupied cells that are not the outside of the field (the occupied
-    region touching the map's edge): one per run of cells along the grid's rows."""
+    region touching the map's edge): one per run of cells along the grid's rows. On a big
+    block the cells are first merged f x f (a block with any vine is vine) so that there are
+    at most about MAX_VINE_BOXES boxes."""
     grid = field.grid
     occ = ~grid.free
     labels, _ = ndimage.label(occ)
     edge = np.unique(np.concatenate([labels[0], labels[-1], labels[:, 0], labels[:, -1]]))
     vines = occ & ~np.isin(labels, edge[edge > 0])
+    runs = int((np.diff(vines.astype(np.int8), axis=1) == 1).sum()) + int(vines[:, 0].sum())
+    n = max(1, int(np.ceil(runs / MAX_VINE_BOXES)))
+    if n > 1:
+        h, w = -(-np.array(vines.shape) // n) * n
+        padded = np.zeros((h, w), bool)
+        padded[: vines.shape[0], : vines.shape[1]] = vines
+        vines = padded.reshape(h // n, n, w // n, n).any(axis=(1, 3))
     verts, faces = [], []
     f = np.pad(vines, ((0, 0), (1, 1))).astype(np.int8)
     d = np.diff(f, axis=1)
@@ -71,7 +86,7 @@ def vine_mesh(field):
             [1, 2, 6], [1, 6, 5], [2, 3, 7], [2, 7, 6], [3, 0, 4], [3, 4, 7],
         ]
     )  # fmt: skip
-    r = grid.resolution
+    r = grid.resolution * n
     for k, (i, a, b) in enumerate(zip(rows, starts, ends, strict=True)):
         xa, ya = grid.origin[0] + a * r, grid.origin[1] + i * r
         size = np.array([(b - a) * r, r, VINE_HEIGHT_M])
@@ -81,6 +96,9 @@ def vine_mesh(field):
     if not verts:
         return np.zeros((3, 0)), np.zeros((3, 0), np.int32)
     return np.vstack(verts).T, np.vstack(faces).T.astype(np.int32)
+
+
+MAX_FRAMES_PER_SORTIE = 15_000  # 20 min at 12 frames/s
 
 
 def write_replay(path, plan, log, fps=12.0):
@@ -116,12 +134,13 @@ def _static_scene(meshcat, plan, log):
         meshcat.SetTransform(
             f"/field/obstacles/{k}", RigidTransform([c.x, c.y, 0.5 * (c.base + c.top)])
         )
-    for k, p in enumerate(plan.waypoints.position):
-        meshcat.SetObject(f"/plan/waypoints/{k}", Sphere(0.06), Rgba(0.95, 0.85, 0.1, 1))
-        meshcat.SetTransform(f"/plan/waypoints/{k}", RigidTransform(p))
-    planned = plan.samples_X[:: max(len(plan.samples_X) // 2000, 1), :3].T
+    # The way-points as one point cloud: an object each would cost the replay ~0.5 kB apiece.
+    cloud = PointCloud(len(plan.waypoints))
+    cloud.mutable_xyzs()[:] = plan.waypoints.position.T
+    meshcat.SetObject("/plan/waypoints", cloud, 0.12, Rgba(0.95, 0.85, 0.1, 1))
+    planned = plan.dense(4000)[1].T
     meshcat.SetLine("/plan/trajectory", np.ascontiguousarray(planned), 2.0, Rgba(0.1, 0.3, 0.9, 1))
-    flown = log["position"][:: max(len(log["t"]) // 2000, 1)].T
+    flown = np.asarray(log["position"][:: max(len(log["t"]) // 4000, 1)]).T
     meshcat.SetLine("/flight/flown", np.ascontiguousarray(flown), 2.0, Rgba(0.9, 0.1, 0.1, 1))
     sp = plan.pointing_target()
     meshcat.SetObject("/plan/pointing_target", Sphere(0.15), Rgba(0.9, 0.1, 0.6, 1))
@@ -145,23 +164,30 @@ def _record(meshcat, plan, log, fps):
     pctx = plant.GetMyMutableContextFromRoot(ctx)
     vctx = vis.GetMyContextFromRoot(ctx)
     meshcat.SetObject("/flight/pointing_command", Cylinder(0.01, 1.5), Rgba(0.9, 0.1, 0.6, 1))
-    t = log["t"]
-    frames = np.arange(t[0], t[-1] + 1e-9, 1.0 / fps)
+    t = np.asarray(log["t"])
+    # Frames within the sorties only (not over the battery swaps), at most MAX_FRAMES_PER_SORTIE
+    # a sortie: a replay of hours stays a few MB a sortie.
+    sortie = np.asarray(log["sortie"]) if "sortie" in log else np.ones(len(t), int)
+    cuts = np.r_[0, np.flatnonzero(np.diff(sortie)) + 1, len(t)]
+    flown = sum(t[b - 1] - t[a] for a, b in zip(cuts[:-1], cuts[1:], strict=True))
+    fps = min(fps, MAX_FRAMES_PER_SORTIE * (len(cuts) - 1) / max(flown, 1e-9))
+    frames = np.concatenate(
+        [
+            np.arange(t[a], t[b - 1] + 1e-9, 1.0 / fps)
+            for a, b in zip(cuts[:-1], cuts[1:], strict=True)
+        ]
+    )
     idx = np.minimum(np.searchsorted(t, frames), len(t) - 1)
+    quat, pos = np.asarray(log["quaternion_wxyz"][idx]), np.asarray(log["position"][idx])
+    pointing = np.asarray(log["pointing_command"][idx])
     vis.StartRecording(set_transforms_while_recording=False)
-    for k, tk in zip(idx, frames, strict=True):
+    for tk, q, p, d in zip(frames, quat, pos, pointing, strict=True):
         ctx.SetTime(float(tk))
-        q = np.concatenate([log["quaternion_wxyz"][k], log["position"][k]])
-        plant.SetPositions(pctx, q)
+        plant.SetPositions(pctx, np.concatenate([q, p]))
         vis.ForcedPublish(vctx)
         # The commanded pointing direction b2d as a ray from the vehicle (Figs. 16-17).
-        d = log["pointing_command"][k]
         R = RotationMatrix.MakeFromOneVector(d, 2)
-        meshcat.SetTransform(
-            "/flight/pointing_command",
-            RigidTransform(R, log["position"][k] + 0.75 * d),
-            float(tk),
-        )
+        meshcat.SetTransform("/flight/pointing_command", RigidTransform(R, p + 0.75 * d), float(tk))
     vis.StopRecording()
     vis.PublishRecording()
     return meshcat.StaticHtml()

@@ -21,8 +21,7 @@ def _map_axes(ax, field):
     g = field.grid
     x0, x1, y0, y1 = g.extent
     f = max(1, -(-max(g.shape) // _MAP_PIXELS))
-    # Every f-th cell: a row narrower than f cells would vanish from a block average's
-    # threshold, but not from the free share a block keeps here (grey between).
+    # Block means of f x f cells: a row narrower than a block stays visible, in grey.
     h, w = (np.array(g.shape) // f) * f
     free = g.free[:h, :w].reshape(h // f, f, w // f, f).mean(axis=(1, 3))
     roomy = field.inflated.free[:h, :w].reshape(h // f, f, w // f, f).mean(axis=(1, 3))
@@ -145,10 +144,37 @@ def plot_plan(plan, out_png):
 def _decimate(log, n=3000):
     step = max(len(log["t"]) // n, 1)
     return {
-        k: v[::step]
+        k: np.asarray(v[::step])
         for k, v in log.items()
         if isinstance(v, np.ndarray) and len(v) == len(log["t"])
     }
+
+
+def _envelope(t, values, n=4000):
+    """(t, max of |values| per bin) in at most n bins: peaks survive the decimation (a plain
+    stride would miss a 2 ms spike in an hour's flight)."""
+    k = len(t)
+    step = max(k // n, 1)
+    m = k // step * step
+    block = 65536 * step
+    out = [np.asarray(values[a : min(a + block, m)]) for a in range(0, m, block)]
+    peak = np.concatenate([np.abs(v).reshape(-1, step).max(axis=1) for v in out])
+    return np.asarray(t[:m:step]), peak
+
+
+def _position_error(log):
+    """|x - x_ref| (K,) of a log, a block at a time (a StreamedLog's maps load lazily)."""
+    k = len(log["t"])
+    return np.concatenate(
+        [
+            np.linalg.norm(
+                np.asarray(log["position"][a : a + 65536])
+                - np.asarray(log["reference_position"][a : a + 65536]),
+                axis=1,
+            )
+            for a in range(0, k, 65536)
+        ]
+    )
 
 
 def figure_png(fig):
@@ -193,8 +219,9 @@ def flight_figures(plan, log):
         _georeferenced_axes(ax, plan.field)
     figs.append(("Coverage path over the map (Fig. 9)", figure_png(fig)))
 
+    _, planned = plan.dense()
     fig, ax = plt.subplots(figsize=(8, 5), dpi=90)
-    ax.plot(plan.samples_X[:, 0], plan.samples_X[:, 1], color="tab:blue", label="trajectory")
+    ax.plot(planned[:, 0], planned[:, 1], color="tab:blue", label="trajectory")
     ax.scatter(w[:, 0], w[:, 1], s=12, c="tab:green", zorder=3, label="way-points")
     ax.set_aspect("equal")
     _finish(ax, "Fig. 10: Riccati minimum-snap trajectory through the way-points")
@@ -202,7 +229,7 @@ def flight_figures(plan, log):
 
     fig = plt.figure(figsize=(8, 6), dpi=90)
     ax = fig.add_subplot(projection="3d")
-    ax.plot(*plan.samples_X[:, :3].T, color="tab:blue", lw=1, label="trajectory")
+    ax.plot(*planned.T, color="tab:blue", lw=1, label="trajectory")
     ax.plot(*d["position"].T, color="tab:red", lw=0.6, label="flown")
     ax.scatter(*w.T, s=8, c="tab:green")
     _finish(ax, "Fig. 11: trajectory in 3D", ("x (m)", "y (m)", "z (m)"))
@@ -257,9 +284,7 @@ def flight_figures(plan, log):
         ax.scatter(
             d["position"][a, 0], d["position"][a, 1], s=1, c="tab:purple", label="re-planned"
         )
-        ax.plot(
-            plan.samples_X[:, 0], plan.samples_X[:, 1], color="tab:blue", lw=0.6, label="global"
-        )
+        ax.plot(planned[:, 0], planned[:, 1], color="tab:blue", lw=0.6, label="global")
         _obstacles(ax, plan)
         _finish(ax, "Fig. 19: re-planning around the obstacles (APF)")
         figs.append(("Re-planning (Fig. 19)", figure_png(fig)))
@@ -281,15 +306,60 @@ def flight_figures(plan, log):
     if "estimated_position" in d:
         figs.extend(_navigation_figures(d))
 
-    err = np.linalg.norm(log["position"] - log["reference_position"], axis=1)
+    te, err = _envelope(log["t"], _position_error(log))
     fig, ax = plt.subplots(figsize=(8, 3.5), dpi=90)
-    ax.semilogy(log["t"], np.maximum(err, 1e-7) * 1e3, lw=0.4)
-    ax.axvline(TRANSIENT_S, color="grey", ls=":")  # where the accuracy figures start
+    ax.semilogy(te, np.maximum(err, 1e-7) * 1e3, lw=0.4)
+    for s in plan.sorties:  # where each sortie's accuracy figures start
+        ax.axvline(s.t_takeoff_s + TRANSIENT_S, color="grey", ls=":")
     ax.set_xlabel("t (s)")
     ax.set_ylabel("|x - x_ref| (mm)")
-    ax.set_title("Figs. 20-21: position error profile")
+    ax.set_title("Figs. 20-21: position error profile" + (" (peaks)" if len(te) < len(err) else ""))
     figs.append(("Position error (Figs. 20-21)", figure_png(fig)))
     return figs
+
+
+def sortie_sections(plan, log, metrics):
+    """A section per sortie flown (docs/sorties.md): its figures of metrics.json and its path
+    over the map, coloured by its tracking error."""
+    if len(plan.sorties) == 1 and not plan.mission.sorties:
+        return ""
+    parts = []
+    sortie = np.asarray(log["sortie"])
+    for fig_m in metrics.get("sorties", []):
+        s = plan.sorties[fig_m["sortie"] - 1]
+        idx = np.flatnonzero(sortie == s.index)
+        idx = idx[:: max(len(idx) // 4000, 1)]
+        p = np.asarray(log["position"][idx])
+        err = np.linalg.norm(p - np.asarray(log["reference_position"][idx]), axis=1)
+        fig, ax = plt.subplots(figsize=(8, 5), dpi=80)
+        _map_axes(ax, plan.field)
+        ax.plot(s.polyline[:, 0], s.polyline[:, 1], color="black", lw=0.6, label="planned")
+        sc = ax.scatter(p[:, 0], p[:, 1], c=1e3 * err, s=2, cmap="viridis", label="flown")
+        fig.colorbar(sc, ax=ax, label="|x - x_ref| (mm)")
+        ax.scatter(*s.polyline[0], marker="^", s=80, c="magenta", zorder=5, label="home")
+        _finish(ax, f"Sortie {s.index}: main segments {s.first + 1}-{s.last + 1}")
+        rows = "".join(
+            f"<tr><td>{html.escape(k.replace('_', ' '))}</td><td>{_fmt(fig_m[k], f)}</td></tr>"
+            for k, f in (
+                ("t_takeoff_s", "{:.1f}"),
+                ("flight_time_s", "{:.1f}"),
+                ("planned_flight_time_s", "{:.1f}"),
+                ("landing_error_m", "mm"),
+                ("max_position_error_m", "mm"),
+                ("min_airframe_clearance_m", "{:.3f}"),
+            )
+        )
+        parts.append(
+            f"<h3>Sortie {s.index}</h3>\n<table>{rows}</table>\n"
+            + figures_html([(f"Sortie {s.index} over the map", figure_png(fig))])
+        )
+    endurance = plan.mission.endurance_s
+    head = (
+        f"<p>{len(plan.sorties)} sorties from home"
+        + (f", endurance {endurance:g} s" if endurance is not None else "")
+        + ", each from rest on the pad (docs/sorties.md).</p>"
+    )
+    return "<h2>Sorties</h2>\n" + head + "\n".join(parts)
 
 
 def _rotor_figure(plan, d):
@@ -431,6 +501,7 @@ def write_report(path, plan, log, metrics, diagram_svg=None):
         if k in metrics and not (k == "failure" and metrics[k] is None)
     )
     figs = figures_html(flight_figures(plan, log))
+    sorties = sortie_sections(plan, log, metrics)
     if diagram_svg:
         diagram = f'<div class="diagram">{diagram_svg}</div>'
     else:
@@ -454,6 +525,7 @@ Mission file: <code>{html.escape(str(plan.mission.path))}</code>.
 </table>
 <h2>Figures</h2>
 {figs}
+{sorties}
 <h2>The Drake diagram</h2>
 {diagram}"""
     path.write_text(html_page(f"drake_gnc flight: {plan.mission.path.parent.name}", body))
