@@ -59,12 +59,29 @@ class AutopilotMission:
     fence_lat_lon: np.ndarray  # (M, 2) the field's boundary, deg
 
 
-def autopilot_mission(plan) -> AutopilotMission:
-    """The plan's way-points as MAVLink mission items (altitudes relative to home)."""
+def airborne(plan, sortie):
+    """Indices of the way-points an autopilot flies in `sortie` (sorties.Sortie): from the top
+    of the climb to the top of the descent (the pad and the vertical legs are its own
+    take-off and landing)."""
+    w = plan.waypoints
+    i, j = np.searchsorted(w.t, [sortie.t_takeoff_s, sortie.t_landing_s])
+    home = sortie.polyline[0]
+    top = float(plan.field.terrain.height(*home)) + plan.mission.altitude_agl_m
+    k = np.arange(i, j + 1)
+    at_home = np.linalg.norm(w.position[k, :2] - home, axis=1) < 1e-9
+    below = w.position[k, 2] < top - 1e-6
+    return k[~(at_home & below)]
+
+
+def autopilot_mission(plan, sortie=None) -> AutopilotMission:
+    """The plan's way-points as MAVLink mission items (altitudes relative to home): all of
+    them, or the airborne ones of one sortie (a mission a battery)."""
     field, w = plan.field, plan.waypoints
     geo = field.georef
-    p_local = w.position
-    home_local = np.array([p_local[0, 0], p_local[0, 1], 0.0])
+    keep = np.arange(len(w)) if sortie is None else airborne(plan, sortie)
+    p_local, t_wp = w.position[keep], w.t[keep]
+    home_xy = p_local[0, :2] if sortie is None else sortie.polyline[0]
+    home_local = np.array([home_xy[0], home_xy[1], 0.0])
     home_local[2] = float(field.terrain.height(home_local[0], home_local[1]))
     to_wgs = geo.to_lon_lat_alt
     lon_lat_h = to_wgs(field.to_map(p_local))
@@ -91,9 +108,9 @@ def autopilot_mission(plan) -> AutopilotMission:
         Item(DO_CHANGE_SPEED, FRAME_MISSION, (SPEED_TYPE_GROUND, speed, -1.0, 0.0)),
     ]
     current = speed
-    for k in range(len(w)):
+    for k in range(len(p_local)):
         if k > 0:
-            leg = np.linalg.norm(p_local[k] - p_local[k - 1]) / (w.t[k] - w.t[k - 1])
+            leg = np.linalg.norm(p_local[k] - p_local[k - 1]) / (t_wp[k] - t_wp[k - 1])
             if abs(leg - current) > SPEED_STEP_M_S:
                 current = float(leg)
                 items.append(
@@ -240,8 +257,16 @@ def path_geojson(plan, log=None, max_points=20000) -> dict:
 
 
 def write_exports(plan, folder, log=None):
-    """mission.plan, mission.waypoints and path.geojson into `folder`."""
-    m = autopilot_mission(plan)
-    (folder / "mission.plan").write_text(json.dumps(qgc_plan(m), indent=2) + "\n")
-    write_waypoints_file(m, folder / "mission.waypoints")
+    """mission.plan, mission.waypoints and path.geojson into `folder`. A mission flown in
+    sorties gets one autopilot mission a battery: `mission_sortie_<k>.plan` and
+    `.waypoints` for each, `mission.plan` and `mission.waypoints` being the first's."""
+    sorties = plan.sorties if plan.mission.sorties else [None]
+    for s in sorties:
+        m = autopilot_mission(plan, s)
+        names = ["mission"] if s is None or s.index == 1 else []
+        if len(sorties) > 1:
+            names.append(f"mission_sortie_{s.index}")
+        for name in names:
+            (folder / f"{name}.plan").write_text(json.dumps(qgc_plan(m), indent=2) + "\n")
+            write_waypoints_file(m, folder / f"{name}.waypoints")
     (folder / "path.geojson").write_text(json.dumps(path_geojson(plan, log)) + "\n")

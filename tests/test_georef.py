@@ -442,3 +442,34 @@ def test_plan_mission_obstacle_in_crs_coordinates(utm_plan):
     (ob,) = plan.obstacles()
     origin = plan.field.frame_origin
     assert abs(ob.x + origin[0] - (E0 + 12.0)) < 1e-9 and abs(ob.y + origin[1] - (N0 + 3.0)) < 1e-9
+
+
+def test_sorties_export_one_autopilot_mission_a_battery(tmp_path):
+    """With `endurance`, each sortie is its own mission (mission_sortie_<k>.plan, mission.plan
+    the first's): take-off at home to the flight height, that sortie's airborne way-points of
+    waypoints.csv (pyproj back to UTM, within 1 cm), return and land at home."""
+    mission = _shifted_copy(tmp_path / "sc", (E0, N0), UTM32, extra="endurance: 150\n")
+    out = tmp_path / "out"
+    r = run("plan", mission, "--out", out)
+    assert r.returncode == 0, r.stderr
+    csv = _waypoints(out)
+    n = int(csv[:, 11].max())
+    assert n >= 2
+    assert (out / "mission.plan").read_text() == (out / "mission_sortie_1.plan").read_text()
+    to_utm = Transformer.from_crs("EPSG:4326", UTM32, always_xy=True)
+    home = csv[0, 1:3]
+    for k in range(1, n + 1):
+        items = json.loads((out / f"mission_sortie_{k}.plan").read_text())["mission"]["items"]
+        assert items[0]["command"] == 22 and abs(items[0]["params"][6] - 2.0) < 1e-6
+        assert [i["command"] for i in items[-2:]] == [20, 21]
+        wps = np.array([i["params"][4:] for i in items if i["command"] == 16])
+        x, y = to_utm.transform(wps[:, 1], wps[:, 0])
+        mine = csv[csv[:, 11] == k]
+        # The pad's rows (a 1.5 m climb takes one interval: no way-point inside it).
+        on_pad = (np.hypot(*(mine[:, 1:3] - home).T) < 1e-6) & (mine[:, 3] < mine[0, 3] + 1.0)
+        airborne = mine[~on_pad]
+        assert len(wps) == len(airborne)
+        assert np.hypot(x - airborne[:, 1], y - airborne[:, 2]).max() < 0.01
+        lat, lon = items[-1]["params"][4:6]
+        hx, hy = to_utm.transform(lon, lat)
+        assert np.hypot(hx - home[0], hy - home[1]) < 0.01
