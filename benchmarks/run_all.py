@@ -491,7 +491,7 @@ def bench_scale():
         mission = Path(tmp) / "ten_ha" / "mission.yaml"
         for label, extra in (
             ("plan 10 ha", ""),
-            ("plan 10 ha, 20-min sorties", "endurance: 1500\n"),
+            ("plan 10 ha, 30-min sorties", "endurance: 1800\n"),
         ):
             if extra:
                 mission.write_text(mission.read_text() + extra)

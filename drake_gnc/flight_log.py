@@ -1,14 +1,17 @@
 """Where a flight's log goes as it flies: held in memory (a test's short flight) or streamed
 to disk (`fly`: hours of flight in bounded memory), and written as `log.npz`.
 
-A log is a dict of arrays with one row per controller sample (diagram.collect_log's keys).
-`Flight.run` hands it over a chunk (about a second) at a time; both sinks give back the same
-dict, the streamed one as read-only memory maps of its files.
+A log is a mapping of arrays with one row per controller sample (diagram.collect_log's
+keys). `Flight.run` hands it over a chunk (about a second) at a time; both sinks give back the
+same mapping, the streamed one reading a key's file each time the key is asked for (not
+memory maps: the pages of a map stay resident as it is read, and an hour's log would fill
+the memory after all).
 """
 
 from __future__ import annotations
 
 import zipfile
+from collections.abc import Mapping
 from pathlib import Path
 
 import numpy as np
@@ -37,8 +40,8 @@ class MemoryLog:
 
 
 class StreamedLog:
-    """Each key's rows appended to a raw file in `folder` as they come; `result` maps them
-    back (np.memmap), so reading a figure off an hour's log loads one key at a time."""
+    """Each key's rows appended to a raw file in `folder` as they come; `result` reads them
+    back a key at a time (StoredLog), so reading a figure off an hour's log loads one key."""
 
     def __init__(self, folder):
         self.folder = Path(folder)
@@ -61,27 +64,41 @@ class StreamedLog:
                 f.write(np.ascontiguousarray(v, dtype=dtype).tobytes())
         self.rows += n
 
-    def result(self) -> dict:
+    def result(self):
         if not self.rows:
             return {}
-        return {
-            k: np.memmap(self._file(k), dtype=dtype, mode="r", shape=(self.rows, *row))
-            for k, (dtype, row) in self._layout.items()
-        }
+        return StoredLog({k: (self._file(k), *v) for k, v in self._layout.items()}, self.rows)
+
+
+class StoredLog(Mapping):
+    """A StreamedLog's keys, each read from its file when asked for (a fresh array)."""
+
+    def __init__(self, files, rows):
+        self._files, self.rows = files, rows  # key -> (path, dtype, shape of a row)
+
+    def __getitem__(self, key):
+        path, dtype, row = self._files[key]
+        return np.fromfile(path, dtype=dtype).reshape(self.rows, *row)
+
+    def __iter__(self):
+        return iter(self._files)
+
+    def __len__(self):
+        return len(self._files)
 
 
 def save_log(path, log, frame_origin=(0.0, 0.0, 0.0)):
     """log.npz (compressed): the time series at the controller's sample times, positions in
-    the map frame. Written a block of rows at a time, so a log of any length (a StreamedLog's
-    maps) passes through bounded memory; `np.load` reads it as any npz."""
+    the map frame. Written a key at a time, a block of rows at a time, so a log of any length
+    (a StoredLog) passes through bounded memory; `np.load` reads it as any npz."""
     origin = np.asarray(frame_origin, float)
     # Deflate's fastest level: the noisy doubles of a log shrink little more at higher levels,
     # and an hour's log (a gigabyte raw) would take a minute to write.
     with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_DEFLATED, compresslevel=1) as zf:
-        for key, value in log.items():
+        for key in log:
             if key in _NOT_SAVED:
                 continue
-            value = np.asarray(value) if not isinstance(value, np.memmap) else value
+            value = np.asarray(log[key])
             header = {"descr": npy.dtype_to_descr(value.dtype), "fortran_order": False,
                       "shape": value.shape}  # fmt: skip
             with zf.open(f"{key}.npy", "w", force_zip64=True) as f:

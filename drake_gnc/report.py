@@ -142,12 +142,16 @@ def plot_plan(plan, out_png):
 
 
 def _decimate(log, n=3000):
-    step = max(len(log["t"]) // n, 1)
-    return {
-        k: np.asarray(v[::step])
-        for k, v in log.items()
-        if isinstance(v, np.ndarray) and len(v) == len(log["t"])
-    }
+    """Every step-th row of each time series, copied (a stride's view would keep the whole
+    array of an hour's log alive)."""
+    k = len(log["t"])
+    step = max(k // n, 1)
+    out = {}
+    for key in log:
+        v = log[key]
+        if isinstance(v, np.ndarray) and len(v) == k:
+            out[key] = v[::step].copy()
+    return out
 
 
 def _envelope(t, values, n=4000):
@@ -334,7 +338,10 @@ def sortie_sections(plan, log, metrics):
         fig, ax = plt.subplots(figsize=(8, 5), dpi=80)
         _map_axes(ax, plan.field)
         ax.plot(s.polyline[:, 0], s.polyline[:, 1], color="black", lw=0.6, label="planned")
-        sc = ax.scatter(p[:, 0], p[:, 1], c=1e3 * err, s=2, cmap="viridis", label="flown")
+        # Coloured up to the sortie's worst error after its take-off transient (saturated in it).
+        top = fig_m["max_position_error_m"] or float(err.max())
+        sc = ax.scatter(p[:, 0], p[:, 1], c=1e3 * err, s=2, cmap="viridis", vmin=0.0,
+                        vmax=1e3 * top, label="flown")  # fmt: skip
         fig.colorbar(sc, ax=ax, label="|x - x_ref| (mm)")
         ax.scatter(*s.polyline[0], marker="^", s=80, c="magenta", zorder=5, label="home")
         _finish(ax, f"Sortie {s.index}: main segments {s.first + 1}-{s.last + 1}")
