@@ -271,15 +271,17 @@ def _split(n, usable_s, climb_s, transit_s, coverage_s, file):
             total = 2 * climb_s + transit_s("in", j0) + cover + transit_s("out", j1)
             if total <= usable_s and best[j0] + total - cover < best[j1 + 1]:
                 best[j1 + 1], choice[j1 + 1] = best[j0] + total - cover, j0
-        if not np.isfinite(best[j1 + 1]):
-            need = 2 * climb_s + transit_s("in", j1) + coverage_s(j1, j1) + transit_s("out", j1)
-            raise InputError(
-                file,
-                "endurance",
-                f"main segment {j1 + 1} alone needs {need:.0f} s with its take-off, transits and "
-                f"landing, more than the {usable_s:.0f} s a sortie may fly (endurance less its "
-                "reserve)",
-            )
+    if not np.isfinite(best[n]):
+        # The coverage up to segment p splits into sorties; no sortie from there takes p on.
+        p = int(np.flatnonzero(np.isfinite(best)).max())
+        need = 2 * climb_s + transit_s("in", p) + coverage_s(p, p) + transit_s("out", p)
+        raise InputError(
+            file,
+            "endurance",
+            f"no split into sorties of at most {usable_s:.0f} s (endurance less its reserve) "
+            f"covers main segment {p + 1} and those after it; alone, with its take-off, "
+            f"transits and landing, it needs {need:.0f} s",
+        )
     cuts, j = [], n
     while j > 0:
         cuts.append((int(choice[j]), j - 1))

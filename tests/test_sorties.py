@@ -33,7 +33,7 @@ def _mission(path=FLAT, **keys):
     return dataclasses.replace(load_mission(path), **keys)
 
 
-@settings(max_examples=60, deadline=None)
+@settings(max_examples=300, deadline=None)
 @given(
     st.lists(st.integers(1, 12), min_size=1, max_size=7),
     st.lists(st.integers(0, 6), min_size=14, max_size=14),
