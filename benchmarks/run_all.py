@@ -457,15 +457,25 @@ def bench_realistic():
 
 
 def _command(*args):
-    """Run `python -m drake_gnc ARGS` as a user would: (wall s, peak resident MB, exit code)."""
-    import os
+    """Run `python -m drake_gnc ARGS` as a user would: (wall s, peak resident MB, exit code).
+    The peak is the child's own VmHWM, read while it runs (its rusage would count this
+    process's memory, which the child's high-water mark inherits across fork and exec)."""
     import subprocess
 
     t0 = time.perf_counter()
     p = subprocess.Popen([sys.executable, "-m", "drake_gnc", *map(str, args)],
                          stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)  # fmt: skip
-    _, status, usage = os.wait4(p.pid, 0)
-    return time.perf_counter() - t0, usage.ru_maxrss / 1024.0, os.waitstatus_to_exitcode(status)
+    peak_kb = 0
+    status = Path(f"/proc/{p.pid}/status")
+    while p.poll() is None:
+        time.sleep(0.05)  # first: before its exec the child is still a copy of this process
+        try:
+            for line in status.read_text().splitlines():
+                if line.startswith("VmHWM:"):
+                    peak_kb = max(peak_kb, int(line.split()[1]))
+        except OSError:
+            pass
+    return time.perf_counter() - t0, peak_kb / 1024.0, p.returncode
 
 
 def _folder_mb(folder, names=None):
