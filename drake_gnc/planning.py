@@ -120,17 +120,23 @@ def home_position(mission: Mission, field):
             f"{list(mission.home)} is nearer than vehicle.radius + safety_radius "
             f"({field.inflation_m:.3f} m) to a row or the field's edge",
         )
+    for i, ob in enumerate(local_obstacles(mission, field)):
+        if np.hypot(ob.x - home[0], ob.y - home[1]) < ob.radius + field.inflation_m:
+            raise InputError(
+                mission.path,
+                "home",
+                f"{list(mission.home)} is within vehicle.radius + safety_radius of obstacles[{i}]",
+            )
     return home
 
 
 def touchdown_height(field, xy, radius_m):
     """The centre's height (m) at rest on the pad at xy: the hull's sphere TOUCHDOWN_GAP_M
     over the ground's tangent plane."""
-    h, e = field.terrain.height, 0.05
     x, y = float(xy[0]), float(xy[1])
-    gx = (h(x + e, y) - h(x - e, y)) / (2 * e)
-    gy = (h(x, y + e) - h(x, y - e)) / (2 * e)
-    return float(h(x, y)) + (radius_m + TOUCHDOWN_GAP_M) * float(np.sqrt(1 + gx * gx + gy * gy))
+    return float(
+        field.terrain.height(x, y) + (radius_m + TOUCHDOWN_GAP_M) * field.terrain.tilt(x, y)
+    )
 
 
 def _sorties(mission, field, path, roomy, home):

@@ -209,6 +209,13 @@ class Terrain:
             (1 - tx) * H[i1, j] + tx * H[i1, j1]
         )
 
+    def tilt(self, x, y, step_m=0.05):
+        """sqrt(1 + |grad z|^2) at (x, y), the gradient by central differences `step_m` apart:
+        a height over the ground divided by it is the distance to the ground's tangent plane."""
+        gx = (self.height(x + step_m, y) - self.height(x - step_m, y)) / (2 * step_m)
+        gy = (self.height(x, y + step_m) - self.height(x, y - step_m)) / (2 * step_m)
+        return np.sqrt(1.0 + gx * gx + gy * gy)
+
 
 def load_dem(path, grid: OccupancyGrid, georef=None, frame_origin=(0.0, 0.0, 0.0)) -> Terrain:
     """Read a single-band GeoTIFF DEM of ground heights (m) covering the whole map, with no

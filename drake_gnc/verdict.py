@@ -74,11 +74,8 @@ class Surroundings:
     def to_ground(self, p):
         """Distance (m) from each point (K, 3) to the ground's local tangent plane."""
         p = np.atleast_2d(p)
-        h, e = self.terrain.height, 0.05
         x, y = p[:, 0], p[:, 1]
-        gx = (h(x + e, y) - h(x - e, y)) / (2 * e)
-        gy = (h(x, y + e) - h(x, y - e)) / (2 * e)
-        return (p[:, 2] - h(x, y)) / np.sqrt(1.0 + gx * gx + gy * gy)
+        return (p[:, 2] - self.terrain.height(x, y)) / self.terrain.tilt(x, y)
 
     def hull_clearance(self, p):
         """Per point (K, 3): the hull's clearance (m) from each kind of surface (KINDS)."""

@@ -211,6 +211,7 @@ def test_vectorised_rotations_match_drake():
         ("home: [10.0, 0.0]\n", "home"),  # inside the first row
         ("home: [10.0, 0.6]\n", "home"),  # beside a row, nearer than the airframe allows
         ("home: [1.0]\n", "home"),
+        ("home: [12.0, 3.75]\nobstacles: [{x: 12.0, y: 4.0, radius: 0.2, height: 2.0}]\n", "home"),
         ("endurance_reserve: 1.5\n", "endurance_reserve"),
     ],
 )
