@@ -369,7 +369,7 @@ class Flight:
                     self.advance(min(self.ticks + chunk, end))
                     interrupted()
                     log = self.take_log()
-                    log["sortie"] = np.full(len(log["t"]), sortie, np.int64)
+                    log["sortie"] = np.full(len(log["t"]), sortie, np.int16)
                     try:
                         checks.check_log(log)
                     except FlightError as e:

@@ -91,3 +91,18 @@ def test_dem_nan_rejected(tmp_path):
     write_dem(tmp_path / "d.tif", z, -1.0, 3.0, 1.0)
     with pytest.raises(InputError, match="NaN"):
         load_dem(tmp_path / "d.tif", g)
+
+
+def test_is_free_compiled_lookup_matches_the_cells():
+    """is_free against the cell each point falls in, computed here from the grid's
+    geometry: inside free cells True, in occupied cells and off the map False."""
+    from drake_gnc.terrain import OccupancyGrid
+
+    rng = np.random.default_rng(0)
+    g = OccupancyGrid(rng.random((30, 40)) > 0.3, 0.05, np.array([-1.0, 2.0]))
+    x, y = rng.uniform(-3.0, 3.0, (50, 37)), rng.uniform(0.0, 5.0, (50, 37))
+    j, i = np.floor((x + 1.0) / 0.05).astype(int), np.floor((y - 2.0) / 0.05).astype(int)
+    inside = (i >= 0) & (i < 30) & (j >= 0) & (j < 40)
+    expected = np.zeros(x.shape, bool)
+    expected[inside] = g.free[i[inside], j[inside]]
+    assert np.array_equal(g.is_free(x, y), expected)
