@@ -32,7 +32,7 @@ from drake_gnc.flight import fly
 from drake_gnc.metrics import corridor_excursion_m, surroundings
 from drake_gnc.planning import plan_mission
 from drake_gnc.stability import hover_trajectory
-from drake_gnc.terrain import OccupancyGrid
+from drake_gnc.terrain import OccupancyGrid, Terrain
 from drake_gnc.verdict import FlightChecks, Surroundings
 from drake_gnc.waypoints import make_waypoints
 
@@ -174,13 +174,14 @@ def test_surroundings_against_brute_force():
     class Field:
         pass
 
-    class Plane:
-        @staticmethod
-        def height(x, y):
-            return 0.1 * np.asarray(x) - 0.05 * np.asarray(y) + 0.3
+    def plane_height(x, y):
+        return 0.1 * np.asarray(x) - 0.05 * np.asarray(y) + 0.3
 
+    # A DEM of the plane (bilinear interpolation reproduces a plane exactly).
+    xs, ys = np.arange(-2.0, 4.01, 0.5), np.arange(1.0, 6.01, 0.5)
     field = Field()
-    field.grid, field.terrain = grid, Plane()
+    field.grid = grid
+    field.terrain = Terrain(plane_height(*np.meshgrid(xs, ys)), xs[0], ys[0], 0.5, 0.5)
     c = Obstacle(0.5, 3.0, 0.3, 1.0)
     sur = Surroundings(field, [c], 0.435)
     i, j = np.nonzero(~free)
@@ -201,7 +202,7 @@ def test_surroundings_against_brute_force():
     np.testing.assert_allclose(sur.to_rows(pts), brute, atol=0.005)
     p = np.array([[1.2, 3.1, 0.5], [0.5, 3.0, 1.7], [0.0, 2.0, 1.5]])
     n = np.array([-0.1, 0.05, 1.0])
-    plane = (p[:, 2] - Plane.height(p[:, 0], p[:, 1])) / np.linalg.norm(n)
+    plane = (p[:, 2] - plane_height(p[:, 0], p[:, 1])) / np.linalg.norm(n)
     np.testing.assert_allclose(sur.to_ground(p), plane, atol=1e-6)
     assert sur.to_obstacles(p)[1] == pytest.approx(0.7)  # 0.7 m above the top
 
