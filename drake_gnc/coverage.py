@@ -143,7 +143,8 @@ class _Beam:
         ds = np.abs(s[ok] - self.s[li[ok]])
         reach = np.sqrt(np.maximum(half**2 - ds**2, 0.0))
         # A free sample within `reach` along the line: cumulative count over a window.
-        csum = np.concatenate([np.zeros((len(self.s), 1)), np.cumsum(self.flown, axis=1)], axis=1)
+        csum = np.zeros((len(self.s), self.flown.shape[1] + 1), np.int32)
+        np.cumsum(self.flown, axis=1, dtype=np.int32, out=csum[:, 1:])
         lo = np.clip(np.searchsorted(self.u, u[ok] - reach, "left"), 0, len(self.u))
         hi = np.clip(np.searchsorted(self.u, u[ok] + reach, "right"), 0, len(self.u))
         cover[ok] = csum[li[ok], hi] - csum[li[ok], lo] > 0
@@ -472,7 +473,7 @@ def coverage_fraction(grid: OccupancyGrid, path_xy, swath_width_m) -> float:
     """Share of the map's free cells within swath/2 of the polyline (sampled on big maps)."""
     xy, _ = grid.sample_free(_COVERAGE_CELLS, seed=2)
     pts = _densify(np.asarray(path_xy)[:, :2], grid.resolution)
-    d, _ = cKDTree(pts).query(xy, distance_upper_bound=swath_width_m)
+    d, _ = cKDTree(pts).query(xy, distance_upper_bound=swath_width_m, workers=-1)
     return float(np.mean(d <= 0.5 * swath_width_m + 0.5 * grid.resolution))
 
 
@@ -489,5 +490,5 @@ def min_clearance(grid: OccupancyGrid, path_xy) -> float:
     edge = np.minimum.reduce([p[:, 0] - x0, x1 - p[:, 0], p[:, 1] - y0, y1 - p[:, 1]])
     if tree is None:
         return float(edge.min())
-    d, _ = tree.query(p, distance_upper_bound=float(edge.max()) + 1.0)
+    d, _ = tree.query(p, distance_upper_bound=float(edge.max()) + 1.0, workers=-1)
     return float(min((d - 0.5 * grid.resolution).min(), edge.min()))

@@ -12,12 +12,27 @@ import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numba
 import numpy as np
 import yaml
 from PIL import Image, UnidentifiedImageError
 from scipy import ndimage
 
 from drake_gnc.errors import InputError
+
+
+@numba.njit(cache=True)
+def _free_at(padded, x, y, x0, y0, resolution):
+    """OccupancyGrid.is_free's look-up, compiled: the planner asks for hundreds of millions on
+    a large block, and numpy's temporaries (scaled, clipped and cast copies of every
+    coordinate) cost more than the look-ups."""
+    h, w = padded.shape[0] - 2, padded.shape[1] - 2
+    out = np.empty(len(x), np.bool_)
+    for k in range(len(x)):
+        jf = min(max((x[k] - x0) / resolution + 1.0, 0.0), w + 1.0)
+        i_f = min(max((y[k] - y0) / resolution + 1.0, 0.0), h + 1.0)
+        out[k] = padded[int(i_f), int(jf)]
+    return out
 
 
 @dataclass
@@ -57,12 +72,10 @@ class OccupancyGrid:
         # coordinates clipped into the pad (non-negative, so truncation is floor).
         if self._padded is None:
             self._padded = np.pad(self.free, 1, constant_values=False)
-        h, w = self.free.shape
-        jf = (np.asarray(x, dtype=float) - self.origin[0]) / self.resolution + 1.0
-        i_f = (np.asarray(y, dtype=float) - self.origin[1]) / self.resolution + 1.0
-        j = np.clip(jf, 0.0, w + 1.0).astype(np.intp)
-        i = np.clip(i_f, 0.0, h + 1.0).astype(np.intp)
-        return self._padded[i, j]
+        x, y = np.broadcast_arrays(np.asarray(x, dtype=float), np.asarray(y, dtype=float))
+        x0, y0 = (float(v) for v in self.origin)
+        out = _free_at(self._padded, x.ravel(), y.ravel(), x0, y0, float(self.resolution))
+        return out.reshape(x.shape)
 
     def sample_free(self, n_max: int, seed: int = 0):
         """(x, y) centres of up to about `n_max` free cells drawn uniformly without listing
