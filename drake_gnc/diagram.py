@@ -42,7 +42,7 @@ from pydrake.systems.primitives import (
 
 from drake_gnc.controller import add_controller, make_gains
 from drake_gnc.errors import FlightError
-from drake_gnc.estimator import Navigation
+from drake_gnc.estimator import Navigation, rotations
 from drake_gnc.flight_log import MemoryLog
 from drake_gnc.interrupts import deferred_sigint
 from drake_gnc.perception import Lidar, Perception, World
@@ -409,27 +409,10 @@ def simulate(loop: ClosedLoop, seed=0, t_final=None, initial_rotation=None,
 
 def _attitudes(quat):
     """The plant's quaternions (K, 4) normalised, and their rotations R (K, 3, 3, body to
-    map): the rotation of a unit quaternion, written out for all samples at once (Drake's
-    Quaternion(q).rotation() one sample at a time costs more than a control tick's
-    simulation; a test checks the two agree)."""
+    map), all samples in one compiled call (Drake's Quaternion(q).rotation() one sample at a
+    time costs more than a control tick's simulation; a test checks the two agree)."""
     quat = quat / np.linalg.norm(quat, axis=1, keepdims=True)
-    return quat, quaternion_rotations(quat)
-
-
-def quaternion_rotations(quat):
-    """R (K, 3, 3) of unit quaternions (K, 4) [w, x, y, z]."""
-    w, x, y, z = quat.T
-    R = np.empty((len(quat), 3, 3))
-    R[:, 0, 0] = 1 - 2 * (y * y + z * z)
-    R[:, 0, 1] = 2 * (x * y - w * z)
-    R[:, 0, 2] = 2 * (x * z + w * y)
-    R[:, 1, 0] = 2 * (x * y + w * z)
-    R[:, 1, 1] = 1 - 2 * (x * x + z * z)
-    R[:, 1, 2] = 2 * (y * z - w * x)
-    R[:, 2, 0] = 2 * (x * z - w * y)
-    R[:, 2, 1] = 2 * (y * z + w * x)
-    R[:, 2, 2] = 1 - 2 * (x * x + y * y)
-    return R
+    return quat, rotations(quat)
 
 
 def _samples(log):
@@ -452,7 +435,6 @@ def collect_log(loop: ClosedLoop, ctx):
         "position": X[:, PLANT_STATE.position],
         "velocity": X[:, PLANT_STATE.velocity],
         "quaternion_wxyz": quat,
-        "attitude": R,
         "angular_velocity_world": X[:, PLANT_STATE.angular_velocity_world],
         "b2": R[:, :, 1],
         "b3": R[:, :, 2],

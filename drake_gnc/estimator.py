@@ -92,6 +92,15 @@ def rotation(q):
 
 
 @njit
+def rotations(quats):
+    """R (K, 3, 3) of unit quaternions (K, 4), `rotation` of each (a flight log's samples)."""
+    out = np.empty((len(quats), 3, 3))
+    for k in range(len(quats)):
+        out[k] = rotation(quats[k])
+    return out
+
+
+@njit
 def quaternion_of(R):
     """Unit quaternion (w, x, y, z) of a rotation matrix (Shepperd's method)."""
     t = R[0, 0] + R[1, 1] + R[2, 2]

@@ -19,7 +19,6 @@ from numpy.lib import format as npy
 
 # The log's map-frame points: the simulation's local frame is shifted back for the file.
 POINT_KEYS = ("position", "reference_position", "estimated_position", "filter_position")
-_NOT_SAVED = ("attitude",)  # `quaternion_wxyz` holds it; `b2`, `b3` its axes of interest
 _BLOCK_ROWS = 65_536  # rows copied at a time into log.npz
 
 
@@ -96,8 +95,6 @@ def save_log(path, log, frame_origin=(0.0, 0.0, 0.0)):
     # and an hour's log (a gigabyte raw) would take a minute to write.
     with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_DEFLATED, compresslevel=1) as zf:
         for key in log:
-            if key in _NOT_SAVED:
-                continue
             value = np.asarray(log[key])
             header = {"descr": npy.dtype_to_descr(value.dtype), "fortran_order": False,
                       "shape": value.shape}  # fmt: skip

@@ -14,6 +14,7 @@ import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
+from pydrake.common.eigen_geometry import Quaternion
 from pydrake.math import RotationMatrix
 
 from drake_gnc.controller import (
@@ -108,7 +109,7 @@ def attitude_sweep(
         except FlightError as e:
             out.append(SweepCase(axis, angle_deg, False, np.nan, np.nan, str(e)))
             continue
-        R_end = log["attitude"][-1]
+        R_end = Quaternion(log["quaternion_wxyz"][-1]).rotation()
         err_deg = float(np.degrees(RotationMatrix(R_end.T @ Rd).ToAngleAxis().angle()))
         pos_err = float(np.linalg.norm(log["position"][-1] - log["reference_position"][-1]))
         ok = err_deg < ATTITUDE_TOL_DEG and (attitude_only or pos_err < POSITION_TOL_M)

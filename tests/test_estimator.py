@@ -53,7 +53,8 @@ def test_accelerometer_measures_specific_force():
     m = dataclasses.replace(m, wind=WindConfig(mean_m_s=(3.0, 0.0, 0.0)))
     loop = build_closed_loop(plan_mission(m))
     log, _ = simulate(loop, t_final=12.0)
-    R, thrust, drag = log["attitude"][1:-1], log["rotor_thrust"][1:-1], log["drag_force"][1:-1]
+    R = np.array([Quaternion(q).rotation() for q in log["quaternion_wxyz"][1:-1]])
+    thrust, drag = log["rotor_thrust"][1:-1], log["drag_force"][1:-1]
     expected = np.einsum("kji,kj->ki", R, drag)
     expected[:, 2] += thrust.sum(axis=1)
     expected /= m.vehicle.mass_kg

@@ -15,8 +15,9 @@ from hypothesis import strategies as st
 from pydrake.common.eigen_geometry import Quaternion
 
 from drake_gnc.config import load_mission
-from drake_gnc.diagram import build_closed_loop, quaternion_rotations
+from drake_gnc.diagram import build_closed_loop
 from drake_gnc.errors import InputError
+from drake_gnc.estimator import rotations
 from drake_gnc.flight import simulate_mission
 from drake_gnc.flight_log import MemoryLog, StreamedLog, save_log
 from drake_gnc.planning import plan_mission, touchdown_height
@@ -187,7 +188,7 @@ def test_streamed_log_equals_the_log_in_memory(tmp_path):
     save_log(tmp_path / "a.npz", memory, (1.0, 2.0, 3.0))
     save_log(tmp_path / "b.npz", streamed, (1.0, 2.0, 3.0))
     a, b = np.load(tmp_path / "a.npz"), np.load(tmp_path / "b.npz")
-    assert sorted(a.files) == sorted(set(memory) - {"attitude"})
+    assert sorted(a.files) == sorted(memory)
     for k in a.files:
         assert np.array_equal(a[k], b[k]), k
     assert np.array_equal(a["position"], memory["position"] + [1.0, 2.0, 3.0])
@@ -196,7 +197,7 @@ def test_streamed_log_equals_the_log_in_memory(tmp_path):
 def test_vectorised_rotations_match_drake():
     q = np.random.default_rng(3).normal(size=(200, 4))
     q /= np.linalg.norm(q, axis=1, keepdims=True)
-    R = quaternion_rotations(q)
+    R = rotations(q)
     for qk, Rk in zip(q, R, strict=True):
         assert np.abs(Quaternion(qk).rotation() - Rk).max() < 1e-14
 
