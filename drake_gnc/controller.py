@@ -585,6 +585,11 @@ class GeometricController(LeafSystem):
         mine = self.GetMyContextFromRoot(root_context)
         return mine.get_discrete_state(self._estimate).get_value()
 
+    def pointing_heading(self, position):
+        """The heading (rad, of b2 from the map's x axis) its pointing objective asks for at
+        `position` (m, map frame): where a vehicle set down there should face."""
+        return float(pointing_heading(self._gains[0], np.asarray(position, float)))
+
     def align(self, root_context, quaternion_wxyz, position, seed):
         """Start a simulation's estimate at its pre-flight alignment (Navigation.aligned)."""
         mine = self.GetMyMutableContextFromRoot(root_context)

@@ -18,6 +18,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from pydrake.math import RotationMatrix
 
 from drake_gnc.config import load_mission
 from drake_gnc.diagram import Flight, build_closed_loop
@@ -110,7 +111,7 @@ def simulate_mission(mission, plan=None, loop=None, progress=None, t_final=None,
         if t_final is not None and s.t_takeoff_s >= t_final:
             break
         pad = plan.waypoints.position[np.searchsorted(plan.waypoints.t, s.t_takeoff_s)]
-        rotation = facing(plan, pad) if mission.sorties else None  # the paper's: I (Eq. 45)
+        rotation = facing(loop, pad) if mission.sorties else None  # the paper's: I (Eq. 45)
         flight = Flight(loop, mission.seed, rotation, pad, start_time_s=s.t_takeoff_s)
         end = t_final if t_final is not None and t_final < s.t_landing_s else None
         try:
@@ -154,13 +155,12 @@ def replace_transient(checks, sortie):
     return dataclasses.replace(checks, transient_s=sortie.t_takeoff_s + TRANSIENT_S)
 
 
-def facing(plan, position):
-    """The attitude of a vehicle set down on the pad at `position`: level, b2 towards the
-    pointing target (Sec. 3.4) across the ground, so a sortie starts with no yaw to make up."""
-    d = plan.pointing_target()[:2] - np.asarray(position)[:2]
-    yaw = float(np.arctan2(-d[0], d[1])) if np.hypot(*d) > 1e-9 else 0.0
-    c, s = np.cos(yaw), np.sin(yaw)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+def facing(loop, position):
+    """The attitude of a vehicle set down on the pad at `position`: level, b2 along the
+    heading the controller's pointing objective asks for there (Sec. 3.4), so a sortie starts
+    with no yaw to make up."""
+    yaw = loop.controller.pointing_heading(position) - 0.5 * np.pi  # b2 = Rz(yaw) e2
+    return RotationMatrix.MakeZRotation(yaw).matrix()
 
 
 def _write_folder(outcome: Outcome, tmp: Path, metrics=None):
