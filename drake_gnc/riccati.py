@@ -239,13 +239,6 @@ def solve_min_snap(t_wp, Y, x0, S, Q, R, t0=None) -> MinSnapTrajectory:
     )
 
 
-def sample_times(traj: MinSnapTrajectory, rate_hz=100.0):
-    """Uniform samples at `rate_hz` from t0 to t_N, merged with every way-point time."""
-    n = int(np.floor((traj.t_final - traj.t0) * rate_hz + 1e-9))
-    t = traj.t0 + np.arange(n + 1) / rate_hz
-    return np.unique(np.round(np.concatenate([t, traj.t_wp, [traj.t_final]]), 12))
-
-
 def knot_sample_times(traj: MinSnapTrajectory):
     """The knots and every interval's mid-point, in order (the plan file's samples)."""
     k = np.asarray(traj.knots, float)

@@ -47,12 +47,7 @@ class Surroundings:
     def to_rows(self, xy):
         """Horizontal distance (m) from each point (K, 2) to the nearest occupied cell's square
         or the map's edge (0 inside an occupied cell, negative outside the map)."""
-        xy = np.atleast_2d(xy)
-        if len(xy) > _BLOCK:  # an hour's log: the nearest-cell arrays would take gigabytes
-            return np.concatenate(
-                [self.to_rows(xy[a : a + _BLOCK]) for a in range(0, len(xy), _BLOCK)]
-            )
-        xy = np.asarray(xy, float)
+        xy = np.atleast_2d(np.asarray(xy, float))
         x0, x1, y0, y1 = self.grid.extent
         d = np.minimum.reduce([xy[:, 0] - x0, x1 - xy[:, 0], xy[:, 1] - y0, y1 - xy[:, 1]])
         if self._tree is not None:
@@ -79,7 +74,7 @@ class Surroundings:
 
     def hull_clearance(self, p):
         """Per point (K, 3): the hull's clearance (m) from each kind of surface (KINDS)."""
-        if len(p) > _BLOCK:
+        if len(p) > _BLOCK:  # an hour's log: the nearest-cell arrays would take gigabytes
             parts = [self.hull_clearance(p[a : a + _BLOCK]) for a in range(0, len(p), _BLOCK)]
             return {k: np.concatenate([q[k] for q in parts]) for k in parts[0]}
         p = np.asarray(p, float)

@@ -20,8 +20,8 @@ from drake_gnc.errors import InputError
 from drake_gnc.estimator import rotations
 from drake_gnc.flight import simulate_mission
 from drake_gnc.flight_log import MemoryLog, StreamedLog, save_log
-from drake_gnc.planning import plan_mission, touchdown_height
-from drake_gnc.sorties import _split
+from drake_gnc.planning import plan_mission
+from drake_gnc.sorties import TOUCHDOWN_GAP_M, _split
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "maps"))
@@ -85,8 +85,9 @@ def _densify(polyline, step=0.02):
     return np.concatenate(out)
 
 
-def _check_sorties(plan):
-    """The plan's sorties against its coverage path and its field."""
+def _check_sorties(plan, slope):
+    """The plan's sorties against its coverage path and its field, whose ground is the plane
+    z = slope[0] x + slope[1] y + slope[2] (make_maps' DEM, which bilinear reproduces)."""
     m, path, field, w = plan.mission, plan.path, plan.field, plan.waypoints
     mains = [
         (tuple(path.vertices[k]), tuple(path.vertices[k + 1]))
@@ -107,10 +108,14 @@ def _check_sorties(plan):
         # Take-off from rest on the pad at home and landing there, within the endurance.
         home = v[0]
         assert np.array_equal(v[-1], home)
-        pad = touchdown_height(field, home, m.vehicle.radius_m)
+        # On the pad the hull's sphere is TOUCHDOWN_GAP_M from the plane (its normal distance).
+        a, b, c = slope
         i, j = np.searchsorted(w.t, [s.t_takeoff_s, s.t_landing_s])
         for k in (i, j):
-            assert np.allclose(w.position[k], [*home, pad]) and not w.velocity[k].any()
+            x, y, z = w.position[k]
+            assert np.allclose([x, y], home) and not w.velocity[k].any()
+            gap = (z - (a * x + b * y + c)) / np.sqrt(1 + a * a + b * b) - m.vehicle.radius_m
+            assert gap == pytest.approx(TOUCHDOWN_GAP_M, abs=1e-6)  # the DEM's float32 heights
         assert np.all(w.sortie[i : j + 1] == s.index)
         if m.endurance_s is not None:
             assert s.t_landing_s - s.t_takeoff_s <= m.endurance_s * (1 - m.endurance_reserve)
@@ -130,7 +135,7 @@ def test_sorties_cover_every_corridor_once_from_home(tmp_path, theta, headland, 
     base = load_mission(tmp_path / "field" / "mission.yaml")
     plan = plan_mission(dataclasses.replace(base, endurance_s=endurance))
     assert len(plan.sorties) >= 2
-    _check_sorties(plan)
+    _check_sorties(plan, slope)
     f = plan.sortie_figures
     assert f["transit_lower_bound_m"] <= f["transit_m"]
     # A home of the user's: the far corner of the headland.
@@ -140,7 +145,7 @@ def test_sorties_cover_every_corridor_once_from_home(tmp_path, theta, headland, 
     home = np.array(plan.field.grid.cell_centres(far[0], far[1]), float)
     plan = plan_mission(dataclasses.replace(base, endurance_s=endurance, home=tuple(home)))
     assert np.allclose(plan.sorties[0].polyline[0], home)
-    _check_sorties(plan)
+    _check_sorties(plan, slope)
 
 
 def test_flown_sorties_take_off_and_land_at_home_within_endurance():
