@@ -599,15 +599,18 @@ class GeometricController(LeafSystem):
         )
 
     def _update(self, context, state):
-        x = context.get_discrete_state(self._x).get_value()
+        # On entry `state` holds the current values (Drake's contract): one view of the
+        # state, read and written, costs less than reading the Context's and setting anew.
+        x = state.get_mutable_value(self._x)
         imu = self._imu.Eval(context)
         nav = self.navigation
         if nav is not None:  # [host] the estimate of now, then the law on it: one call
-            x_est, x_new = nav.step(
+            x_est = state.get_mutable_value(self._estimate)
+            x_est[:], x[:] = nav.step(
                 self._gains,
                 nav.filters,
                 x,
-                context.get_discrete_state(self._estimate).get_value(),
+                x_est,
                 imu,
                 self._gnss.Eval(context) if nav.realistic else NO_FIX,
                 NO_PV if nav.realistic else self._pv.Eval(context),
@@ -615,24 +618,18 @@ class GeometricController(LeafSystem):
                 context.get_time(),
                 self.period_s,
             )
-            state.get_mutable_vector(self._estimate).SetFromVector(x_est)
-            state.get_mutable_vector(self._x).SetFromVector(x_new)
             return
-        pv = self._pv.Eval(context)
         if self._use_filter and x[S.filter_started] == 0.0:
-            x = x.copy()
             x[S.quaternion] = attitude_from_vectors(self.gains, imu[IMU.v1], imu[IMU.v2])
             x[S.filter_started] = 1.0
-        state.get_mutable_vector(self._x).SetFromVector(
-            controller_tick(
-                self._gains,
-                x,
-                imu,
-                pv,
-                self._ref.Eval(context),
-                context.get_time(),
-                self.period_s,
-            )
+        x[:] = controller_tick(
+            self._gains,
+            x,
+            imu,
+            self._pv.Eval(context),
+            self._ref.Eval(context),
+            context.get_time(),
+            self.period_s,
         )
 
 

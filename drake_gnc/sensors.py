@@ -159,16 +159,14 @@ class Imu(SeededSystem):
             imu_sample(np.eye(1, PLANT_STATE.size)[0], self._r1, self._r2, 0.0, 0.0, 0, 0)
 
     def _sample(self, context, discrete_state):
-        discrete_state.get_mutable_vector(self._xd).SetFromVector(
-            imu_sample(
-                self._state.Eval(context),
-                self._r1,
-                self._r2,
-                self._sigma_vector,
-                self._sigma_gyro,
-                self.seed(context),
-                round(context.get_time() / self.period_s),
-            )
+        discrete_state.get_mutable_value(self._xd)[:] = imu_sample(
+            self._state.Eval(context),
+            self._r1,
+            self._r2,
+            self._sigma_vector,
+            self._sigma_gyro,
+            self.seed(context),
+            round(context.get_time() / self.period_s),
         )
 
 
