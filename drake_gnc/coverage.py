@@ -19,9 +19,12 @@ Beyond the original (ISOA.md, "weak points"):
 
 from __future__ import annotations
 
+import functools
+import math
 import time
 from dataclasses import dataclass, field
 
+import numba
 import numpy as np
 from scipy import ndimage
 from scipy.sparse import csr_matrix
@@ -37,6 +40,8 @@ _SIDE_REACH = 0.16  # swaths: how far beside a main line the corridor should sta
 _NEAR_PENALTY = 1.0  # metres of path charged per metre of line that hugs an obstacle
 _OBJECTIVE_CELLS = 60_000  # free cells sampled to score an orientation
 _COVERAGE_CELLS = 400_000  # free cells sampled to report coverage on big maps
+
+njit = functools.partial(numba.njit, cache=True, nogil=True)
 
 
 @dataclass
@@ -83,25 +88,23 @@ class _Beam:
         self.h = p.grid.resolution * step_cells
         self.cell = p.grid.resolution
         self.u = np.arange(u_all.min(), u_all.max() + self.h, self.h)
-        X = self.s[:, None] * n[0] + self.u[None, :] * d[0]
-        Y = self.s[:, None] * n[1] + self.u[None, :] * d[1]
-        self.free = p.inflated.is_free(X, Y)  # (lines, samples)
+        self.free = p.inflated.free_on_lines(self.s, self.u, n, d)  # (lines, samples)
         self.d, self.n, self.swath = d, n, w
         # Free samples with an inflated obstacle within _SIDE_REACH swaths: lines off the
         # corridors' centres (or crossing them at an angle) pay for it.
-        self.near = self.free & ~p.deep.is_free(X, Y)
-        self.segments = self._cut(p.min_segment)
-        # The samples the path flies: those of the kept segments (a free stretch shorter than
-        # a segment, where a line crosses a corridor, covers nothing).
-        self.flown = np.zeros_like(self.free)
-        if self.segments:
-            i, a, b = (np.array(c) for c in zip(*self.segments, strict=True))
-            lo, hi = np.searchsorted(self.u, a), np.searchsorted(self.u, b, "right")
-            # Each segment's run of samples as +1 at its start and -1 past its end, summed.
-            marks = np.zeros((self.free.shape[0], self.free.shape[1] + 1), np.int32)
-            np.add.at(marks, (i, lo), 1)
-            np.add.at(marks, (i, hi), -1)
-            self.flown = np.cumsum(marks, axis=1)[:, :-1] > 0
+        self.near = int(np.count_nonzero(self.free & ~p.deep.free_on_lines(self.s, self.u, n, d)))
+        self.line, self.a, self.b = self._cut(p.min_segment)  # the main segments
+        # The samples the path flies: those of the main segments (a free stretch shorter than
+        # a segment, where a line crosses a corridor, covers nothing), as runs [lo, hi) of
+        # sample indices in (line, start) order, disjoint (each in its own free stretch).
+        lo, hi = np.searchsorted(self.u, self.a), np.searchsorted(self.u, self.b, "right")
+        keep = hi > lo
+        self.runs = self.line[keep], lo[keep], hi[keep]
+
+    @property
+    def segments(self):
+        """The main segments: (line index, start, end along the line, m)."""
+        return list(zip(self.line.tolist(), self.a.tolist(), self.b.tolist(), strict=True))
 
     def _cut(self, min_len):
         f = np.pad(self.free, ((0, 0), (1, 1)))
@@ -112,43 +115,81 @@ class _Beam:
         u0 = self.u[st] + self.cell
         u1 = self.u[en - 1] - self.cell
         keep = (u1 - u0) >= min_len
-        return [
-            (int(i), float(a), float(b))
-            for i, a, b in zip(li[keep], u0[keep], u1[keep], strict=True)
-        ]
+        return li[keep], u0[keep], u1[keep]
 
     def cost(self, planner):
         """Estimated path length (main lengths + a charge per segment) + uncovered penalty."""
-        lengths = sum(b - a for _, a, b in self.segments)
-        near = float(self.near.sum()) * self.h
+        lengths = sum((self.b - self.a).tolist())  # in order, as the path adds them
+        near = self.near * self.h
         uncovered = (1.0 - self.coverage(planner.sample_xy)) * planner.free_area / planner.swath
         return (
             lengths
-            + len(self.segments) * _SEGMENT_CHARGE * planner.swath
+            + len(self.line) * _SEGMENT_CHARGE * planner.swath
             + _NEAR_PENALTY * near
             + _UNCOVERED_PENALTY * uncovered
         )
 
     def coverage(self, xy):
         """Share of the points xy within swath/2 of a flown sample of their nearest line."""
-        if not self.segments:
+        if not len(self.line):
             return 0.0
-        s = xy @ self.n
-        u = xy @ self.d
-        li = np.rint((s - self.s[0]) / (self.s[1] - self.s[0] if len(self.s) > 1 else 1.0))
-        li = li.astype(int)
-        ok = (li >= 0) & (li < len(self.s))
-        cover = np.zeros(len(xy), bool)
-        half = 0.5 * (self.s[1] - self.s[0]) if len(self.s) > 1 else 0.0
-        ds = np.abs(s[ok] - self.s[li[ok]])
-        reach = np.sqrt(np.maximum(half**2 - ds**2, 0.0))
-        # A free sample within `reach` along the line: cumulative count over a window.
-        csum = np.zeros((len(self.s), self.flown.shape[1] + 1), np.int32)
-        np.cumsum(self.flown, axis=1, dtype=np.int32, out=csum[:, 1:])
-        lo = np.clip(np.searchsorted(self.u, u[ok] - reach, "left"), 0, len(self.u))
-        hi = np.clip(np.searchsorted(self.u, u[ok] + reach, "right"), 0, len(self.u))
-        cover[ok] = csum[li[ok], hi] - csum[li[ok], lo] > 0
-        return float(cover.mean())
+        spacing = self.s[1] - self.s[0] if len(self.s) > 1 else 1.0
+        half = 0.5 * spacing if len(self.s) > 1 else 0.0
+        return float(
+            _covered(xy @ self.n, xy @ self.d, self.s, spacing, half, self.u, *self.runs).mean()
+        )
+
+
+@njit
+def _covered(s, u, lines, spacing, half, samples, run_line, run_lo, run_hi):
+    """Beam.coverage's test of each point (cross-track s, along-track u): is a flown sample of
+    its nearest line within the chord of the circle of radius `half` round it? The runs
+    (line, [lo, hi) of sample indices) are disjoint and in (line, start) order, so on a line
+    the last run starting before the window's end is the only one that can reach into it (a
+    window may hold no sample at all)."""
+    n_lines = len(lines)
+    first = np.searchsorted(run_line, np.arange(n_lines + 1))  # each line's runs
+    out = np.zeros(len(s), np.bool_)
+    for k in range(len(s)):
+        li = int(np.rint((s[k] - lines[0]) / spacing))
+        if li < 0 or li >= n_lines:
+            continue
+        ds = abs(s[k] - lines[li])
+        reach = math.sqrt(max(half * half - ds * ds, 0.0))
+        lo = _first_at_least(samples, u[k] - reach)
+        hi = _first_above(samples, u[k] + reach)
+        r = first[li + 1] - 1
+        while r >= first[li] and run_lo[r] >= hi:
+            r -= 1
+        out[k] = hi > lo and r >= first[li] and run_hi[r] > lo
+    return out
+
+
+@njit
+def _first_at_least(samples, x):
+    """np.searchsorted(samples, x, "left") for evenly spaced samples: a guess from the spacing,
+    corrected against the samples themselves."""
+    n = len(samples)
+    h = (samples[-1] - samples[0]) / (n - 1) if n > 1 else 1.0
+    i = min(max(int(math.ceil((x - samples[0]) / h)), 0), n)
+    while i > 0 and samples[i - 1] >= x:
+        i -= 1
+    while i < n and samples[i] < x:
+        i += 1
+    return i
+
+
+@njit
+def _first_above(samples, x):
+    """np.searchsorted(samples, x, "right"), as `_first_at_least`."""
+    n = len(samples)
+    h = (samples[-1] - samples[0]) / (n - 1) if n > 1 else 1.0
+    i = min(max(int(math.floor((x - samples[0]) / h)) + 1, 0), n)
+    while i > 0 and samples[i - 1] > x:
+        i -= 1
+    while i < n and samples[i] <= x:
+        i += 1
+    return i
 
 
 class ISOAPlanner:

@@ -21,7 +21,7 @@ from scipy import ndimage
 from drake_gnc.errors import InputError
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _free_at(padded, x, y, x0, y0, resolution):
     """OccupancyGrid.is_free's look-up, compiled: the planner asks for hundreds of millions on
     a large block, and numpy's temporaries (scaled, clipped and cast copies of every
@@ -32,6 +32,21 @@ def _free_at(padded, x, y, x0, y0, resolution):
         jf = min(max((x[k] - x0) / resolution + 1.0, 0.0), w + 1.0)
         i_f = min(max((y[k] - y0) / resolution + 1.0, 0.0), h + 1.0)
         out[k] = padded[int(i_f), int(jf)]
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _free_on_lines(padded, s, u, n, d, x0, y0, resolution):
+    """OccupancyGrid.free_on_lines' look-ups, the points made as they are read (a beam of a
+    100 ha block has millions: their coordinate arrays would cost more than the look-ups)."""
+    h, w = padded.shape[0] - 2, padded.shape[1] - 2
+    out = np.empty((len(s), len(u)), np.bool_)
+    for i in range(len(s)):
+        sx, sy = s[i] * n[0], s[i] * n[1]
+        for k in range(len(u)):
+            jf = min(max((sx + u[k] * d[0] - x0) / resolution + 1.0, 0.0), w + 1.0)
+            i_f = min(max((sy + u[k] * d[1] - y0) / resolution + 1.0, 0.0), h + 1.0)
+            out[i, k] = padded[int(i_f), int(jf)]
     return out
 
 
@@ -68,14 +83,24 @@ class OccupancyGrid:
 
     def is_free(self, x, y):
         """True where (x, y) is inside the map and in a free cell (outside counts occupied)."""
-        # Hot in the planner: index a grid padded with one occupied cell on every side, with
-        # coordinates clipped into the pad (non-negative, so truncation is floor).
-        if self._padded is None:
-            self._padded = np.pad(self.free, 1, constant_values=False)
         x, y = np.broadcast_arrays(np.asarray(x, dtype=float), np.asarray(y, dtype=float))
         x0, y0 = (float(v) for v in self.origin)
-        out = _free_at(self._padded, x.ravel(), y.ravel(), x0, y0, float(self.resolution))
+        out = _free_at(self._lookup(), x.ravel(), y.ravel(), x0, y0, float(self.resolution))
         return out.reshape(x.shape)
+
+    def free_on_lines(self, s, u, n, d):
+        """is_free at the points s_i n + u_k d (lines i, samples k along them): (len(s),
+        len(u)) for the unit normal n and direction d (m)."""
+        x0, y0 = (float(v) for v in self.origin)
+        as_float = (np.asarray(a, dtype=float) for a in (s, u, n, d))
+        return _free_on_lines(self._lookup(), *as_float, x0, y0, float(self.resolution))
+
+    def _lookup(self):
+        # Hot in the planner: a grid padded with one occupied cell on every side, indexed
+        # with coordinates clipped into the pad (non-negative, so truncation is floor).
+        if self._padded is None:
+            self._padded = np.pad(self.free, 1, constant_values=False)
+        return self._padded
 
     def sample_free(self, n_max: int, seed: int = 0):
         """(x, y) centres of up to about `n_max` free cells drawn uniformly without listing

@@ -113,3 +113,28 @@ def test_large_field_row_direction_between_coarse_angles():
     assert abs(err) < 0.2
     assert _corridors_flown(path, theta, offsets)
     assert path.coverage_fraction > 0.97
+
+
+def test_beam_coverage_is_the_distance_to_the_flown_samples():
+    """The objective's coverage test (runs of flown samples searched per line) against brute
+    force: a point is covered when a flown sample of its nearest main line lies within half a
+    swath of it, the flown samples listed one by one from the segments."""
+    from drake_gnc.coverage import ISOAPlanner, _Beam
+
+    grid = vineyard([[0, 0], [30, 0], [24, 18], [3, 14]], 20.0, [2.5 * k for k in range(8)])
+    planner = ISOAPlanner(grid, grid.inflated(0.3), 2.5)
+    rng = np.random.default_rng(3)
+    xy = rng.uniform([-2.0, -2.0], [32.0, 20.0], (3000, 2))
+    for theta, offset, step in zip(
+        rng.uniform(-1.6, 1.6, 12), rng.uniform(-1.25, 1.25, 12), (0.5, 2.0) * 6, strict=True
+    ):
+        beam = _Beam(planner, theta, offset, step)
+        s, u = xy @ beam.n, xy @ beam.d
+        line = np.rint((s - beam.s[0]) / 2.5).astype(int)
+        expected = np.zeros(len(xy), bool)
+        for i, a, b in beam.segments:
+            flown = beam.u[(beam.u >= a) & (beam.u <= b)]
+            mine = line == i
+            gap = np.hypot(u[mine, None] - flown[None, :], (s[mine] - beam.s[i])[:, None])
+            expected[mine] |= (gap <= 1.25).any(axis=1)
+        assert beam.coverage(xy) == pytest.approx(expected.mean(), abs=1e-12)

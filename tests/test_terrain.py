@@ -106,3 +106,18 @@ def test_is_free_compiled_lookup_matches_the_cells():
     expected = np.zeros(x.shape, bool)
     expected[inside] = g.free[i[inside], j[inside]]
     assert np.array_equal(g.is_free(x, y), expected)
+
+
+def test_free_on_lines_is_is_free_at_the_lines_points():
+    """The beam's look-up, which makes each point as it reads it, gives what is_free gives at
+    the points s_i n + u_k d built here as arrays, bit for bit (the same arithmetic)."""
+    from drake_gnc.terrain import OccupancyGrid
+
+    rng = np.random.default_rng(1)
+    g = OccupancyGrid(rng.random((60, 80)) > 0.4, 0.05, np.array([0.5, -1.0]))
+    for theta in rng.uniform(-np.pi, np.pi, 20):
+        d, n = np.array([np.cos(theta), np.sin(theta)]), np.array([-np.sin(theta), np.cos(theta)])
+        s, u = rng.uniform(-3.0, 6.0, 7), np.arange(-4.0, 7.0, 0.021)
+        x = s[:, None] * n[0] + u[None, :] * d[0]
+        y = s[:, None] * n[1] + u[None, :] * d[1]
+        assert np.array_equal(g.free_on_lines(s, u, n, d), g.is_free(x, y))
