@@ -21,7 +21,9 @@ from __future__ import annotations
 
 import functools
 import math
+import os
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import numba
@@ -40,6 +42,8 @@ _SIDE_REACH = 0.16  # swaths: how far beside a main line the corridor should sta
 _NEAR_PENALTY = 1.0  # metres of path charged per metre of line that hugs an obstacle
 _OBJECTIVE_CELLS = 60_000  # free cells sampled to score an orientation
 _COVERAGE_CELLS = 400_000  # free cells sampled to report coverage on big maps
+
+_WORKERS = os.cpu_count() or 1  # threads scoring beams (their look-ups release the GIL)
 
 njit = functools.partial(numba.njit, cache=True, nogil=True)
 
@@ -204,6 +208,8 @@ class ISOAPlanner:
         x0, x1, y0, y1 = grid.extent
         self.corners = np.array([[x0, y0], [x1, y0], [x0, y1], [x1, y1]])
         self.vine_xy = _vine_cells(grid, self.swath)
+        for g in (inflated, self.deep):  # their look-up tables built before threads share them
+            g.is_free(0.0, 0.0)
 
     def corridor_offset(self, theta):
         """Beam offset that centres the lines in the free corridors at this orientation: half a
@@ -226,11 +232,16 @@ class ISOAPlanner:
 
     def refine_offset(self, theta):
         """Best offset at a fixed orientation: a descent from the corridor phase."""
+        with ThreadPoolExecutor(_WORKERS) as pool:
+            return self._refine_offset(theta, pool)
+
+    def _refine_offset(self, theta, pool):
         c, beam = self.beam_at(theta, 0.5)
         step = 0.1 * self.swath
         while step > 0.004 * self.swath:
-            for sgn in (-1, 1):
-                cand = _Beam(self, theta, beam.offset + sgn * step)
+            # Both sides at once (one a core), taken in the same order as one at a time.
+            offsets = (beam.offset - step, beam.offset + step)
+            for cand in pool.map(lambda o: _Beam(self, theta, o), offsets):
                 cc = cand.cost(self)
                 if cc < c - 1e-9:
                     c, beam = cc, cand
@@ -270,16 +281,20 @@ class ISOAPlanner:
         spectral = self.spectral_theta()
         if spectral is not None:
             seeds.append(spectral)
-        scored = [(self.beam_at(t)[0], t) for t in seeds]
-        c, theta = min(scored)
-        step = np.radians(5.0)
-        while step > np.radians(0.05):
-            for t in (theta - step, theta + step):
-                cc = self.beam_at(t)[0]
-                if cc < c - 1e-9:
-                    c, theta = cc, t
-            step *= 0.5
-        return self.refine_offset(theta)
+        with ThreadPoolExecutor(_WORKERS) as pool:
+            c, theta = min(zip(pool.map(self.cost_at, seeds), seeds, strict=True))
+            step = np.radians(5.0)
+            while step > np.radians(0.05):
+                candidates = (theta - step, theta + step)
+                for t, cc in zip(candidates, pool.map(self.cost_at, candidates), strict=True):
+                    if cc < c - 1e-9:
+                        c, theta = cc, t
+                step *= 0.5
+            return self._refine_offset(theta, pool)
+
+    def cost_at(self, theta):
+        """The objective at an orientation (`beam_at`'s cost)."""
+        return self.beam_at(theta)[0]
 
 
 def _vine_cells(grid: OccupancyGrid, swath, n_max=_OBJECTIVE_CELLS):
@@ -519,17 +534,43 @@ def coverage_fraction(grid: OccupancyGrid, path_xy, swath_width_m) -> float:
 
 
 def min_clearance(grid: OccupancyGrid, path_xy) -> float:
-    """Smallest distance from the path to an occupied cell's edge (or the map's edge), m."""
-    occ = np.pad(~grid.free, 1, constant_values=True)
-    inner = occ[1:-1, 1:-1]
-    boundary = inner & ~(occ[:-2, 1:-1] & occ[2:, 1:-1] & occ[1:-1, :-2] & occ[1:-1, 2:])
-    i, j = np.nonzero(boundary)
+    """Smallest distance from the path (points in order along it) to an occupied cell's edge
+    (or the map's edge), m; an occupied cell's edge counted as its centre's distance less half
+    a cell, of the occupied cells with a free side (the nearest are among them)."""
+    p = np.ascontiguousarray(np.asarray(path_xy, float)[:, :2])
     x0, x1, y0, y1 = grid.extent
-    xy = np.column_stack(grid.cell_centres(i, j)) if len(i) else np.zeros((0, 2))
-    tree = cKDTree(xy) if len(xy) else None
-    p = np.asarray(path_xy)[:, :2]
     edge = np.minimum.reduce([p[:, 0] - x0, x1 - p[:, 0], p[:, 1] - y0, y1 - p[:, 1]])
-    if tree is None:
-        return float(edge.min())
-    d, _ = tree.query(p, distance_upper_bound=float(edge.max()) + 1.0, workers=-1)
-    return float(min((d - 0.5 * grid.resolution).min(), edge.min()))
+    res = float(grid.resolution)
+    return float(_min_clearance(grid.padded_free(), p, x0, y0, res, float(edge.min()), 5 * res))
+
+
+@njit
+def _min_clearance(free, p, x0, y0, res, best, reach):
+    """`min_clearance` below `best`: each point's nearest edge cell looked for in the grid
+    (`free` padded with an occupied cell all round) within `reach` past the best so far.
+    Clearance is 1-Lipschitz, so the points after it that are nearer to it than its clearance
+    less the best can't do better, and are skipped."""
+    h, w = free.shape[0] - 2, free.shape[1] - 2
+    k = 0
+    while k < len(p):
+        radius = best + 0.5 * res + reach  # cell centres beyond it can't lower `best`
+        m = int(math.ceil(radius / res)) + 1
+        ci, cj = int(math.floor((p[k, 1] - y0) / res)), int(math.floor((p[k, 0] - x0) / res))
+        d2 = radius * radius
+        for i in range(max(ci - m, 0), min(ci + m + 1, h)):
+            for j in range(max(cj - m, 0), min(cj + m + 1, w)):
+                # An occupied cell (padded index i + 1, j + 1) with a free side.
+                if free[i + 1, j + 1] or not (
+                    free[i, j + 1] or free[i + 2, j + 1] or free[i + 1, j] or free[i + 1, j + 2]
+                ):
+                    continue
+                dx = p[k, 0] - (x0 + (j + 0.5) * res)
+                dy = p[k, 1] - (y0 + (i + 0.5) * res)
+                d2 = min(d2, dx * dx + dy * dy)
+        c = math.sqrt(d2) - 0.5 * res  # the clearance, or a bound below it (none within reach)
+        best = min(best, c)
+        n = k + 1
+        while n < len(p) and math.hypot(p[n, 0] - p[k, 0], p[n, 1] - p[k, 1]) <= c - best:
+            n += 1
+        k = n
+    return best

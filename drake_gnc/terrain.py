@@ -85,7 +85,7 @@ class OccupancyGrid:
         """True where (x, y) is inside the map and in a free cell (outside counts occupied)."""
         x, y = np.broadcast_arrays(np.asarray(x, dtype=float), np.asarray(y, dtype=float))
         x0, y0 = (float(v) for v in self.origin)
-        out = _free_at(self._lookup(), x.ravel(), y.ravel(), x0, y0, float(self.resolution))
+        out = _free_at(self.padded_free(), x.ravel(), y.ravel(), x0, y0, float(self.resolution))
         return out.reshape(x.shape)
 
     def free_on_lines(self, s, u, n, d):
@@ -93,11 +93,12 @@ class OccupancyGrid:
         len(u)) for the unit normal n and direction d (m)."""
         x0, y0 = (float(v) for v in self.origin)
         as_float = (np.asarray(a, dtype=float) for a in (s, u, n, d))
-        return _free_on_lines(self._lookup(), *as_float, x0, y0, float(self.resolution))
+        return _free_on_lines(self.padded_free(), *as_float, x0, y0, float(self.resolution))
 
-    def _lookup(self):
-        # Hot in the planner: a grid padded with one occupied cell on every side, indexed
-        # with coordinates clipped into the pad (non-negative, so truncation is floor).
+    def padded_free(self):
+        """`free` padded with one occupied cell on every side (built once): the look-ups'
+        table, indexed with coordinates clipped into the pad (non-negative, so truncation
+        is floor)."""
         if self._padded is None:
             self._padded = np.pad(self.free, 1, constant_values=False)
         return self._padded

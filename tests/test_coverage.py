@@ -138,3 +138,28 @@ def test_beam_coverage_is_the_distance_to_the_flown_samples():
             gap = np.hypot(u[mine, None] - flown[None, :], (s[mine] - beam.s[i])[:, None])
             expected[mine] |= (gap <= 1.25).any(axis=1)
         assert beam.coverage(xy) == pytest.approx(expected.mean(), abs=1e-12)
+
+
+def test_min_clearance_is_brute_force_over_the_edge_cells():
+    """The path's clearance (a search round each point that skips the points its Lipschitz
+    bound clears) against every point against every occupied cell with a free side, and the
+    map's edge, on random grids and random walks that double back."""
+    from drake_gnc.coverage import min_clearance
+    from drake_gnc.terrain import OccupancyGrid
+
+    rng = np.random.default_rng(4)
+    for _ in range(20):
+        grid = OccupancyGrid(rng.random((40, 50)) > 0.15, 0.1, rng.uniform(-3.0, 3.0, 2))
+        x0, x1, y0, y1 = grid.extent
+        steps = rng.normal(0.0, 0.05, (300, 2))
+        path = np.clip(rng.uniform([x0, y0], [x1, y1]) + np.cumsum(steps, axis=0),
+                       [x0 + 0.01, y0 + 0.01], [x1 - 0.01, y1 - 0.01])  # fmt: skip
+        occ = np.pad(~grid.free, 1, constant_values=True)
+        side = ~(occ[:-2, 1:-1] & occ[2:, 1:-1] & occ[1:-1, :-2] & occ[1:-1, 2:])
+        i, j = np.nonzero(~grid.free & side)
+        cx, cy = grid.cell_centres(i, j)
+        d = np.hypot(path[:, 0, None] - cx[None, :], path[:, 1, None] - cy[None, :]).min(axis=1)
+        edge = np.minimum.reduce([path[:, 0] - x0, x1 - path[:, 0], path[:, 1] - y0,
+                                  y1 - path[:, 1]])  # fmt: skip
+        expected = min((d - 0.05).min(), edge.min())
+        assert min_clearance(grid, path) == pytest.approx(expected, abs=1e-12)
