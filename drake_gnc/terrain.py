@@ -50,6 +50,44 @@ def _free_on_lines(padded, s, u, n, d, x0, y0, resolution):
     return out
 
 
+def dilated_by_rows(occ, half_width):
+    """Binary dilation of `occ` (outside it: False) by the symmetric structure whose row dy
+    (-r..r) is the run |dx| <= half_width[dy + r] (-1: an empty row): as
+    scipy.ndimage.binary_dilation with that structure, in a time that grows with the rows of
+    the structure, not its area (a 100 ha map inflated by a disk of a dozen cells)."""
+    cap = int(max(half_width.max(), 0)) + 1  # distances past the widest run all count alike
+    dtype = np.uint8 if cap < 255 else np.uint32
+    return _dilated_by_rows(occ, np.asarray(half_width, np.int64), np.empty(occ.shape, dtype))
+
+
+@numba.njit(cache=True, nogil=True)
+def _dilated_by_rows(occ, half_width, near):
+    """`dilated_by_rows`: each cell's distance (cells, capped) to the nearest set cell of its
+    own row, then each cell set where a row within reach has one within that row's run."""
+    h, w = occ.shape
+    r = (len(half_width) - 1) // 2
+    cap = max(half_width.max(), 0) + 1
+    for i in range(h):
+        d = cap
+        for j in range(w):
+            d = 0 if occ[i, j] else min(d + 1, cap)
+            near[i, j] = d
+        d = cap
+        for j in range(w - 1, -1, -1):
+            d = 0 if occ[i, j] else min(d + 1, cap)
+            near[i, j] = min(near[i, j], d)
+    out = np.zeros((h, w), np.bool_)
+    for i in range(h):
+        for dy in range(-r, r + 1):
+            reach = half_width[dy + r]
+            if reach < 0 or i + dy < 0 or i + dy >= h:
+                continue
+            for j in range(w):
+                if near[i + dy, j] <= reach:
+                    out[i, j] = True
+    return out
+
+
 @dataclass
 class OccupancyGrid:
     free: np.ndarray  # bool (rows, cols): True where the cell is known free (paper's M_ij = 1)
@@ -132,7 +170,9 @@ class OccupancyGrid:
         # Distance between the two cells' squares, not their centres.
         gap = np.hypot(np.maximum(np.abs(xx) - 1, 0), np.maximum(np.abs(yy) - 1, 0))
         disk = gap * self.resolution < radius_m - 1e-9
-        grown = ndimage.binary_dilation(occ, structure=disk)
+        # The disk's rows are runs |dx| <= half_width (gap grows with |dx|), -1 where empty.
+        half_width = np.where(disk.any(axis=1), disk.sum(axis=1) // 2, -1)
+        grown = dilated_by_rows(occ, half_width)
         return OccupancyGrid(~grown[1:-1, 1:-1], self.resolution, self.origin.copy())
 
 

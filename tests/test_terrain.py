@@ -121,3 +121,25 @@ def test_free_on_lines_is_is_free_at_the_lines_points():
         x = s[:, None] * n[0] + u[None, :] * d[0]
         y = s[:, None] * n[1] + u[None, :] * d[1]
         assert np.array_equal(g.free_on_lines(s, u, n, d), g.is_free(x, y))
+
+
+def test_inflation_is_scipys_dilation_by_the_disk():
+    """The row-by-row dilation against scipy.ndimage.binary_dilation with the whole disk
+    (cells whose squares come nearer than the radius) on random grids, radii and cells."""
+    from scipy import ndimage
+
+    from drake_gnc.terrain import OccupancyGrid
+
+    rng = np.random.default_rng(5)
+    for _ in range(40):
+        shape = rng.integers(3, 70, 2)
+        g = OccupancyGrid(rng.random(shape) > rng.uniform(0.01, 0.5),
+                          float(rng.choice([0.05, 0.1, 0.25])), np.zeros(2))  # fmt: skip
+        radius = rng.uniform(0.01, 1.5)
+        r = int(np.ceil(radius / g.resolution)) + 1
+        yy, xx = np.mgrid[-r : r + 1, -r : r + 1]
+        gap = np.hypot(np.maximum(np.abs(xx) - 1, 0), np.maximum(np.abs(yy) - 1, 0))
+        disk = gap * g.resolution < radius - 1e-9
+        occ = np.pad(~g.free, 1, constant_values=True)
+        expected = ~ndimage.binary_dilation(occ, structure=disk)[1:-1, 1:-1]
+        assert np.array_equal(g.inflated(radius).free, expected)
