@@ -31,7 +31,6 @@ import numpy as np
 from scipy import ndimage
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import dijkstra
-from scipy.spatial import cKDTree
 
 from drake_gnc.errors import NothingToCover
 from drake_gnc.terrain import OccupancyGrid
@@ -362,8 +361,7 @@ def _centred(p0, p1, beam, inflated: OccupancyGrid):
     steps = np.arange(1, int(0.5 * beam.swath / h) + 1) * h
     side = []
     for sign in (1.0, -1.0):
-        pts = along[:, None, :] + sign * steps[None, :, None] * n
-        free = inflated.is_free(pts[..., 0], pts[..., 1])
+        free = inflated.free_beside(along, sign * steps, n)
         first_blocked = np.where(free.all(axis=1), len(steps), np.argmin(free, axis=1))
         side.append(float(np.concatenate([[0.0], steps])[first_blocked].min()))
     shift = 0.5 * (side[0] - side[1])
@@ -529,8 +527,40 @@ def coverage_fraction(grid: OccupancyGrid, path_xy, swath_width_m) -> float:
     """Share of the map's free cells within swath/2 of the polyline (sampled on big maps)."""
     xy, _ = grid.sample_free(_COVERAGE_CELLS, seed=2)
     pts = _densify(np.asarray(path_xy)[:, :2], grid.resolution)
-    d, _ = cKDTree(pts).query(xy, distance_upper_bound=swath_width_m, workers=-1)
-    return float(np.mean(d <= 0.5 * swath_width_m + 0.5 * grid.resolution))
+    reach = 0.5 * swath_width_m + 0.5 * grid.resolution
+    return float(np.mean(_within(pts, xy, reach)))
+
+
+@njit
+def _within(pts, xy, reach):
+    """For each point of xy: is a point of pts within `reach` (m)? pts sorted into square bins
+    at least `reach` wide (at most 2048 a side), so only the bins round a point's can hold
+    one."""
+    x0, y0 = pts[:, 0].min(), pts[:, 1].min()
+    size = max(reach, (pts[:, 0].max() - x0) / 2048.0, (pts[:, 1].max() - y0) / 2048.0)
+    nx = int((pts[:, 0].max() - x0) / size) + 1
+    ny = int((pts[:, 1].max() - y0) / size) + 1
+    bins = np.empty(len(pts), np.int64)
+    for k in range(len(pts)):
+        bins[k] = int((pts[k, 1] - y0) / size) * nx + int((pts[k, 0] - x0) / size)
+    order = np.argsort(bins, kind="mergesort")
+    first = np.searchsorted(bins[order], np.arange(nx * ny + 1))
+    out = np.zeros(len(xy), np.bool_)
+    for q in range(len(xy)):
+        bx = int(math.floor((xy[q, 0] - x0) / size))
+        by = int(math.floor((xy[q, 1] - y0) / size))
+        for j in range(max(by - 1, 0), min(by + 2, ny)):
+            for i in range(max(bx - 1, 0), min(bx + 2, nx)):
+                for m in range(first[j * nx + i], first[j * nx + i + 1]):
+                    dx, dy = xy[q, 0] - pts[order[m], 0], xy[q, 1] - pts[order[m], 1]
+                    if math.sqrt(dx * dx + dy * dy) <= reach:
+                        out[q] = True
+                        break
+                if out[q]:
+                    break
+            if out[q]:
+                break
+    return out
 
 
 def min_clearance(grid: OccupancyGrid, path_xy) -> float:

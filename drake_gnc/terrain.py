@@ -36,6 +36,20 @@ def _free_at(padded, x, y, x0, y0, resolution):
 
 
 @numba.njit(cache=True, nogil=True)
+def _free_beside(padded, base, offsets, n, x0, y0, resolution):
+    """OccupancyGrid.free_beside's look-ups, the points made as they are read."""
+    h, w = padded.shape[0] - 2, padded.shape[1] - 2
+    out = np.empty((len(base), len(offsets)), np.bool_)
+    for k in range(len(base)):
+        for m in range(len(offsets)):
+            x, y = base[k, 0] + offsets[m] * n[0], base[k, 1] + offsets[m] * n[1]
+            jf = min(max((x - x0) / resolution + 1.0, 0.0), w + 1.0)
+            i_f = min(max((y - y0) / resolution + 1.0, 0.0), h + 1.0)
+            out[k, m] = padded[int(i_f), int(jf)]
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
 def _free_on_lines(padded, s, u, n, d, x0, y0, resolution):
     """OccupancyGrid.free_on_lines' look-ups, the points made as they are read (a beam of a
     100 ha block has millions: their coordinate arrays would cost more than the look-ups)."""
@@ -132,6 +146,14 @@ class OccupancyGrid:
         x0, y0 = (float(v) for v in self.origin)
         as_float = (np.asarray(a, dtype=float) for a in (s, u, n, d))
         return _free_on_lines(self.padded_free(), *as_float, x0, y0, float(self.resolution))
+
+    def free_beside(self, base, offsets, n):
+        """is_free at the points base_k + o_m n (base (K, 2), offsets (M,), n (2,); m):
+        (K, M)."""
+        x0, y0 = (float(v) for v in self.origin)
+        base = np.ascontiguousarray(base, dtype=float)
+        offsets, n = np.asarray(offsets, dtype=float), np.asarray(n, dtype=float)
+        return _free_beside(self.padded_free(), base, offsets, n, x0, y0, float(self.resolution))
 
     def padded_free(self):
         """`free` padded with one occupied cell on every side (built once): the look-ups'

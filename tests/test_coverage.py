@@ -163,3 +163,22 @@ def test_min_clearance_is_brute_force_over_the_edge_cells():
                                   y1 - path[:, 1]])  # fmt: skip
         expected = min((d - 0.05).min(), edge.min())
         assert min_clearance(grid, path) == pytest.approx(expected, abs=1e-12)
+
+
+def test_coverage_fraction_is_the_distance_to_the_path():
+    """The reported coverage (free cells binned round the densified path) against brute
+    force: the share of the free cells whose centre lies within swath/2 (plus half a cell) of
+    a point of the path, every cell against every point."""
+    from drake_gnc.coverage import coverage_fraction
+    from drake_gnc.terrain import OccupancyGrid
+
+    rng = np.random.default_rng(6)
+    for swath in (0.4, 2.5, 7.0):
+        grid = OccupancyGrid(rng.random((60, 90)) > 0.3, 0.1, np.array([-2.0, 1.0]))
+        corners = rng.uniform([-2.0, 1.0], [7.0, 7.0], (6, 2))
+        i, j = np.nonzero(grid.free)
+        cells = np.column_stack(grid.cell_centres(i, j))
+        pts = _densify(corners, 0.1)
+        gap = np.hypot(*(cells[:, None, :] - pts[None, :, :]).transpose(2, 0, 1)).min(axis=1)
+        expected = np.mean(gap <= 0.5 * swath + 0.05)
+        assert coverage_fraction(grid, corners, swath) == pytest.approx(expected, abs=1e-12)

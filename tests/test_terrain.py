@@ -108,9 +108,10 @@ def test_is_free_compiled_lookup_matches_the_cells():
     assert np.array_equal(g.is_free(x, y), expected)
 
 
-def test_free_on_lines_is_is_free_at_the_lines_points():
-    """The beam's look-up, which makes each point as it reads it, gives what is_free gives at
-    the points s_i n + u_k d built here as arrays, bit for bit (the same arithmetic)."""
+def test_line_look_ups_are_is_free_at_their_points():
+    """The beam's look-ups, which make each point as they read it, give what is_free gives at
+    the points s_i n + u_k d and base_k + o_m n built here as arrays, bit for bit (the same
+    arithmetic)."""
     from drake_gnc.terrain import OccupancyGrid
 
     rng = np.random.default_rng(1)
@@ -121,6 +122,11 @@ def test_free_on_lines_is_is_free_at_the_lines_points():
         x = s[:, None] * n[0] + u[None, :] * d[0]
         y = s[:, None] * n[1] + u[None, :] * d[1]
         assert np.array_equal(g.free_on_lines(s, u, n, d), g.is_free(x, y))
+        base, offsets = rng.uniform(-1.0, 5.0, (30, 2)), rng.uniform(-2.0, 2.0, 9)
+        beside = base[:, None, :] + offsets[None, :, None] * n
+        assert np.array_equal(
+            g.free_beside(base, offsets, n), g.is_free(beside[..., 0], beside[..., 1])
+        )
 
 
 def test_inflation_is_scipys_dilation_by_the_disk():
