@@ -259,7 +259,7 @@ class ISOAPlanner:
         h, w = (np.array(g.shape) // f) * f
         if min(h, w) < 2 * f:
             return None
-        occ = (~g.free[:h, :w]).reshape(h // f, f, w // f, f).mean(axis=(1, 3), dtype=np.float32)
+        occ = occupied_per_block(g.free, f).astype(np.float32) / np.float32(f * f)
         occ -= occ.mean()
         n_fft = int(min(4096, max(512, 2 ** np.ceil(np.log2(2 * max(occ.shape))))))
         spec = np.abs(np.fft.rfft2(occ, s=(n_fft, n_fft)))
@@ -303,16 +303,30 @@ def _vine_cells(grid: OccupancyGrid, swath, n_max=_OBJECTIVE_CELLS):
     h, w = (np.array(grid.shape) // f) * f
     if min(h, w) < 3 * f:
         return np.zeros((0, 2))
-    occ = (~grid.free[:h, :w]).reshape(h // f, f, w // f, f).any(axis=(1, 3))
-    labels, _ = ndimage.label(occ)
-    border = np.unique(np.concatenate([labels[0], labels[-1], labels[:, 0], labels[:, -1]]))
-    i, j = np.nonzero(occ & ~np.isin(labels, border[border > 0]))
+    occ = occupied_per_block(grid.free, f) > 0
+    labels, count = ndimage.label(occ)
+    border = np.zeros(count + 1, bool)
+    border[np.concatenate([labels[0], labels[-1], labels[:, 0], labels[:, -1]])] = True
+    border[0] = False
+    i, j = np.nonzero(occ & ~border[labels])
     if len(i) > n_max:
         keep = np.random.default_rng(0).choice(len(i), n_max, replace=False)
         i, j = i[keep], j[keep]
     x0, y0 = grid.origin
     size = f * grid.resolution
     return np.column_stack([x0 + (j + 0.5) * size, y0 + (i + 0.5) * size])
+
+
+@njit
+def occupied_per_block(free, f):
+    """The occupied cells of each f x f block of `free` (whole blocks only, from the lower
+    left): (rows // f, cols // f) counts, in one pass over the grid."""
+    out = np.zeros((free.shape[0] // f, free.shape[1] // f), np.int32)
+    for i in range(out.shape[0] * f):
+        for j in range(out.shape[1] * f):
+            if not free[i, j]:
+                out[i // f, j // f] += 1
+    return out
 
 
 def plan_coverage(

@@ -182,3 +182,17 @@ def test_coverage_fraction_is_the_distance_to_the_path():
         gap = np.hypot(*(cells[:, None, :] - pts[None, :, :]).transpose(2, 0, 1)).min(axis=1)
         expected = np.mean(gap <= 0.5 * swath + 0.05)
         assert coverage_fraction(grid, corners, swath) == pytest.approx(expected, abs=1e-12)
+
+
+def test_occupied_per_block_counts_each_blocks_cells():
+    """The block counts the spectral seed and the row finder read, against numpy's reshape of
+    the whole blocks (the cells past the last whole block left out)."""
+    from drake_gnc.coverage import occupied_per_block
+
+    rng = np.random.default_rng(7)
+    for _ in range(20):
+        free = rng.random(rng.integers(1, 60, 2)) > 0.4
+        f = int(rng.integers(1, 7))
+        h, w = (np.array(free.shape) // f) * f
+        expected = (~free[:h, :w]).reshape(h // f, f, w // f, f).sum(axis=(1, 3))
+        assert np.array_equal(occupied_per_block(free, f), expected)
