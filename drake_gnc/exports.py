@@ -20,6 +20,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from drake_gnc.flight_log import length, read_rows, take
+
 # MAVLink's MAV_CMD, MAV_FRAME, MAV_AUTOPILOT and MAV_TYPE values used here (common.xml).
 NAV_WAYPOINT = 16
 NAV_RETURN_TO_LAUNCH = 20
@@ -248,11 +250,12 @@ def path_geojson(plan, log=None, max_points=20000) -> dict:
             )
         )
     if log is not None:
-        step = max(len(log["t"]) // max_points, 1)
-        flown = to_wgs(field.to_map(log["position"][::step]))
-        features.append(
-            _feature("LineString", flown, name="flown path", duration_s=float(log["t"][-1]))
+        n = length(log)
+        flown = to_wgs(
+            field.to_map(take(log, "position", np.arange(0, n, max(n // max_points, 1))))
         )
+        t_end = float(read_rows(log, "t", n - 1, n)[0])
+        features.append(_feature("LineString", flown, name="flown path", duration_s=t_end))
     return {"type": "FeatureCollection", "features": features}
 
 

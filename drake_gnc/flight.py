@@ -24,7 +24,7 @@ from drake_gnc.config import load_mission
 from drake_gnc.diagram import Flight, build_closed_loop
 from drake_gnc.errors import FlightError
 from drake_gnc.files import atomic_folder
-from drake_gnc.flight_log import MemoryLog, StreamedLog, save_log
+from drake_gnc.flight_log import MemoryLog, StreamedLog, length, read_rows, save_log
 from drake_gnc.metrics import flight_metrics, surroundings
 from drake_gnc.planning import plan_mission, write_plan
 from drake_gnc.replay import write_replay
@@ -123,7 +123,8 @@ def simulate_mission(mission, plan=None, loop=None, progress=None, t_final=None,
                 raise
             failure, log, w = str(e), e.log, e.wall_s
         wall += w
-        flown = float(log["t"][-1]) - s.t_takeoff_s if len(log.get("t", ())) else 0.0
+        n = length(log) if log else 0
+        flown = float(read_rows(log, "t", n - 1, n)[0]) - s.t_takeoff_s if n else 0.0
         flown_before += flown
         if failure is None and mission.endurance_s is not None and flown > mission.endurance_s:
             failure = (

@@ -19,7 +19,8 @@ from numpy.lib import format as npy
 
 # The log's map-frame points: the simulation's local frame is shifted back for the file.
 POINT_KEYS = ("position", "reference_position", "estimated_position", "filter_position")
-_BLOCK_ROWS = 65_536  # rows copied at a time into log.npz
+_NPZ_ROWS = 65_536  # rows copied at a time into log.npz
+BLOCK_ROWS = 1 << 20  # rows read at a time to compute figures (an hour's log is 1.8 M)
 
 
 class MemoryLog:
@@ -79,11 +80,79 @@ class StoredLog(Mapping):
         path, dtype, row = self._files[key]
         return np.fromfile(path, dtype=dtype).reshape(self.rows, *row)
 
+    def read(self, key, a, b):
+        """Rows a..b of a key, read alone from its file."""
+        path, dtype, row = self._files[key]
+        per_row = int(np.prod(row, dtype=int))
+        count, offset = (b - a) * per_row, a * per_row * np.dtype(dtype).itemsize
+        return np.fromfile(path, dtype=dtype, count=count, offset=offset).reshape(b - a, *row)
+
     def __iter__(self):
         return iter(self._files)
 
     def __len__(self):
         return len(self._files)
+
+
+def length(log) -> int:
+    """The rows of a log (a mapping of arrays, or a StoredLog)."""
+    return log.rows if isinstance(log, StoredLog) else len(log["t"])
+
+
+def read_rows(log, key, a, b):
+    """Rows a..b of a log's key: from a StoredLog's file those alone, from arrays a slice."""
+    return log.read(key, a, b) if isinstance(log, StoredLog) else np.asarray(log[key][a:b])
+
+
+def take(log, key, index):
+    """Rows `index` (increasing) of a log's key; from a StoredLog's file a block at a time."""
+    index = np.asarray(index, int)
+    if not isinstance(log, StoredLog):
+        return np.asarray(log[key])[index]
+    parts, size = [log.read(key, 0, 0)], BLOCK_ROWS
+    for a in range(0, log.rows, size):
+        mine = index[(index >= a) & (index < a + size)]
+        if len(mine):
+            parts.append(log.read(key, a, min(a + size, log.rows))[mine - a])
+    return np.concatenate(parts)
+
+
+def sortie_rows(log):
+    """{sortie number: (first row, row past its last)} of a log in sorties (each sortie's rows
+    are one run), read a block at a time; a log without sorties is sortie 1 throughout."""
+    if "sortie" not in log:
+        return {1: (0, length(log))}
+    out = {}
+    for a, r in blocks(log, ("sortie",)):
+        number = r["sortie"]
+        starts = np.r_[0, np.flatnonzero(np.diff(number)) + 1]
+        for first, stop in zip(starts, np.r_[starts[1:], len(number)], strict=True):
+            s = int(number[first])
+            out[s] = (out.get(s, (a + first,))[0], a + stop)
+    return out
+
+
+def rows_at(log, times):
+    """np.searchsorted(log["t"], times) clipped to the last row, for increasing times, read a
+    block at a time: the first row at or after each time."""
+    times = np.asarray(times, float)
+    out = np.full(len(times), length(log) - 1)
+    before = -np.inf  # the last time of the blocks already read
+    for a, r in blocks(log, ("t",)):
+        t = r["t"]
+        mine = (times > before) & (times <= t[-1])
+        out[mine] = a + np.searchsorted(t, times[mine])
+        before = t[-1]
+    return out
+
+
+def blocks(log, keys, size=None):
+    """(first row, {key: its block of rows}) over the whole log, `size` (default BLOCK_ROWS)
+    rows at a time: the figures of a flight of any length in bounded memory."""
+    n, size = length(log), size or BLOCK_ROWS
+    for a in range(0, n, size):
+        b = min(a + size, n)
+        yield a, {k: read_rows(log, k, a, b) for k in keys}
 
 
 def save_log(path, log, frame_origin=(0.0, 0.0, 0.0)):
@@ -94,14 +163,15 @@ def save_log(path, log, frame_origin=(0.0, 0.0, 0.0)):
     # Deflate's fastest level: the noisy doubles of a log shrink little more at higher levels,
     # and an hour's log (a gigabyte raw) would take a minute to write.
     with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_DEFLATED, compresslevel=1) as zf:
+        n = length(log) if log else 0
         for key in log:
-            value = np.asarray(log[key])
-            header = {"descr": npy.dtype_to_descr(value.dtype), "fortran_order": False,
-                      "shape": value.shape}  # fmt: skip
+            first = read_rows(log, key, 0, 1)
+            header = {"descr": npy.dtype_to_descr(first.dtype), "fortran_order": False,
+                      "shape": (n, *first.shape[1:])}  # fmt: skip
             with zf.open(f"{key}.npy", "w", force_zip64=True) as f:
                 npy.write_array_header_2_0(f, header)
-                for a in range(0, max(len(value), 1), _BLOCK_ROWS):
-                    block = np.ascontiguousarray(value[a : a + _BLOCK_ROWS])
+                for a in range(0, n, _NPZ_ROWS):
+                    block = np.ascontiguousarray(read_rows(log, key, a, min(a + _NPZ_ROWS, n)))
                     if key in POINT_KEYS:
                         block = block + origin
                     f.write(block.tobytes())

@@ -10,6 +10,7 @@ import numpy as np
 from scipy import ndimage
 
 from drake_gnc.coverage import coverage_fraction
+from drake_gnc.flight_log import blocks, length, read_rows
 from drake_gnc.verdict import KINDS, TRANSIENT_S, Surroundings
 
 
@@ -19,66 +20,114 @@ def angle_deg(a, b):
     return np.degrees(np.arccos(np.clip(c, -1.0, 1.0)))
 
 
-def settled(log, takeoff_s=(0.0,)):
-    """The samples after each sortie's take-over transient: t over its take-off time
-    (`takeoff_s`, per sortie from 1) plus TRANSIENT_S."""
+def settled(t, sortie, takeoff_s):
+    """Which samples (times t; sortie numbers from 1, or None: the paper's single flight) come
+    after their sortie's take-over transient: t over its take-off time (`takeoff_s`, per
+    sortie from 1) plus TRANSIENT_S."""
     takeoff = np.asarray(takeoff_s, float)
-    sortie = np.asarray(log["sortie"]) - 1 if "sortie" in log else np.zeros(len(log["t"]), int)
-    return np.asarray(log["t"]) - takeoff[sortie] > TRANSIENT_S
+    index = np.zeros(len(t), int) if sortie is None else np.asarray(sortie) - 1
+    return np.asarray(t) - takeoff[index] > TRANSIENT_S
 
 
-def tracking_figures(log, window=None):
-    """Max/RMS position error, max pointing error, peak/RMS torque per axis, over the samples
-    of `window` (default: `settled`; the thrust's peak, over the whole flight, is in
-    `flight_metrics`)."""
-    w = settled(log) if window is None else window
-    err = np.linalg.norm(log["position"][w] - log["reference_position"][w], axis=1)
-    tau = log["torque"][w]
+def _settled_blocks(log, keys, takeoff_s):
+    """(first row, block of `keys`, its settled samples) a block at a time (flight_log)."""
+    extra = tuple(k for k in ("t", "sortie") if k in log and k not in keys)
+    for a, r in blocks(log, (*keys, *extra)):
+        yield a, r, settled(r["t"], r.get("sortie"), takeoff_s)
+
+
+def tracking_figures(log, takeoff_s=(0.0,)):
+    """Max/RMS position error, max pointing error, peak/RMS torque per axis, over the settled
+    samples (`settled`; the thrust's peak, over the whole flight, is in `flight_metrics`);
+    empty when no sample is."""
+    keys = ("position", "reference_position", "torque", "b2", "pointing_command")
+    err_max = err_sq = pointing = 0.0
+    count, tau_max, tau_sq = 0, np.zeros(3), np.zeros(3)
+    for _, r, w in _settled_blocks(log, keys, takeoff_s):
+        if not w.any():
+            continue
+        err = np.linalg.norm(r["position"][w] - r["reference_position"][w], axis=1)
+        tau = r["torque"][w]
+        err_max, err_sq, count = (
+            max(err_max, float(err.max())),
+            err_sq + np.sum(err**2),
+            count + len(err),
+        )
+        pointing = max(pointing, float(angle_deg(r["b2"][w], r["pointing_command"][w]).max()))
+        tau_max, tau_sq = (
+            np.maximum(tau_max, np.abs(tau).max(axis=0)),
+            tau_sq + np.sum(tau**2, axis=0),
+        )
+    if not count:
+        return {}
     return {
-        "max_position_error_m": float(err.max()),
-        "rms_position_error_m": float(np.sqrt(np.mean(err**2))),
-        "max_pointing_error_deg": float(angle_deg(log["b2"][w], log["pointing_command"][w]).max()),
-        "peak_torque_n_m": np.abs(tau).max(axis=0).tolist(),
-        "rms_torque_n_m": np.sqrt(np.mean(tau**2, axis=0)).tolist(),
+        "max_position_error_m": err_max,
+        "rms_position_error_m": float(np.sqrt(err_sq / count)),
+        "max_pointing_error_deg": pointing,
+        "peak_torque_n_m": tau_max.tolist(),
+        "rms_torque_n_m": np.sqrt(tau_sq / count).tolist(),
     }
 
 
-def navigation_figures(log, window=None):
-    """With an estimator (docs/estimator.md), over `window` (as tracking_figures): the
-    tracking error against the position the controller read (the estimate), and the
+def navigation_figures(log, takeoff_s=(0.0,)):
+    """With an estimator (docs/estimator.md), over the settled samples (as tracking_figures):
+    the tracking error against the position the controller read (the estimate), and the
     estimate's own errors: position (m), attitude (deg, the angle of R_hat^T R). Empty
-    without one."""
+    without one, or when no sample is settled."""
     if "estimated_position" not in log:
         return {}
-    w = settled(log) if window is None else window
-    x, x_hat = log["position"][w], log["estimated_position"][w]
-    q, q_hat = log["quaternion_wxyz"][w], log["estimated_quaternion_wxyz"][w]
-    q_hat = q_hat / np.linalg.norm(q_hat, axis=1, keepdims=True)
-    cos_half = np.clip(np.abs(np.einsum("ij,ij->i", q, q_hat)), 0.0, 1.0)
+    keys = ("position", "estimated_position", "reference_position", "quaternion_wxyz",
+            "estimated_quaternion_wxyz")  # fmt: skip
+    tracked = estimated = attitude = sq = 0.0
+    count = 0
+    for _, r, w in _settled_blocks(log, keys, takeoff_s):
+        if not w.any():
+            continue
+        x, x_hat = r["position"][w], r["estimated_position"][w]
+        q, q_hat = r["quaternion_wxyz"][w], r["estimated_quaternion_wxyz"][w]
+        q_hat = q_hat / np.linalg.norm(q_hat, axis=1, keepdims=True)
+        cos_half = np.clip(np.abs(np.einsum("ij,ij->i", q, q_hat)), 0.0, 1.0)
+        off = np.linalg.norm(x_hat - r["reference_position"][w], axis=1)
+        tracked = max(tracked, float(off.max()))
+        estimated = max(estimated, float(np.linalg.norm(x_hat - x, axis=1).max()))
+        sq, count = sq + np.sum(np.sum((x_hat - x) ** 2, axis=1)), count + len(x)
+        attitude = max(attitude, float(np.degrees(2.0 * np.arccos(cos_half)).max()))
+    if not count:
+        return {}
     return {
-        "max_estimated_position_error_m": float(
-            np.linalg.norm(x_hat - log["reference_position"][w], axis=1).max()
-        ),
-        "max_estimation_error_m": float(np.linalg.norm(x_hat - x, axis=1).max()),
-        "rms_estimation_error_m": float(np.sqrt(np.mean(np.sum((x_hat - x) ** 2, axis=1)))),
-        "max_attitude_estimation_error_deg": float(np.degrees(2.0 * np.arccos(cos_half)).max()),
+        "max_estimated_position_error_m": tracked,
+        "max_estimation_error_m": estimated,
+        "rms_estimation_error_m": float(np.sqrt(sq / count)),
+        "max_attitude_estimation_error_deg": attitude,
     }
+
+
+class CorridorExcursion:
+    """How far points lie past the inflated free space of `field` (0 inside it), m: the
+    distance transform of the inflated obstacles (computed once), read at the points' cells."""
+
+    def __init__(self, field):
+        self.grid = g = field.inflated
+        outside = ~g.free
+        self.dist = (
+            ndimage.distance_transform_edt(outside) * g.resolution if outside.any() else None
+        )
+
+    def __call__(self, xy):
+        if self.dist is None:
+            return np.zeros(len(xy))
+        g = self.grid
+        i, j = g.to_cell(xy[:, 0], xy[:, 1])
+        h, w = g.shape
+        inside = (i >= 0) & (i < h) & (j >= 0) & (j < w)
+        out = np.full(len(xy), np.inf)
+        out[inside] = np.maximum(self.dist[i[inside], j[inside]] - 0.5 * g.resolution, 0.0)
+        return out
 
 
 def corridor_excursion_m(field, xy):
-    """How far each point lies past the inflated free space (0 inside it), m: the distance
-    transform of the inflated obstacles, read at the points' cells."""
-    g = field.inflated
-    outside = ~g.free
-    if not outside.any():
-        return np.zeros(len(xy))
-    dist = ndimage.distance_transform_edt(outside) * g.resolution
-    i, j = g.to_cell(xy[:, 0], xy[:, 1])
-    h, w = g.shape
-    inside = (i >= 0) & (i < h) & (j >= 0) & (j < w)
-    out = np.full(len(xy), np.inf)
-    out[inside] = np.maximum(dist[i[inside], j[inside]] - 0.5 * g.resolution, 0.0)
-    return out
+    """CorridorExcursion of `field` at the points xy (K, 2)."""
+    return CorridorExcursion(field)(xy)
 
 
 def surroundings(plan):
@@ -88,47 +137,78 @@ def surroundings(plan):
 
 
 def flight_metrics(plan, log, wall_s, seed, failure=None, around=None):
-    """`metrics.json` (DESIGN.md), every figure from the log. The mission is completed only
-    when the flight broke none of the verdict's rules (`failure` is None: simulate checked
-    them as it flew) and ended at the last way-point."""
-    t = np.asarray(log["t"])
-    last = plan.waypoints.position[-1]
-    final_err = float(np.linalg.norm(log["position"][-1] - last))
+    """`metrics.json` (DESIGN.md), every figure from the log, read a block of rows at a time
+    (a flight of any length in bounded memory). The mission is completed only when the
+    flight broke none of the verdict's rules (`failure` is None: simulate checked them as it
+    flew) and ended at the last way-point."""
+    n = length(log)
+    t_end = float(read_rows(log, "t", n - 1, n)[0])
+    final_err = float(
+        np.linalg.norm(read_rows(log, "position", n - 1, n)[0] - plan.waypoints.position[-1])
+    )
     around = surroundings(plan) if around is None else around
-    hull = around.hull_clearance(log["position"])
-    airframe = np.minimum.reduce(list(hull.values()))
-    if failure is None and airframe.min() < 0.0:  # the flight's checks should have said so
+    takeoff = [s.t_takeoff_s for s in plan.sorties]
+    excursion = CorridorExcursion(plan.field)
+    step = max(n // 20000, 1)  # the flown points the coverage is measured on
+    kinds = dict.fromkeys(KINDS, np.inf)
+    closest = (np.inf, None, None)  # the airframe's least clearance: (m, t, kind)
+    exc = thrust = yaw_rate = 0.0
+    rotors = {"rotor_thrust": [np.inf, -np.inf], "rotor_thrust_demand": [np.inf, -np.inf]}
+    flown_xy, per_sortie = [], {}
+    keys = ("position", "reference_position", "thrust", "heading_rate_rad_s", *rotors)
+    for a, r, w in _settled_blocks(log, keys, takeoff):
+        pos = r["position"]
+        hull = around.hull_clearance(pos)
+        airframe = np.minimum.reduce(list(hull.values()))
+        for k, v in hull.items():
+            kinds[k] = min(kinds[k], float(v.min()))
         k = int(np.argmin(airframe))
-        kind = min(hull, key=lambda n: hull[n][k])
-        failure = f"collision: the airframe touched {KINDS[kind]} at t = {t[k]:.3f} s"
+        if airframe[k] < closest[0]:
+            closest = (float(airframe[k]), float(r["t"][k]), min(hull, key=lambda q: hull[q][k]))
+        exc = max(exc, float(excursion(pos[:, :2]).max()))
+        flown_xy.append(pos[(-a) % step :: step, :2])
+        thrust = max(thrust, float(r["thrust"].max()))
+        yaw_rate = max(yaw_rate, float(np.abs(r["heading_rate_rad_s"]).max()))
+        for key, span in rotors.items():
+            span[0], span[1] = min(span[0], float(r[key].min())), max(span[1], float(r[key].max()))
+        err = np.linalg.norm(pos - r["reference_position"], axis=1)
+        number = r["sortie"] if "sortie" in r else np.ones(len(pos), int)
+        for s in np.unique(number):
+            mine = number == s
+            last = np.flatnonzero(mine)[-1]
+            f = per_sortie.setdefault(int(s), {"error": None, "airframe": np.inf})
+            f["t_end"], f["end"] = float(r["t"][last]), pos[last]
+            if (mine & w).any():
+                f["error"] = max(f["error"] or 0.0, float(err[mine & w].max()))
+            f["airframe"] = min(f["airframe"], float(airframe[mine].min()))
+    if failure is None and closest[0] < 0.0:  # the flight's checks should have said so
+        failure = f"collision: the airframe touched {KINDS[closest[2]]} at t = {closest[1]:.3f} s"
     if failure is None and final_err >= 0.1:
         failure = f"ended {final_err:.3f} m from the last way-point"
-    reached = failure is None and t[-1] >= plan.trajectory.t_final - 0.01
+    reached = failure is None and t_end >= plan.trajectory.t_final - 0.01
     if failure is None and not reached:
-        failure = f"ended at t = {t[-1]:.2f} s, before the mission's end"
+        failure = f"ended at t = {t_end:.2f} s, before the mission's end"
     m = {"mission_completed": bool(reached), "failure": failure}
-    window = settled(log, [s.t_takeoff_s for s in plan.sorties])
-    track = tracking_figures(log, window) if window.any() else {}
-    # The hull's clearance plus its radius: the centre's, to the nearest obstacle surface.
-    clear = hull["obstacles"] + around.radius_m if around.cylinders else None
-    exc = corridor_excursion_m(plan.field, log["position"][:, :2])
-    sorties = sortie_figures(plan, log, window, airframe)
+    track = tracking_figures(log, takeoff)
+    sorties = sortie_figures(plan, per_sortie)
     flown = float(sum(s["flight_time_s"] for s in sorties))
-    step = max(len(t) // 20000, 1)
     m.update(
         {
             "max_position_error_m": track.get("max_position_error_m"),
             "rms_position_error_m": track.get("rms_position_error_m"),
             "max_pointing_error_deg": track.get("max_pointing_error_deg"),
-            "min_obstacle_clearance_m": None if clear is None else float(clear.min()),
-            "min_airframe_clearance_m": float(airframe.min()),
+            # The hull's clearance plus its radius: the centre's, to the nearest obstacle.
+            "min_obstacle_clearance_m": (
+                kinds["obstacles"] + around.radius_m if around.cylinders else None
+            ),
+            "min_airframe_clearance_m": closest[0],
             # null for a kind that is absent (no obstacles): JSON has no infinity.
             "min_airframe_clearance_by_kind_m": {
-                k: float(v.min()) if np.isfinite(v.min()) else None for k, v in hull.items()
+                k: v if np.isfinite(v) else None for k, v in kinds.items()
             },
-            "max_corridor_excursion_m": float(exc.max()),
+            "max_corridor_excursion_m": exc,
             "coverage_fraction": coverage_fraction(
-                plan.field.grid, log["position"][::step, :2], plan.mission.swath_width_m
+                plan.field.grid, np.concatenate(flown_xy), plan.mission.swath_width_m
             ),
             "path_length_m": float(plan.path.length_m),
             "flight_time_s": flown,
@@ -138,45 +218,35 @@ def flight_metrics(plan, log, wall_s, seed, failure=None, around=None):
             "final_waypoint_error_m": final_err,
             "peak_torque_n_m": track.get("peak_torque_n_m"),
             "rms_torque_n_m": track.get("rms_torque_n_m"),
-            "peak_thrust_n": float(log["thrust"].max()),
-            "rotor_thrust_range_n": [
-                float(log["rotor_thrust"].min()),
-                float(log["rotor_thrust"].max()),
-            ],  # fmt: skip
-            "rotor_thrust_demand_range_n": [
-                float(log["rotor_thrust_demand"].min()),
-                float(log["rotor_thrust_demand"].max()),
-            ],  # fmt: skip
-            "peak_yaw_rate_command_rad_s": float(np.abs(log["heading_rate_rad_s"]).max()),
+            "peak_thrust_n": thrust,
+            "rotor_thrust_range_n": rotors["rotor_thrust"],
+            "rotor_thrust_demand_range_n": rotors["rotor_thrust_demand"],
+            "peak_yaw_rate_command_rad_s": yaw_rate,
         }
     )
-    if window.any():
-        m.update(navigation_figures(log, window))
+    m.update(navigation_figures(log, takeoff))
     m["sorties"] = sorties
     return m
 
 
-def sortie_figures(plan, log, window, airframe):
-    """Per sortie flown: its take-off and last sample (s), flown time, how far from its
-    planned landing point it ended, and its worst tracking error and airframe clearance."""
+def sortie_figures(plan, flown):
+    """Per sortie flown (`flown`: sortie number -> its last sample's time and position, worst
+    settled tracking error and least airframe clearance): its take-off and last sample (s),
+    flown time, how far from its planned landing point it ended, and those two figures."""
     out = []
-    sortie = np.asarray(log["sortie"])
-    bounds = np.flatnonzero(np.diff(sortie)) + 1
-    for a, b in zip(np.r_[0, bounds], np.r_[bounds, len(sortie)], strict=True):
-        s = plan.sorties[int(sortie[a]) - 1]
+    for number, f in flown.items():
+        s = plan.sorties[number - 1]
         landing = plan.waypoints.position[np.searchsorted(plan.waypoints.t, s.t_landing_s)]
-        w = np.asarray(window[a:b])
-        err = np.linalg.norm(log["position"][a:b] - log["reference_position"][a:b], axis=1)
         out.append(
             {
                 "sortie": s.index,
                 "t_takeoff_s": s.t_takeoff_s,
-                "t_end_s": float(log["t"][b - 1]),
-                "flight_time_s": float(log["t"][b - 1]) - s.t_takeoff_s,
+                "t_end_s": f["t_end"],
+                "flight_time_s": f["t_end"] - s.t_takeoff_s,
                 "planned_flight_time_s": s.flight_time_s,
-                "landing_error_m": float(np.linalg.norm(log["position"][b - 1] - landing)),
-                "max_position_error_m": float(err[w].max()) if w.any() else None,
-                "min_airframe_clearance_m": float(airframe[a:b].min()),
+                "landing_error_m": float(np.linalg.norm(f["end"] - landing)),
+                "max_position_error_m": f["error"],
+                "min_airframe_clearance_m": f["airframe"],
             }
         )
     return out

@@ -27,6 +27,7 @@ from pydrake.perception import PointCloud
 from pydrake.systems.framework import DiagramBuilder
 from scipy import ndimage
 
+from drake_gnc.flight_log import length, read_rows, rows_at, sortie_rows, take
 from drake_gnc.plant import add_rigid_body
 
 VINE_HEIGHT_M = 1.6  # drawn height of the canopy (the map is 2D)
@@ -140,7 +141,7 @@ def _static_scene(meshcat, plan, log):
     meshcat.SetObject("/plan/waypoints", cloud, 0.12, Rgba(0.95, 0.85, 0.1, 1))
     planned = plan.dense(4000)[1].T
     meshcat.SetLine("/plan/trajectory", np.ascontiguousarray(planned), 2.0, Rgba(0.1, 0.3, 0.9, 1))
-    flown = np.asarray(log["position"][:: max(len(log["t"]) // 4000, 1)]).T
+    flown = take(log, "position", np.arange(0, length(log), max(length(log) // 4000, 1))).T
     meshcat.SetLine("/flight/flown", np.ascontiguousarray(flown), 2.0, Rgba(0.9, 0.1, 0.1, 1))
     sp = plan.pointing_target()
     meshcat.SetObject("/plan/pointing_target", Sphere(0.15), Rgba(0.9, 0.1, 0.6, 1))
@@ -164,22 +165,16 @@ def _record(meshcat, plan, log, fps):
     pctx = plant.GetMyMutableContextFromRoot(ctx)
     vctx = vis.GetMyContextFromRoot(ctx)
     meshcat.SetObject("/flight/pointing_command", Cylinder(0.01, 1.5), Rgba(0.9, 0.1, 0.6, 1))
-    t = np.asarray(log["t"])
     # Frames within the sorties only (not over the battery swaps), at most MAX_FRAMES_PER_SORTIE
     # a sortie: a replay of hours stays a few MB a sortie.
-    sortie = np.asarray(log["sortie"]) if "sortie" in log else np.ones(len(t), int)
-    cuts = np.r_[0, np.flatnonzero(np.diff(sortie)) + 1, len(t)]
-    flown = sum(t[b - 1] - t[a] for a, b in zip(cuts[:-1], cuts[1:], strict=True))
-    fps = min(fps, MAX_FRAMES_PER_SORTIE * (len(cuts) - 1) / max(flown, 1e-9))
-    frames = np.concatenate(
-        [
-            np.arange(t[a], t[b - 1] + 1e-9, 1.0 / fps)
-            for a, b in zip(cuts[:-1], cuts[1:], strict=True)
-        ]
-    )
-    idx = np.minimum(np.searchsorted(t, frames), len(t) - 1)
-    quat, pos = np.asarray(log["quaternion_wxyz"][idx]), np.asarray(log["position"][idx])
-    pointing = np.asarray(log["pointing_command"][idx])
+    spans = [(read_rows(log, "t", a, a + 1)[0], read_rows(log, "t", b - 1, b)[0])
+             for a, b in sortie_rows(log).values()]  # fmt: skip
+    flown = sum(last - first for first, last in spans)
+    fps = min(fps, MAX_FRAMES_PER_SORTIE * len(spans) / max(flown, 1e-9))
+    frames = np.concatenate([np.arange(first, last + 1e-9, 1.0 / fps) for first, last in spans])
+    idx = rows_at(log, frames)
+    quat, pos = take(log, "quaternion_wxyz", idx), take(log, "position", idx)
+    pointing = take(log, "pointing_command", idx)
     vis.StartRecording(set_transforms_while_recording=False)
     for tk, q, p, d in zip(frames, quat, pos, pointing, strict=True):
         ctx.SetTime(float(tk))

@@ -12,6 +12,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from drake_gnc import flight_log  # noqa: E402
+from drake_gnc.flight_log import blocks, length, sortie_rows, take  # noqa: E402
 from drake_gnc.metrics import TRANSIENT_S  # noqa: E402
 
 _MAP_PIXELS = 1200  # the map drawn at most this many pixels a side (a figure shows fewer)
@@ -142,43 +144,27 @@ def plot_plan(plan, out_png):
 
 
 def _decimate(log, n=3000):
-    """Every step-th row of each time series, copied (a stride's view would keep the whole
-    array of an hour's log alive)."""
-    k = len(log["t"])
-    step = max(k // n, 1)
-    out = {}
-    for key in log:
-        v = log[key]
-        if isinstance(v, np.ndarray) and len(v) == k:
-            out[key] = v[::step].copy()
-    return out
+    """Every step-th row of each time series (a row per sample), read a block at a time."""
+    k = length(log)
+    rows = np.arange(0, k, max(k // n, 1))
+    return {key: take(log, key, rows) for key in log}
 
 
-def _envelope(t, values, n=4000):
-    """(t, max of |values| per bin) in at most n bins: peaks survive the decimation (a plain
-    stride would miss a 2 ms spike in an hour's flight)."""
-    k = len(t)
+def _error_envelope(log, n=4000):
+    """(t, max |x - x_ref| per bin) in at most n bins of whole steps, a block of bins at a
+    time: peaks survive the decimation (a plain stride would miss a 2 ms spike in an hour's
+    flight)."""
+    k = length(log)
     step = max(k // n, 1)
     m = k // step * step
-    block = 65536 * step
-    out = [np.asarray(values[a : min(a + block, m)]) for a in range(0, m, block)]
-    peak = np.concatenate([np.abs(v).reshape(-1, step).max(axis=1) for v in out])
-    return np.asarray(t[:m:step]), peak
-
-
-def _position_error(log):
-    """|x - x_ref| (K,) of a log, a block at a time (a StreamedLog's maps load lazily)."""
-    k = len(log["t"])
-    return np.concatenate(
-        [
-            np.linalg.norm(
-                np.asarray(log["position"][a : a + 65536])
-                - np.asarray(log["reference_position"][a : a + 65536]),
-                axis=1,
-            )
-            for a in range(0, k, 65536)
-        ]
-    )
+    size = step * max(flight_log.BLOCK_ROWS // step, 1)  # whole bins a block
+    t, peak = [np.zeros(0)], [np.zeros(0)]
+    for a, r in blocks(log, ("t", "position", "reference_position"), size):
+        whole = min(len(r["t"]), m - a) // step * step  # the bins inside the first m rows
+        err = np.linalg.norm(r["position"][:whole] - r["reference_position"][:whole], axis=1)
+        t.append(r["t"][:whole:step])
+        peak.append(err.reshape(-1, step).max(axis=1))
+    return np.concatenate(t), np.concatenate(peak)
 
 
 def figure_png(fig):
@@ -280,7 +266,9 @@ def flight_figures(plan, log):
     axs[0].set_title("Figs. 16-18: pointing (b2) and thrust (b3) directions, commanded and flown")
     figs.append(("Pointing and thrust directions (Figs. 16-18)", figure_png(fig)))
 
-    if "replanner_active" in log and log["replanner_active"].any():
+    if "replanner_active" in log and any(
+        r["replanner_active"].any() for _, r in blocks(log, ("replanner_active",))
+    ):
         fig, ax = plt.subplots(figsize=(8, 6), dpi=90)
         _map_axes(ax, plan.field)
         a = d["replanner_active"].astype(bool)
@@ -310,14 +298,16 @@ def flight_figures(plan, log):
     if "estimated_position" in d:
         figs.extend(_navigation_figures(d))
 
-    te, err = _envelope(log["t"], _position_error(log))
+    te, err = _error_envelope(log)
     fig, ax = plt.subplots(figsize=(8, 3.5), dpi=90)
     ax.semilogy(te, np.maximum(err, 1e-7) * 1e3, lw=0.4)
     for s in plan.sorties:  # where each sortie's accuracy figures start
         ax.axvline(s.t_takeoff_s + TRANSIENT_S, color="grey", ls=":")
     ax.set_xlabel("t (s)")
     ax.set_ylabel("|x - x_ref| (mm)")
-    ax.set_title("Figs. 20-21: position error profile" + (" (peaks)" if len(te) < len(err) else ""))
+    ax.set_title(
+        "Figs. 20-21: position error profile" + (" (peaks)" if len(te) < length(log) else "")
+    )
     figs.append(("Position error (Figs. 20-21)", figure_png(fig)))
     return figs
 
@@ -328,13 +318,13 @@ def sortie_sections(plan, log, metrics):
     if len(plan.sorties) == 1 and not plan.mission.sorties:
         return ""
     parts = []
-    sortie = np.asarray(log["sortie"])
+    rows = sortie_rows(log)
     for fig_m in metrics.get("sorties", []):
         s = plan.sorties[fig_m["sortie"] - 1]
-        idx = np.flatnonzero(sortie == s.index)
+        idx = np.arange(*rows[s.index])
         idx = idx[:: max(len(idx) // 4000, 1)]
-        p = np.asarray(log["position"][idx])
-        err = np.linalg.norm(p - np.asarray(log["reference_position"][idx]), axis=1)
+        p = take(log, "position", idx)
+        err = np.linalg.norm(p - take(log, "reference_position", idx), axis=1)
         fig, ax = plt.subplots(figsize=(8, 5), dpi=80)
         _map_axes(ax, plan.field)
         ax.plot(s.polyline[:, 0], s.polyline[:, 1], color="black", lw=0.6, label="planned")

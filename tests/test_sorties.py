@@ -14,6 +14,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from pydrake.common.eigen_geometry import Quaternion
 
+from drake_gnc import flight_log
 from drake_gnc.config import load_mission
 from drake_gnc.diagram import build_closed_loop
 from drake_gnc.errors import InputError
@@ -197,6 +198,65 @@ def test_streamed_log_equals_the_log_in_memory(tmp_path):
     for k in a.files:
         assert np.array_equal(a[k], b[k]), k
     assert np.array_equal(a["position"], memory["position"] + [1.0, 2.0, 3.0])
+
+
+def test_streamed_log_read_a_few_rows_at_a_time(tmp_path, monkeypatch):
+    """A streamed log's row reads (ranges, chosen rows, rows at times, sorties' runs), with
+    blocks of 7 rows against numpy on the same arrays held whole."""
+    rng = np.random.default_rng(8)
+    n = 500
+    whole = {
+        "t": np.cumsum(rng.uniform(0.001, 0.01, n)),
+        "sortie": np.repeat(np.arange(1, 6, dtype=np.int16), [90, 1, 200, 9, 200]),
+        "position": rng.normal(size=(n, 3)),
+        "flag": rng.random(n) > 0.5,
+    }
+    sink, a = StreamedLog(tmp_path / "raw"), 0
+    while a < n:
+        b = min(a + int(rng.integers(1, 60)), n)
+        sink.append({k: v[a:b] for k, v in whole.items()})
+        a = b
+    stored = sink.result()
+    monkeypatch.setattr(flight_log, "BLOCK_ROWS", 7)
+    assert flight_log.length(stored) == n
+    for a, b in ((0, 1), (6, 8), (499, 500), (13, 401)):
+        assert np.array_equal(
+            flight_log.read_rows(stored, "position", a, b), whole["position"][a:b]
+        )
+    index = np.sort(rng.choice(n, 80, replace=False))
+    for k in whole:
+        assert np.array_equal(flight_log.take(stored, k, index), whole[k][index]), k
+    times = np.sort(rng.uniform(-1.0, whole["t"][-1] + 1.0, 300))
+    expected = np.minimum(np.searchsorted(whole["t"], times), n - 1)
+    assert np.array_equal(flight_log.rows_at(stored, times), expected)
+    first = np.r_[0, np.cumsum([90, 1, 200, 9])]
+    stops = np.r_[first[1:], n]
+    runs = {s: (int(a), int(b)) for s, a, b in zip(range(1, 6), first, stops, strict=True)}
+    assert flight_log.sortie_rows(stored) == runs
+    got = np.concatenate([r["flag"] for _, r in flight_log.blocks(stored, ("flag",))])
+    assert np.array_equal(got, whole["flag"])
+
+
+def test_metrics_read_in_blocks_equal_the_whole_logs(tmp_path, monkeypatch):
+    """A short flight in two sorties: its metrics.json figures from the streamed log read 7
+    rows at a time equal those of the log held in memory read whole (the sums of the RMS
+    figures to rounding)."""
+    mission = _mission(endurance_s=150.0, battery_swap_s=20.0)
+    plan = plan_mission(mission)
+    loop = build_closed_loop(plan)
+    memory = simulate_mission(mission, plan, loop, t_final=12.0, sink=MemoryLog())
+    streamed = simulate_mission(mission, plan, loop, t_final=12.0, sink=StreamedLog(tmp_path / "r"))
+    whole = memory.metrics()
+    monkeypatch.setattr(flight_log, "BLOCK_ROWS", 7)
+    parts = streamed.metrics()
+    for k in ("sim_wall_time_s", "realtime_factor"):
+        whole.pop(k), parts.pop(k)
+    rms = [k for k in whole if k.startswith("rms_")]
+    assert {k: v for k, v in parts.items() if k not in rms} == {
+        k: v for k, v in whole.items() if k not in rms
+    }
+    for k in rms:
+        np.testing.assert_allclose(parts[k], whole[k], rtol=1e-12)
 
 
 def test_vectorised_rotations_match_drake():
