@@ -25,6 +25,7 @@ from drake_gnc.diagram import Flight, build_closed_loop
 from drake_gnc.errors import FlightError
 from drake_gnc.files import atomic_folder
 from drake_gnc.flight_log import MemoryLog, StreamedLog, length, read_rows, save_log
+from drake_gnc.interrupts import deferred_sigint
 from drake_gnc.metrics import flight_metrics, surroundings
 from drake_gnc.planning import plan_mission, write_plan
 from drake_gnc.replay import write_replay
@@ -166,18 +167,23 @@ def facing(loop, position):
 
 def _write_folder(outcome: Outcome, tmp: Path, metrics=None):
     """The flight's files into the (temporary) folder `tmp`; returns (metrics, replay's
-    size in bytes)."""
+    size in bytes). A Ctrl-C is taken between the files: one inside matplotlib's or Meshcat's
+    finalizers (weakref callbacks) would be printed and ignored, and the run go on."""
     plan, log = outcome.plan, outcome.log
-    metrics = outcome.metrics() if metrics is None else dict(metrics)
-    write_plan(plan, tmp, log)
-    save_log(tmp / "log.npz", log, plan.field.frame_origin)
-    t0 = time.perf_counter()
-    svg = diagram_picture(outcome.loop.diagram, tmp)
-    replay_bytes = write_replay(tmp / "replay.html", plan, log)
-    write_report(tmp / "report.html", plan, log, metrics, svg)
-    metrics["report_build_time_s"] = time.perf_counter() - t0
-    metrics["replay_bytes"] = replay_bytes
-    (tmp / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
+    with deferred_sigint() as interrupted:
+        metrics = outcome.metrics() if metrics is None else dict(metrics)
+        interrupted()
+        write_plan(plan, tmp, log)
+        save_log(tmp / "log.npz", log, plan.field.frame_origin)
+        interrupted()
+        t0 = time.perf_counter()
+        svg = diagram_picture(outcome.loop.diagram, tmp)
+        replay_bytes = write_replay(tmp / "replay.html", plan, log)
+        interrupted()
+        write_report(tmp / "report.html", plan, log, metrics, svg)
+        metrics["report_build_time_s"] = time.perf_counter() - t0
+        metrics["replay_bytes"] = replay_bytes
+        (tmp / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
     return metrics, replay_bytes
 
 
