@@ -19,7 +19,7 @@ from pathlib import Path
 
 from drake_gnc.errors import ClusterError, FlightError, InputError
 from drake_gnc.files import atomic_folder
-from drake_gnc.interrupts import deferred_sigint
+from drake_gnc.interrupts import deferred_sigint, hold_sigint_while_compiling
 
 
 def _plan(args):
@@ -88,6 +88,7 @@ def main(argv=None):
     c.add_argument("--scheduler", default=None, help="address of a running dask scheduler")
     c.set_defaults(run=_campaign)
     args = ap.parse_args(argv)
+    hold_sigint_while_compiling()
     try:
         return args.run(args)
     except InputError as e:
