@@ -20,7 +20,7 @@ from numpy.lib import format as npy
 # The log's map-frame points: the simulation's local frame is shifted back for the file.
 POINT_KEYS = ("position", "reference_position", "estimated_position", "filter_position")
 _NPZ_ROWS = 65_536  # rows copied at a time into log.npz
-BLOCK_ROWS = 1 << 20  # rows read at a time to compute figures (an hour's log is 1.8 M)
+BLOCK_ROWS = 1 << 18  # rows read at a time to compute figures (an hour's log is 1.8 M)
 
 
 class MemoryLog:

@@ -166,7 +166,7 @@ def flight_metrics(plan, log, wall_s, seed, failure=None, around=None):
         if airframe[k] < closest[0]:
             closest = (float(airframe[k]), float(r["t"][k]), min(hull, key=lambda q: hull[q][k]))
         exc = max(exc, float(excursion(pos[:, :2]).max()))
-        flown_xy.append(pos[(-a) % step :: step, :2])
+        flown_xy.append(pos[(-a) % step :: step, :2].copy())  # a view would keep the block
         thrust = max(thrust, float(r["thrust"].max()))
         yaw_rate = max(yaw_rate, float(np.abs(r["heading_rate_rad_s"]).max()))
         for key, span in rotors.items():
@@ -177,7 +177,7 @@ def flight_metrics(plan, log, wall_s, seed, failure=None, around=None):
             mine = number == s
             last = np.flatnonzero(mine)[-1]
             f = per_sortie.setdefault(int(s), {"error": None, "airframe": np.inf})
-            f["t_end"], f["end"] = float(r["t"][last]), pos[last]
+            f["t_end"], f["end"] = float(r["t"][last]), pos[last].copy()
             if (mine & w).any():
                 f["error"] = max(f["error"] or 0.0, float(err[mine & w].max()))
             f["airframe"] = min(f["airframe"], float(airframe[mine].min()))

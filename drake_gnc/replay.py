@@ -100,6 +100,7 @@ def vine_mesh(field):
 
 
 MAX_FRAMES_PER_SORTIE = 15_000  # 20 min at 12 frames/s
+MAX_FRAMES = 100_000  # in all: Meshcat holds the whole animation in memory while it is built
 
 
 def write_replay(path, plan, log, fps=12.0):
@@ -166,11 +167,12 @@ def _record(meshcat, plan, log, fps):
     vctx = vis.GetMyContextFromRoot(ctx)
     meshcat.SetObject("/flight/pointing_command", Cylinder(0.01, 1.5), Rgba(0.9, 0.1, 0.6, 1))
     # Frames within the sorties only (not over the battery swaps), at most MAX_FRAMES_PER_SORTIE
-    # a sortie: a replay of hours stays a few MB a sortie.
+    # a sortie and MAX_FRAMES in all: a replay of hours stays a few MB a sortie, and the
+    # animation of a day's sorties within memory.
     spans = [(read_rows(log, "t", a, a + 1)[0], read_rows(log, "t", b - 1, b)[0])
              for a, b in sortie_rows(log).values()]  # fmt: skip
     flown = sum(last - first for first, last in spans)
-    fps = min(fps, MAX_FRAMES_PER_SORTIE * len(spans) / max(flown, 1e-9))
+    fps = min(fps, min(MAX_FRAMES_PER_SORTIE * len(spans), MAX_FRAMES) / max(flown, 1e-9))
     frames = np.concatenate([np.arange(first, last + 1e-9, 1.0 / fps) for first, last in spans])
     idx = rows_at(log, frames)
     quat, pos = take(log, "quaternion_wxyz", idx), take(log, "position", idx)

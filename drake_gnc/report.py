@@ -162,7 +162,7 @@ def _error_envelope(log, n=4000):
     for a, r in blocks(log, ("t", "position", "reference_position"), size):
         whole = min(len(r["t"]), m - a) // step * step  # the bins inside the first m rows
         err = np.linalg.norm(r["position"][:whole] - r["reference_position"][:whole], axis=1)
-        t.append(r["t"][:whole:step])
+        t.append(r["t"][:whole:step].copy())  # a view would keep the block
         peak.append(err.reshape(-1, step).max(axis=1))
     return np.concatenate(t), np.concatenate(peak)
 
@@ -335,7 +335,7 @@ def sortie_sections(plan, log, metrics):
         fig.colorbar(sc, ax=ax, label="|x - x_ref| (mm)")
         ax.scatter(*s.polyline[0], marker="^", s=80, c="magenta", zorder=5, label="home")
         _finish(ax, f"Sortie {s.index}: main segments {s.first + 1}-{s.last + 1}")
-        rows = "".join(
+        table = "".join(
             f"<tr><td>{html.escape(k.replace('_', ' '))}</td><td>{_fmt(fig_m[k], f)}</td></tr>"
             for k, f in (
                 ("t_takeoff_s", "{:.1f}"),
@@ -347,7 +347,7 @@ def sortie_sections(plan, log, metrics):
             )
         )
         parts.append(
-            f"<h3>Sortie {s.index}</h3>\n<table>{rows}</table>\n"
+            f"<h3>Sortie {s.index}</h3>\n<table>{table}</table>\n"
             + figures_html([(f"Sortie {s.index} over the map", figure_png(fig))])
         )
     endurance = plan.mission.endurance_s

@@ -22,6 +22,7 @@ from drake_gnc.estimator import rotations
 from drake_gnc.flight import simulate_mission
 from drake_gnc.flight_log import MemoryLog, StreamedLog, save_log
 from drake_gnc.planning import plan_mission
+from drake_gnc.report import sortie_sections
 from drake_gnc.sorties import TOUCHDOWN_GAP_M, _split
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -257,6 +258,25 @@ def test_metrics_read_in_blocks_equal_the_whole_logs(tmp_path, monkeypatch):
     }
     for k in rms:
         np.testing.assert_allclose(parts[k], whole[k], rtol=1e-12)
+
+
+def test_report_has_a_section_for_each_sortie_flown():
+    """The report's sortie sections, for two sorties flown (a log of their rows and their
+    metrics): one section each, with its own figures."""
+    plan = plan_mission(_mission(endurance_s=150.0, battery_swap_s=20.0))
+    assert len(plan.sorties) >= 2
+    rng = np.random.default_rng(9)
+    sortie = np.repeat(np.array([1, 2], np.int16), [40, 60])
+    position = rng.uniform(0.0, 10.0, (100, 3))
+    log = {"t": np.arange(100) * 0.002, "sortie": sortie, "position": position,
+           "reference_position": position + 0.001}  # fmt: skip
+    figures = {"t_takeoff_s": 0.0, "flight_time_s": 1.0, "planned_flight_time_s": 1.0,
+               "landing_error_m": 0.001, "min_airframe_clearance_m": 0.4}  # fmt: skip
+    metrics = {"sorties": [{"sortie": k, **figures, "max_position_error_m": 0.002 * k}
+                           for k in (1, 2)]}  # fmt: skip
+    html = sortie_sections(plan, log, metrics)
+    assert [html.count(f"<h3>Sortie {k}</h3>") for k in (1, 2, 3)] == [1, 1, 0]
+    assert html.count("<table>") == 2 and "4.00" in html  # sortie 2's 4 mm
 
 
 def test_vectorised_rotations_match_drake():
