@@ -19,7 +19,7 @@ from pathlib import Path
 
 from drake_gnc.errors import ClusterError, FlightError, InputError
 from drake_gnc.files import atomic_folder
-from drake_gnc.interrupts import deferred_sigint, hold_sigint_while_compiling
+from drake_gnc.interrupts import deferred_sigint
 
 
 def _plan(args):
@@ -28,7 +28,8 @@ def _plan(args):
         from drake_gnc.planning import plan_mission, write_plan
 
     mission = load_mission(args.mission)
-    plan = plan_mission(mission)
+    with deferred_sigint():  # numba compiles the planner where it first calls it (interrupts)
+        plan = plan_mission(mission)
     with atomic_folder(args.out) as tmp:
         write_plan(plan, tmp)
     print(f"plan written to {Path(args.out) / 'plan.json'}")
@@ -88,7 +89,6 @@ def main(argv=None):
     c.add_argument("--scheduler", default=None, help="address of a running dask scheduler")
     c.set_defaults(run=_campaign)
     args = ap.parse_args(argv)
-    hold_sigint_while_compiling()
     try:
         return args.run(args)
     except InputError as e:

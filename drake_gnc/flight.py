@@ -202,7 +202,8 @@ def fly(mission_path, out, seed=None, progress=None, t_final=None) -> FlightResu
     mission = load_mission(mission_path)
     if seed is not None:
         mission = dataclasses.replace(mission, seed=int(seed))
-    plan = plan_mission(mission)
+    with deferred_sigint():  # numba compiles the planner where it first calls it (interrupts)
+        plan = plan_mission(mission)
     with atomic_folder(out) as tmp:
         raw = tmp / "log.stream"
         outcome = simulate_mission(
