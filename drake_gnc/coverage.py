@@ -159,8 +159,8 @@ def _covered(s, u, lines, spacing, half, samples, run_line, run_lo, run_hi):
             continue
         ds = abs(s[k] - lines[li])
         reach = math.sqrt(max(half * half - ds * ds, 0.0))
-        lo = _first_at_least(samples, u[k] - reach)
-        hi = _first_above(samples, u[k] + reach)
+        lo = _search_even(samples, u[k] - reach, False)
+        hi = _search_even(samples, u[k] + reach, True)
         r = first[li + 1] - 1
         while r >= first[li] and run_lo[r] >= hi:
             r -= 1
@@ -169,28 +169,15 @@ def _covered(s, u, lines, spacing, half, samples, run_line, run_lo, run_hi):
 
 
 @njit
-def _first_at_least(samples, x):
-    """np.searchsorted(samples, x, "left") for evenly spaced samples: a guess from the spacing,
-    corrected against the samples themselves."""
+def _search_even(samples, x, right):
+    """np.searchsorted(samples, x, "right" if right else "left") for evenly spaced samples: a
+    guess from the spacing, corrected against the samples themselves."""
     n = len(samples)
     h = (samples[-1] - samples[0]) / (n - 1) if n > 1 else 1.0
-    i = min(max(int(math.ceil((x - samples[0]) / h)), 0), n)
-    while i > 0 and samples[i - 1] >= x:
+    i = min(max(int(math.floor((x - samples[0]) / h)), 0), n)
+    while i > 0 and (samples[i - 1] > x if right else samples[i - 1] >= x):
         i -= 1
-    while i < n and samples[i] < x:
-        i += 1
-    return i
-
-
-@njit
-def _first_above(samples, x):
-    """np.searchsorted(samples, x, "right"), as `_first_at_least`."""
-    n = len(samples)
-    h = (samples[-1] - samples[0]) / (n - 1) if n > 1 else 1.0
-    i = min(max(int(math.floor((x - samples[0]) / h)) + 1, 0), n)
-    while i > 0 and samples[i - 1] > x:
-        i -= 1
-    while i < n and samples[i] <= x:
+    while i < n and (samples[i] <= x if right else samples[i] < x):
         i += 1
     return i
 

@@ -22,30 +22,33 @@ from drake_gnc.errors import InputError
 
 
 @numba.njit(cache=True, nogil=True)
+def _cell_free(padded, x, y, x0, y0, resolution):
+    """The padded grid's cell at (x, y), coordinates clipped into the pad (non-negative, so
+    truncation is floor): the one look-up the compiled loops below share."""
+    jf = min(max((x - x0) / resolution + 1.0, 0.0), padded.shape[1] - 1.0)
+    i_f = min(max((y - y0) / resolution + 1.0, 0.0), padded.shape[0] - 1.0)
+    return padded[int(i_f), int(jf)]
+
+
+@numba.njit(cache=True, nogil=True)
 def _free_at(padded, x, y, x0, y0, resolution):
     """OccupancyGrid.is_free's look-up, compiled: the planner asks for hundreds of millions on
     a large block, and numpy's temporaries (scaled, clipped and cast copies of every
     coordinate) cost more than the look-ups."""
-    h, w = padded.shape[0] - 2, padded.shape[1] - 2
     out = np.empty(len(x), np.bool_)
     for k in range(len(x)):
-        jf = min(max((x[k] - x0) / resolution + 1.0, 0.0), w + 1.0)
-        i_f = min(max((y[k] - y0) / resolution + 1.0, 0.0), h + 1.0)
-        out[k] = padded[int(i_f), int(jf)]
+        out[k] = _cell_free(padded, x[k], y[k], x0, y0, resolution)
     return out
 
 
 @numba.njit(cache=True, nogil=True)
 def _free_beside(padded, base, offsets, n, x0, y0, resolution):
     """OccupancyGrid.free_beside's look-ups, the points made as they are read."""
-    h, w = padded.shape[0] - 2, padded.shape[1] - 2
     out = np.empty((len(base), len(offsets)), np.bool_)
     for k in range(len(base)):
         for m in range(len(offsets)):
             x, y = base[k, 0] + offsets[m] * n[0], base[k, 1] + offsets[m] * n[1]
-            jf = min(max((x - x0) / resolution + 1.0, 0.0), w + 1.0)
-            i_f = min(max((y - y0) / resolution + 1.0, 0.0), h + 1.0)
-            out[k, m] = padded[int(i_f), int(jf)]
+            out[k, m] = _cell_free(padded, x, y, x0, y0, resolution)
     return out
 
 
@@ -53,14 +56,11 @@ def _free_beside(padded, base, offsets, n, x0, y0, resolution):
 def _free_on_lines(padded, s, u, n, d, x0, y0, resolution):
     """OccupancyGrid.free_on_lines' look-ups, the points made as they are read (a beam of a
     100 ha block has millions: their coordinate arrays would cost more than the look-ups)."""
-    h, w = padded.shape[0] - 2, padded.shape[1] - 2
     out = np.empty((len(s), len(u)), np.bool_)
     for i in range(len(s)):
         sx, sy = s[i] * n[0], s[i] * n[1]
         for k in range(len(u)):
-            jf = min(max((sx + u[k] * d[0] - x0) / resolution + 1.0, 0.0), w + 1.0)
-            i_f = min(max((sy + u[k] * d[1] - y0) / resolution + 1.0, 0.0), h + 1.0)
-            out[i, k] = padded[int(i_f), int(jf)]
+            out[i, k] = _cell_free(padded, sx + u[k] * d[0], sy + u[k] * d[1], x0, y0, resolution)
     return out
 
 
