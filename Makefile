@@ -32,7 +32,7 @@ test: $(STAMP) sysdeps
 	$(PY) -m pytest -q
 
 bench: $(STAMP)
-	$(PY) benchmarks/run_all.py
+	$(PY) bench/run_all.py
 
 lint: $(STAMP)
 	$(PY) -m ruff check .

@@ -1,7 +1,7 @@
 """Command line: `drake-gnc plan MISSION.yaml --out DIR`, `drake-gnc fly MISSION.yaml --out DIR
 [--seed N]`, `drake-gnc campaign CAMPAIGN.yaml --out DIR [--workers N] [--scheduler ADDRESS]`.
 
-Exit codes (DESIGN.md): 0 done; 1 a flight that did not complete its mission (its folder is
+Exit codes (docs/contracts.md): 0 done; 1 a flight that did not complete its mission (its folder is
 written, with the reason); 2 bad input, one line `error: FILE: KEY: what is wrong`; 3 an
 internal error, one line `internal error: ...` with the traceback in `DIR.error.log`; 130
 interrupted. Outputs are built in a temporary folder beside DIR and renamed into place, so DIR
@@ -18,14 +18,15 @@ import traceback
 from pathlib import Path
 
 from drake_gnc.errors import ClusterError, FlightError, InputError
-from drake_gnc.files import atomic_folder
 from drake_gnc.interrupts import deferred_sigint
+from drake_gnc.outputs.folders import atomic_folder
 
 
 def _plan(args):
     with deferred_sigint():  # Ctrl-C inside an extension's initialisation breaks the import
         from drake_gnc.config import load_mission
-        from drake_gnc.planning import plan_mission, write_plan
+        from drake_gnc.outputs.plan_files import write_plan
+        from drake_gnc.planning.plan import plan_mission
 
     mission = load_mission(args.mission)
     with deferred_sigint():  # numba compiles the planner where it first calls it (interrupts)
@@ -38,7 +39,7 @@ def _plan(args):
 
 def _fly(args):
     with deferred_sigint():
-        from drake_gnc.flight import ProgressBar, fly
+        from drake_gnc.outputs.flight_folder import ProgressBar, fly
 
     res = fly(args.mission, args.out, seed=args.seed, progress=ProgressBar())
     m = res.metrics
@@ -57,7 +58,8 @@ def _fly(args):
 
 def _campaign(args):
     with deferred_sigint():
-        from drake_gnc.campaign import CampaignProgress, load_campaign, run_campaign
+        from drake_gnc.campaign.runner import CampaignProgress, run_campaign
+        from drake_gnc.campaign.spec import load_campaign
 
     total = load_campaign(args.campaign).runs
     s = run_campaign(args.campaign, args.out, args.workers, args.scheduler, CampaignProgress(total))

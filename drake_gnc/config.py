@@ -14,7 +14,8 @@ from pathlib import Path
 import yaml
 
 from drake_gnc.errors import InputError
-from drake_gnc.georef import georeference
+from drake_gnc.world.georef import georeference
+from drake_gnc.world.obstacles import Obstacle
 
 
 def _f(default, yaml_key=None, lo=None, hi=None, lo_open=False, doc=""):
@@ -202,31 +203,6 @@ class VerdictConfig:
     max_pointing_error_deg: float = _f(15.0, "max_pointing_error", lo=0.0, lo_open=True)
 
 
-# The height perception gives a cylinder whose top no lidar beam has seen (docs/perception.md):
-# taller than any ceiling, so that no detour plans to fly over a top it does not know.
-UNSEEN_TOP_HEIGHT_M = 1000.0
-
-
-@dataclass(frozen=True)
-class Obstacle:
-    """A vertical cylinder standing on the ground, unknown to the planner (Sec. 3.5), map
-    frame, m. `base` is the ground's height at its centre: 0 as read, set by `standing_on`."""
-
-    x: float
-    y: float
-    radius: float
-    height: float
-    base: float = 0.0
-
-    @property
-    def top(self):
-        return self.base + self.height
-
-    def standing_on(self, terrain):
-        """The obstacle on the DEM's ground (`terrain.Terrain`)."""
-        return dataclasses.replace(self, base=float(terrain.height(self.x, self.y)))
-
-
 @dataclass(frozen=True)
 class Mission:
     path: Path
@@ -396,6 +372,19 @@ def parse_mission(data: dict, path) -> Mission:
         + tuple(_SECTIONS)
         + ("endurance_s",),
     )
+    values.update(_parse_paths(data, path))
+    values.update(_parse_georeference(data, path))
+    values.update(_parse_sorties(data, path))
+    values.update(_parse_flight(data, path))
+    values.update(_parse_sections(data, path))
+    mission = Mission(path=path.resolve(), **values)
+    _check_consistency(mission)
+    georeference(mission)  # an unknown or unusable CRS is bad input now, not later
+    return mission
+
+
+def _parse_paths(data, path):
+    """`map` or `field` (exactly one), `dem`: files beside the mission."""
     given = [k for k in ("map", "field") if data.get(k) is not None]
     if not given:
         raise InputError(
@@ -403,13 +392,20 @@ def parse_mission(data: dict, path) -> Mission:
         )
     if len(given) == 2:
         raise InputError(path, "field", "give either `map` or `field`, not both")
+    values = {}
     for key in _PATHS:
         if key in data and data[key] is not None:
             if not isinstance(data[key], str) or not data[key]:
                 raise InputError(path, key, f"expected a file path, got {data[key]!r}")
             values[key] = (path.parent / data[key]).resolve()
+    return values
+
+
+def _parse_georeference(data, path):
+    """`crs` or `origin_lla` (at most one)."""
     if data.get("crs") is not None and data.get("origin_lla") is not None:
         raise InputError(path, "origin_lla", "give either `crs` or `origin_lla`, not both")
+    values = {}
     if data.get("crs") is not None:
         if not isinstance(data["crs"], str) or not data["crs"]:
             raise InputError(
@@ -423,12 +419,24 @@ def parse_mission(data: dict, path) -> Mission:
         if not -180.0 <= lon <= 180.0:
             raise InputError(path, "origin_lla[1]", "longitude must be in [-180, 180] deg")
         values["origin_lla"] = (lat, lon, alt)
+    return values
+
+
+def _parse_sorties(data, path):
+    """`endurance` (s) and `home` ([x, y])."""
+    values = {}
     if data.get("endurance") is not None:
         values["endurance_s"] = _number(path, "endurance", data["endurance"])
         if values["endurance_s"] <= 0:
             raise InputError(path, "endurance", "must be > 0 (s of flight per battery)")
     if data.get("home") is not None:
         values["home"] = _vector(path, "home", data["home"], 2)
+    return values
+
+
+def _parse_flight(data, path):
+    """`pointing_target`, `seed` and `obstacles`."""
+    values = {}
     if "pointing_target" in data:
         pt = data["pointing_target"]
         values["pointing_target"] = (
@@ -443,6 +451,13 @@ def parse_mission(data: dict, path) -> Mission:
     if not isinstance(obstacles, list):
         raise InputError(path, "obstacles", "expected a list of cylinders")
     values["obstacles"] = tuple(_parse_obstacle(path, i, o) for i, o in enumerate(obstacles))
+    return values
+
+
+def _parse_sections(data, path):
+    """The sections (`vehicle`, `sensors`, ...), each a typed dataclass; the realistic
+    sensors' attitude filter is the estimator's."""
+    values = {}
     for name, cls in _SECTIONS.items():
         if data.get(name) is not None:
             values[name] = cls(**_parse_fields(cls, data[name], path, f"{name}."))
@@ -458,13 +473,19 @@ def parse_mission(data: dict, path) -> Mission:
                 "sensors.model realistic needs ekf: its accelerometer measures specific force, "
                 "not the vertical the other filters read",
             )
-    mission = Mission(path=path.resolve(), **values)
-    _check_consistency(mission)
-    georeference(mission)  # an unknown or unusable CRS is bad input now, not later
-    return mission
+    return values
 
 
 def _check_consistency(m: Mission):
+    """What no single key's range can say: the keys that must agree with each other."""
+    _check_vehicle(m)
+    _check_clocks(m)
+    if m.sensors.model == "realistic":
+        _check_realistic_sensors(m)
+    _check_directions(m)
+
+
+def _check_vehicle(m: Mission):
     p = m.path
     if min(m.vehicle.inertia_kg_m2) <= 0:
         raise InputError(p, "vehicle.inertia", "must be positive")
@@ -490,12 +511,10 @@ def _check_consistency(m: Mission):
         raise InputError(p, "controller.rho", "must be positive")
     if min(m.controller.k_omega) <= 0:
         raise InputError(p, "controller.k_omega", "must be positive")
-    for key, v in (
-        ("gravity_direction", m.sensors.gravity_direction),
-        ("magnetic_direction", m.sensors.magnetic_direction),
-    ):
-        if math.hypot(*v) < 1e-9:
-            raise InputError(p, f"sensors.{key}", "must be a non-zero vector")
+
+
+def _check_clocks(m: Mission):
+    """Every clock ticks a whole number of control ticks apart."""
     clocks = [("replanner.range_rate", m.replanner.range_rate_hz)]
     if m.wind is not None:
         clocks.append(("wind.rate", m.wind.rate_hz))
@@ -503,25 +522,39 @@ def _check_consistency(m: Mission):
         ticks = m.sensors.rate_hz / rate
         if abs(ticks - round(ticks)) > 1e-9 * ticks or round(ticks) < 1:
             raise InputError(
-                p,
+                m.path,
                 key,
                 f"{rate:g} Hz is not sensors.rate_hz ({m.sensors.rate_hz:g} Hz) over a whole "
                 "number: its updates must fall on the controller's ticks",
             )
-    if m.sensors.model == "realistic":
-        for key in ("gnss_rate", "lidar_rate"):
-            ticks = m.sensors.rate_hz / getattr(m.sensors, f"{key}_hz")
-            if abs(ticks - round(ticks)) > 1e-9 * ticks or round(ticks) < 1:
-                raise InputError(p, f"sensors.{key}", "must be sensors.rate_hz over a whole number")
-        if m.sensors.lidar_channels != round(m.sensors.lidar_channels):
-            raise InputError(p, "sensors.lidar_channels", "must be a whole number")
-        latency = m.sensors.gnss_latency_s * m.sensors.rate_hz
-        if abs(latency - round(latency)) > 1e-6:
-            raise InputError(p, "sensors.gnss_latency", "must be a whole number of control ticks")
-        if m.sensors.gnss_latency_s * m.sensors.gnss_rate_hz >= 1.0 - 1e-9:
-            raise InputError(
-                p, "sensors.gnss_latency", "must be less than the fixes' period, 1 / gnss_rate"
-            )
+
+
+def _check_realistic_sensors(m: Mission):
+    p, sens = m.path, m.sensors
+    for key in ("gnss_rate", "lidar_rate"):
+        ticks = sens.rate_hz / getattr(sens, f"{key}_hz")
+        if abs(ticks - round(ticks)) > 1e-9 * ticks or round(ticks) < 1:
+            raise InputError(p, f"sensors.{key}", "must be sensors.rate_hz over a whole number")
+    if sens.lidar_channels != round(sens.lidar_channels):
+        raise InputError(p, "sensors.lidar_channels", "must be a whole number")
+    latency = sens.gnss_latency_s * sens.rate_hz
+    if abs(latency - round(latency)) > 1e-6:
+        raise InputError(p, "sensors.gnss_latency", "must be a whole number of control ticks")
+    if sens.gnss_latency_s * sens.gnss_rate_hz >= 1.0 - 1e-9:
+        raise InputError(
+            p, "sensors.gnss_latency", "must be less than the fixes' period, 1 / gnss_rate"
+        )
+
+
+def _check_directions(m: Mission):
+    """The two measured directions: non-zero and not parallel."""
+    p = m.path
+    for key, v in (
+        ("gravity_direction", m.sensors.gravity_direction),
+        ("magnetic_direction", m.sensors.magnetic_direction),
+    ):
+        if math.hypot(*v) < 1e-9:
+            raise InputError(p, f"sensors.{key}", "must be a non-zero vector")
     g = _unit(m.sensors.gravity_direction)
     b = _unit(m.sensors.magnetic_direction)
     if abs(sum(x * y for x, y in zip(g, b, strict=True))) > 0.99:

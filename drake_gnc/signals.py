@@ -40,6 +40,12 @@ PLANT_STATE = layout("PlantState", quaternion=4, position=3, angular_velocity_wo
 # derivatives (m/s, m/s^2, m/s^3, m/s^4).
 REFERENCE = layout("Reference", position=3, velocity=3, acceleration=3, jerk=3, snap=3)
 
+# The Riccati generator's state x (Eq. 2): position (m), velocity (m/s), acceleration (m/s^2),
+# jerk (m/s^3), map frame (its input u is the snap); and a way-point's output y_i (Eq. 3):
+# position, velocity, acceleration. REFERENCE's first fields are x's.
+TRAJECTORY_STATE = layout("TrajectoryState", position=3, velocity=3, acceleration=3, jerk=3)
+WAYPOINT_OUTPUT = layout("WaypointOutput", position=3, velocity=3, acceleration=3)
+
 # The IMU's output: the measured directions of r_1 ("up") and r_2 (magnetic), body frame,
 # unitless, and the gyro (rad/s, body frame).
 IMU = layout("Imu", v1=3, v2=3, gyro=3)
@@ -51,6 +57,18 @@ INERTIAL = layout("Inertial", accel=3, gyro=3, magnetometer=3)
 # The GNSS receiver's last delivered fix: position (m) and velocity (m/s), map frame, the
 # time it was taken (s) and its sequence number (1 for the fix held before the flight).
 GNSS_FIX = layout("GnssFix", position=3, velocity=3, time=1, sequence=1)
+
+# The estimator's nominal state: position (m), velocity (m/s), map frame; the quaternion (w, x,
+# y, z) of R (body to map); the gyro bias (rad/s, body frame).
+NAV_STATE = layout("NavState", position=3, velocity=3, quaternion=4, gyro_bias=3)
+# Its error state: dp (m), dv (m/s), dtheta (rad, body frame: R = R_hat Exp(dtheta)), db_g
+# (rad/s); the covariance's rows and columns, the sigmas. The correction not yet passed to
+# the output is its first three fields.
+ERROR_STATE = layout("ErrorState", position=3, velocity=3, attitude=3, gyro_bias=3)
+NAV_GROUPS = groups(NAV_STATE, position_velocity=("position", "velocity"))
+ERROR_GROUPS = groups(
+    ERROR_STATE, position_velocity=("position", "velocity"), correction=("position", "attitude")
+)
 
 # The estimator's state (estimator.estimator_tick). What the controller reads, the output
 # [smoothing]: the IMU's layout (R_hat^T r_1, R_hat^T r_2, bias-corrected gyro) and p_hat,
@@ -115,6 +133,26 @@ CONTROLLER_OUTPUTS = groups(
     integral=("position_integral", "position_integral"),
 )
 
+# The controller's command port (its state's first group): the collective thrust (N) and the
+# body torque (N m, body frame); its pointing port: b2_d and b3_d (map frame, unit); its
+# heading port: psi (rad), psi' (rad/s) and the started flag.
+COMMAND = layout("Command", thrust=1, torque=3)
+POINTING = layout("Pointing", pointing_command=3, thrust_direction_command=3)
+HEADING = layout("Heading", heading=1, heading_rate=1, started=1)
+
+# A generalized force on the free body, as MultibodyPlant orders its velocities: torque (N m),
+# then force (N), map frame.
+GENERALIZED_FORCE = layout("GeneralizedForce", torque=3, force=3)
+# The air's log rows (wind.Aerodynamics): the wind at the vehicle (m/s, map frame) and the
+# generalized force the air applies.
+AIR_LOG = layout("AirLog", wind_velocity=3, generalized_force=GENERALIZED_FORCE.size)
+
+# Perception's world model (perception.World), as numba reads it: an unmapped cylinder (m,
+# local frame: centre, radius, the ground's height at its centre, its top), and the DEM's
+# grid (its first pixel centre, spacing, m, and 1.0 when the ground is flat z = 0).
+CYLINDER = layout("Cylinder", x=1, y=1, radius=1, base=1, top=1)
+DEM_GRID = layout("DemGrid", x0=1, y0=1, dx=1, dy=1, flat=1)
+
 # The re-planner's status: its mode (replanner.Mode), the obstacle of the last episode (-1:
 # none), the time shift of the global trajectory (s), the episode count, the last episode's
 # start (s).
@@ -127,9 +165,9 @@ FLIGHT_LOG = layout(
     "FlightLog",
     state=PLANT_STATE.size,
     reference=REFERENCE.size,
-    command=4,
-    pointing=6,
-    heading=3,
+    command=COMMAND.size,
+    pointing=POINTING.size,
+    heading=HEADING.size,
     rotors=4,
     imu=IMU.size,
 )

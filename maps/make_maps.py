@@ -20,7 +20,7 @@ from scipy import ndimage
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from drake_gnc.terrain import write_dem  # noqa: E402
+from drake_gnc.world.dem import write_dem  # noqa: E402
 
 HERE = Path(__file__).resolve().parent
 RES = 0.05  # m per cell: a 0.435 m airframe plus 0.3 m margin leaves 0.43 m of a 1.9 m corridor

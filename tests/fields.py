@@ -3,7 +3,7 @@
 import numpy as np
 from matplotlib.path import Path as Polygon
 
-from drake_gnc.terrain import OccupancyGrid
+from drake_gnc.world.grid import OccupancyGrid
 
 RES = 0.1
 

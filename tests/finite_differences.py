@@ -3,7 +3,7 @@ of R_d(t)."""
 
 import numpy as np
 
-from drake_gnc.controller import desired_attitude
+from drake_gnc.systems.controller import desired_attitude
 
 
 def turning_heading(t):

@@ -17,10 +17,10 @@ import pytest
 import yaml
 from processes import CHROMIUM, screenshot
 
-from drake_gnc.campaign import draw, load_campaign, prepare
-from drake_gnc.campaign_report import wilson_interval
+from drake_gnc.campaign.report import wilson_interval
+from drake_gnc.campaign.spec import draw, load_campaign, prepare
 from drake_gnc.config import parse_mission
-from drake_gnc.planning import plan_mission
+from drake_gnc.planning.plan import plan_mission
 
 ROOT = Path(__file__).resolve().parents[1]
 FLAT = ROOT / "maps" / "flat_rectangle"
@@ -347,7 +347,7 @@ def test_a_folder_of_another_campaign_is_refused(local_campaign, tmp_path):
 def test_a_cluster_without_workers_stops_the_campaign_instead_of_hanging(tmp_path, monkeypatch):
     """Runs wait for workers forever: with none for NO_WORKERS_S the campaign stops, says
     why, and keeps what it has (here nothing) for the same command to resume."""
-    import drake_gnc.campaign as campaign
+    import drake_gnc.campaign.runner as campaign
     from drake_gnc.errors import ClusterError
 
     port = _free_port()

@@ -1,4 +1,4 @@
-"""`drake-gnc plan`: the files of DESIGN.md, and bad input as one line with exit code 2."""
+"""`drake-gnc plan`: the files of docs/contracts.md, and bad input as one line with exit code 2."""
 
 import csv
 import shutil
@@ -9,8 +9,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from drake_gnc.reference import PiecewiseReference
-from drake_gnc.riccati import solve_min_snap
+from drake_gnc.planning.riccati import solve_min_snap
+from drake_gnc.planning.trajectory import PiecewiseReference
 
 ROOT = Path(__file__).resolve().parents[1]
 FLAT = ROOT / "maps" / "flat_rectangle"
@@ -142,7 +142,7 @@ def test_corridors_that_cannot_be_joined(tmp_path):
 
 
 def test_dem_off_map(scenario, tmp_path):
-    from drake_gnc.terrain import write_dem
+    from drake_gnc.world.dem import write_dem
 
     write_dem(scenario / "dem.tif", np.zeros((4, 4)), 100.0, 104.0, 1.0)
     line = _bad(scenario, tmp_path, key="extent")
@@ -150,7 +150,7 @@ def test_dem_off_map(scenario, tmp_path):
 
 
 def test_dem_with_nan(scenario, tmp_path):
-    from drake_gnc.terrain import write_dem
+    from drake_gnc.world.dem import write_dem
 
     z = np.zeros((40, 60))
     z[3, 3] = np.nan

@@ -8,10 +8,11 @@ import pytest
 from finite_differences import assert_desired_rates_match
 
 from drake_gnc.config import load_mission
-from drake_gnc.controller import control_law, make_gains
-from drake_gnc.diagram import build_closed_loop, simulate
-from drake_gnc.planning import plan_mission
-from drake_gnc.stability import hover_trajectory
+from drake_gnc.planning.plan import plan_mission
+from drake_gnc.sim.diagram import build_closed_loop
+from drake_gnc.sim.flight import simulate
+from drake_gnc.sim.stability import hover_trajectory
+from drake_gnc.systems.controller import control_law, make_gains
 
 ROOT = __import__("pathlib").Path(__file__).resolve().parents[1]
 

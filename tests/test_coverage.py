@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 from fields import vineyard
 
-from drake_gnc.coverage import _densify, plan_coverage
-from drake_gnc.terrain import Terrain
-from drake_gnc.waypoints import make_waypoints
+from drake_gnc.planning.isoa import _densify, plan_coverage
+from drake_gnc.planning.waypoints import make_waypoints
+from drake_gnc.world.dem import Terrain
 
 
 def _check(grid, path, swath=2.5):
@@ -119,7 +119,7 @@ def test_beam_coverage_is_the_distance_to_the_flown_samples():
     """The objective's coverage test (runs of flown samples searched per line) against brute
     force: a point is covered when a flown sample of its nearest main line lies within half a
     swath of it, the flown samples listed one by one from the segments."""
-    from drake_gnc.coverage import ISOAPlanner, _Beam
+    from drake_gnc.planning.isoa import ISOAPlanner, _Beam
 
     grid = vineyard([[0, 0], [30, 0], [24, 18], [3, 14]], 20.0, [2.5 * k for k in range(8)])
     planner = ISOAPlanner(grid, grid.inflated(0.3), 2.5)
@@ -144,8 +144,8 @@ def test_min_clearance_is_brute_force_over_the_edge_cells():
     """The path's clearance (a search round each point that skips the points its Lipschitz
     bound clears) against every point against every occupied cell with a free side, and the
     map's edge, on random grids and random walks that double back."""
-    from drake_gnc.coverage import min_clearance
-    from drake_gnc.terrain import OccupancyGrid
+    from drake_gnc.planning.isoa import min_clearance
+    from drake_gnc.world.grid import OccupancyGrid
 
     rng = np.random.default_rng(4)
     for _ in range(20):
@@ -169,8 +169,8 @@ def test_coverage_fraction_is_the_distance_to_the_path():
     """The reported coverage (free cells binned round the densified path) against brute
     force: the share of the free cells whose centre lies within swath/2 (plus half a cell) of
     a point of the path, every cell against every point."""
-    from drake_gnc.coverage import coverage_fraction
-    from drake_gnc.terrain import OccupancyGrid
+    from drake_gnc.planning.isoa import coverage_fraction
+    from drake_gnc.world.grid import OccupancyGrid
 
     rng = np.random.default_rng(6)
     for swath in (0.4, 2.5, 7.0):
@@ -187,7 +187,7 @@ def test_coverage_fraction_is_the_distance_to_the_path():
 def test_occupied_per_block_counts_each_blocks_cells():
     """The block counts the spectral seed and the row finder read, against numpy's reshape of
     the whole blocks (the cells past the last whole block left out)."""
-    from drake_gnc.coverage import occupied_per_block
+    from drake_gnc.planning.isoa import occupied_per_block
 
     rng = np.random.default_rng(7)
     for _ in range(20):

@@ -15,12 +15,15 @@ from pydrake.trajectories import PiecewisePolynomial
 from scipy import stats
 
 from drake_gnc.config import SensorConfig, WindConfig, load_mission
-from drake_gnc.diagram import Flight, build_closed_loop, simulate, tick_period
-from drake_gnc.planning import plan_mission
-from drake_gnc.sensors import Gnss, InertialSensors
+from drake_gnc.planning.plan import plan_mission
 from drake_gnc.signals import ESTIMATOR_STATE, GNSS_FIX, INERTIAL, PLANT_STATE
-from drake_gnc.stability import hover_trajectory
-from drake_gnc.terrain import Field, OccupancyGrid, Terrain
+from drake_gnc.sim.diagram import build_closed_loop, tick_period
+from drake_gnc.sim.flight import Flight, simulate
+from drake_gnc.sim.stability import hover_trajectory
+from drake_gnc.systems.sensors import Gnss, InertialSensors
+from drake_gnc.world.dem import Terrain
+from drake_gnc.world.field import Field
+from drake_gnc.world.grid import OccupancyGrid
 
 ROOT = __import__("pathlib").Path(__file__).resolve().parents[1]
 G = 9.81
@@ -248,7 +251,8 @@ def test_realistic_flight_folder_shows_the_estimator(tmp_path):
     sigma, and the report's figures of them and of the rotors against their limits."""
     import json
 
-    from drake_gnc.flight import simulate_mission, write_flight
+    from drake_gnc.outputs.flight_folder import write_flight
+    from drake_gnc.sim.mission import simulate_mission
 
     outcome = simulate_mission(_mission(), t_final=8.0)
     write_flight(outcome, tmp_path / "out")

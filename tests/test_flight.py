@@ -10,7 +10,7 @@ import pytest
 from processes import CHROMIUM, screenshot, start_fly
 
 from drake_gnc.cli import main
-from drake_gnc.flight import fly
+from drake_gnc.outputs.flight_folder import fly
 
 ROOT = __import__("pathlib").Path(__file__).resolve().parents[1]
 BARS_M = {"flat_rectangle": 2.8e-3, "tilted_hexagon": 4.1e-3}

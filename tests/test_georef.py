@@ -18,8 +18,9 @@ from pyproj import CRS, Geod, Transformer
 from shapely.geometry import LineString, Polygon
 
 from drake_gnc.config import load_mission
-from drake_gnc.planning import plan_mission
-from drake_gnc.terrain import load_field, write_dem
+from drake_gnc.planning.plan import plan_mission
+from drake_gnc.world.dem import write_dem
+from drake_gnc.world.field import load_field
 
 ROOT = Path(__file__).resolve().parents[1]
 HEXAGON = ROOT / "maps" / "tilted_hexagon"
@@ -328,7 +329,7 @@ def test_geojson_in_wgs84_is_projected_into_the_missions_crs(tmp_path):
 def test_north_arrow_follows_the_meridian_convergence():
     """West of UTM 32's central meridian (9 E) true north leans east of grid north by about
     (9 - lon) sin(lat) deg (the convergence's first-order formula)."""
-    from drake_gnc.georef import Georeference, projected_crs
+    from drake_gnc.world.georef import Georeference, projected_crs
 
     geo = Georeference(projected_crs(UTM32, "m", "crs"))
     for lon, lat in ((8.0, 44.7), (7.2, 46.0), (10.5, 45.0)):
@@ -340,7 +341,7 @@ def test_north_arrow_follows_the_meridian_convergence():
 def test_flight_writes_the_flown_path_in_wgs84(tmp_path):
     """After `fly`, path.geojson holds the flown path, which converted back (pyproj) is the
     log's position; log.npz and waypoints.csv are in the map frame (CRS coordinates)."""
-    from drake_gnc.flight import fly
+    from drake_gnc.outputs.flight_folder import fly
 
     out = tmp_path / "out"
     fly(ROOT / "maps" / "curved_block" / "mission.yaml", out, t_final=6.0)

@@ -13,10 +13,12 @@ from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import DiagramBuilder
 from pydrake.systems.primitives import ConstantVectorSource
 
-from drake_gnc.config import Obstacle, SensorConfig, load_mission
-from drake_gnc.diagram import tick_period
-from drake_gnc.flight import simulate_mission
-from drake_gnc.perception import (
+from drake_gnc.config import SensorConfig, load_mission
+from drake_gnc.outputs.metrics import outcome_metrics
+from drake_gnc.signals import ESTIMATOR_OUTPUTS, ESTIMATOR_STATE, PLANT_STATE
+from drake_gnc.sim.diagram import tick_period
+from drake_gnc.sim.mission import simulate_mission
+from drake_gnc.systems.perception import (
     Lidar,
     Perception,
     World,
@@ -24,8 +26,9 @@ from drake_gnc.perception import (
     cast_ray,
     fit_circle,
 )
-from drake_gnc.signals import ESTIMATOR_OUTPUTS, ESTIMATOR_STATE, PLANT_STATE
-from drake_gnc.terrain import Field, Terrain
+from drake_gnc.world.dem import Terrain
+from drake_gnc.world.field import Field
+from drake_gnc.world.obstacles import Obstacle
 
 SLOPE = (0.03, -0.02)  # the test field's ground: z = 0.03 x - 0.02 y + 0.1
 
@@ -196,7 +199,7 @@ def test_realistic_flight_avoids_an_obstacle_it_only_sees_by_lidar(tmp_path):
     assert outcome.failure is None, outcome.failure
     log = outcome.log
     assert (log["replanner_obstacle"] == 0).any()  # an episode, on perception's obstacle 0
-    m = outcome.metrics()
+    m = outcome_metrics(outcome)
     assert m["min_airframe_clearance_m"] > 0.0
     p = log["position"]
     centre_distance = np.hypot(p[:, 0] - 8.0, p[:, 1] - 1.25)

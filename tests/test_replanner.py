@@ -10,23 +10,28 @@ import pytest
 from fields import flat_rectangle_mission
 from scipy.linalg import expm
 
-from drake_gnc.config import UNSEEN_TOP_HEIGHT_M, Obstacle, ReplannerConfig, load_mission
-from drake_gnc.diagram import Flight, build_closed_loop, collect_log, simulate
+from drake_gnc.config import ReplannerConfig, load_mission
 from drake_gnc.errors import FlightError
-from drake_gnc.flight import fly
-from drake_gnc.metrics import corridor_excursion_m
-from drake_gnc.planning import plan_mission
-from drake_gnc.replanner import (
+from drake_gnc.outputs.flight_folder import fly
+from drake_gnc.outputs.metrics import corridor_excursion_m
+from drake_gnc.planning.plan import plan_mission
+from drake_gnc.planning.replanner import (
     ChainFilter,
     Mode,
-    RangeSensor,
     Way,
     apf_velocity,
-    cylinder_distance,
     plan_episode,
     run_particle,
 )
-from drake_gnc.verdict import obstacle_clearance_m
+from drake_gnc.sim.diagram import build_closed_loop
+from drake_gnc.sim.flight import Flight, collect_log, simulate
+from drake_gnc.systems.replanner import RangeSensor
+from drake_gnc.world.obstacles import (
+    UNSEEN_TOP_HEIGHT_M,
+    Obstacle,
+    cylinder_distance,
+    obstacle_clearance_m,
+)
 
 ROOT = __import__("pathlib").Path(__file__).resolve().parents[1]
 FLAT = ROOT / "maps" / "flat_rectangle"
@@ -367,7 +372,13 @@ def test_step_is_pure_and_needs_no_drake(flat_plan):
     """The mode machine alone, on numbers: an obstacle sensed ahead starts an episode; the
     state given to `step` is left as it was; the same state and ranges give the same result;
     the reference it plays starts where the global one is and stays continuous."""
-    from drake_gnc.replanner import ReplannerSetup, Sensed, initial_state, reference_at, step
+    from drake_gnc.planning.replanner import (
+        ReplannerSetup,
+        Sensed,
+        initial_state,
+        reference_at,
+        step,
+    )
 
     plan, cfg = flat_plan, ReplannerConfig()
     ob = Obstacle(8.0, 1.25, 0.2, 1.5)
@@ -397,7 +408,8 @@ def test_step_is_pure_and_needs_no_drake(flat_plan):
 def test_threat_test_is_the_distance_of_every_sample(flat_plan):
     """The vectorised distances (threat test, obstacle clearance) against `cylinder_distance`
     sample by sample."""
-    from drake_gnc.replanner import ReplannerSetup, _threatens, surface_distances
+    from drake_gnc.planning.replanner import ReplannerSetup, _threatens
+    from drake_gnc.world.obstacles import surface_distances
 
     w = flat_plan.waypoints
     obs = [Obstacle(8.0, 1.25, 0.2, 1.5), Obstacle(12.0, 4.1, 0.15, 3.7, base=0.3)]
@@ -465,8 +477,8 @@ def test_obstacle_on_the_path_just_before_a_corner_is_passed(tmp_path):
 def test_room_is_the_signed_distance_to_the_inflated_free_space():
     """Room.signed_m against a brute-force distance between cell centres, and the confined
     velocity never leaves: random points and velocities near the edge."""
-    from drake_gnc.replanner import Room
-    from drake_gnc.terrain import OccupancyGrid
+    from drake_gnc.planning.replanner import Room
+    from drake_gnc.world.grid import OccupancyGrid
 
     rng = np.random.default_rng(3)
     free = np.ones((30, 40), bool)

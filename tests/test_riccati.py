@@ -5,9 +5,10 @@ import pytest
 from reference_minsnap import kkt_min_snap, sweep_ode, zoh_min_snap
 
 from drake_gnc.config import load_mission
-from drake_gnc.planning import plan_mission
-from drake_gnc.reference import PiecewiseReference, make_reference_source
-from drake_gnc.riccati import default_weights, solve_min_snap
+from drake_gnc.planning.plan import plan_mission
+from drake_gnc.planning.riccati import default_weights, solve_min_snap
+from drake_gnc.planning.trajectory import PiecewiseReference
+from drake_gnc.systems.reference import make_reference_source
 
 ROOT = __import__("pathlib").Path(__file__).resolve().parents[1]
 DEFAULT_W = (1e4, 1e3, 10.0)

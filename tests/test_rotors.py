@@ -9,8 +9,8 @@ from pydrake.systems.framework import DiagramBuilder
 from pydrake.systems.primitives import ConstantVectorSource, VectorLogSink
 
 from drake_gnc.config import VehicleConfig, load_mission
-from drake_gnc.flight import simulate_mission
-from drake_gnc.plant import rotor_dynamics
+from drake_gnc.sim.mission import simulate_mission
+from drake_gnc.systems.plant import rotor_dynamics
 
 
 @pytest.mark.parametrize("tau", [0.005, 0.03])

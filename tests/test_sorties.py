@@ -14,16 +14,17 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from pydrake.common.eigen_geometry import Quaternion
 
-from drake_gnc import flight_log
 from drake_gnc.config import load_mission
-from drake_gnc.diagram import build_closed_loop
 from drake_gnc.errors import InputError
-from drake_gnc.estimator import rotations
-from drake_gnc.flight import simulate_mission
-from drake_gnc.flight_log import MemoryLog, StreamedLog, save_log
-from drake_gnc.planning import plan_mission
-from drake_gnc.report import sortie_sections
-from drake_gnc.sorties import TOUCHDOWN_GAP_M, _split
+from drake_gnc.math.rotations import rotations
+from drake_gnc.outputs.metrics import outcome_metrics
+from drake_gnc.outputs.report import sortie_sections
+from drake_gnc.planning.plan import plan_mission
+from drake_gnc.planning.sorties import TOUCHDOWN_GAP_M, _split
+from drake_gnc.sim import flight_log
+from drake_gnc.sim.diagram import build_closed_loop
+from drake_gnc.sim.flight_log import MemoryLog, StreamedLog, save_log
+from drake_gnc.sim.mission import simulate_mission
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "maps"))
@@ -153,7 +154,7 @@ def test_sorties_cover_every_corridor_once_from_home(tmp_path, theta, headland, 
 def test_flown_sorties_take_off_and_land_at_home_within_endurance():
     mission = _mission(endurance_s=150.0, battery_swap_s=20.0)
     out = simulate_mission(mission)
-    m = out.metrics()
+    m = outcome_metrics(out)
     assert m["mission_completed"], m["failure"]
     plan, log = out.plan, out.log
     assert [s["sortie"] for s in m["sorties"]] == [1, 2]
@@ -176,7 +177,7 @@ def test_a_sortie_over_its_endurance_is_not_completed():
     mission = _mission(endurance_s=150.0, battery_swap_s=20.0)
     plan = plan_mission(mission)
     short = dataclasses.replace(plan, mission=dataclasses.replace(mission, endurance_s=100.0))
-    m = simulate_mission(short.mission, short).metrics()
+    m = outcome_metrics(simulate_mission(short.mission, short))
     assert not m["mission_completed"] and m["failure"].startswith("battery: sortie 1 flew")
 
 
@@ -247,9 +248,9 @@ def test_metrics_read_in_blocks_equal_the_whole_logs(tmp_path, monkeypatch):
     loop = build_closed_loop(plan)
     memory = simulate_mission(mission, plan, loop, t_final=12.0, sink=MemoryLog())
     streamed = simulate_mission(mission, plan, loop, t_final=12.0, sink=StreamedLog(tmp_path / "r"))
-    whole = memory.metrics()
+    whole = outcome_metrics(memory)
     monkeypatch.setattr(flight_log, "BLOCK_ROWS", 7)
-    parts = streamed.metrics()
+    parts = outcome_metrics(streamed)
     for k in ("sim_wall_time_s", "realtime_factor"):
         whole.pop(k), parts.pop(k)
     rms = [k for k in whole if k.startswith("rms_")]

@@ -5,7 +5,8 @@ import pytest
 from PIL import Image
 
 from drake_gnc.errors import InputError
-from drake_gnc.terrain import load_dem, load_occupancy_map, write_dem
+from drake_gnc.world.dem import load_dem, write_dem
+from drake_gnc.world.rosmap import load_occupancy_map
 
 
 def _map(tmp_path, pixels, negate=0, origin=(0.0, 0.0, 0.0), res=0.5, ext="png", **kw):
@@ -96,7 +97,7 @@ def test_dem_nan_rejected(tmp_path):
 def test_is_free_compiled_lookup_matches_the_cells():
     """is_free against the cell each point falls in, computed here from the grid's
     geometry: inside free cells True, in occupied cells and off the map False."""
-    from drake_gnc.terrain import OccupancyGrid
+    from drake_gnc.world.grid import OccupancyGrid
 
     rng = np.random.default_rng(0)
     g = OccupancyGrid(rng.random((30, 40)) > 0.3, 0.05, np.array([-1.0, 2.0]))
@@ -112,7 +113,7 @@ def test_line_look_ups_are_is_free_at_their_points():
     """The beam's look-ups, which make each point as they read it, give what is_free gives at
     the points s_i n + u_k d and base_k + o_m n built here as arrays, bit for bit (the same
     arithmetic)."""
-    from drake_gnc.terrain import OccupancyGrid
+    from drake_gnc.world.grid import OccupancyGrid
 
     rng = np.random.default_rng(1)
     g = OccupancyGrid(rng.random((60, 80)) > 0.4, 0.05, np.array([0.5, -1.0]))
@@ -134,7 +135,7 @@ def test_inflation_is_scipys_dilation_by_the_disk():
     (cells whose squares come nearer than the radius) on random grids, radii and cells."""
     from scipy import ndimage
 
-    from drake_gnc.terrain import OccupancyGrid
+    from drake_gnc.world.grid import OccupancyGrid
 
     rng = np.random.default_rng(5)
     for _ in range(40):

@@ -11,14 +11,15 @@ from pydrake.systems.framework import DiagramBuilder
 from pydrake.systems.primitives import ConstantVectorSource, VectorLogSink
 
 from drake_gnc.config import SensorConfig, load_mission
-from drake_gnc.controller import desired_attitude, heading_profile, make_gains
-from drake_gnc.diagram import build_closed_loop, simulate
 from drake_gnc.errors import FlightError
-from drake_gnc.metrics import surroundings, tracking_figures
-from drake_gnc.planning import plan_mission
-from drake_gnc.sensors import Imu
-from drake_gnc.stability import attitude_sweep, random_axes
-from drake_gnc.verdict import FlightChecks
+from drake_gnc.outputs.metrics import tracking_figures
+from drake_gnc.planning.plan import plan_mission
+from drake_gnc.sim.diagram import build_closed_loop
+from drake_gnc.sim.flight import simulate
+from drake_gnc.sim.stability import attitude_sweep, random_axes
+from drake_gnc.sim.verdict import FlightChecks, surroundings
+from drake_gnc.systems.controller import desired_attitude, heading_profile, make_gains
+from drake_gnc.systems.sensors import Imu
 
 
 def flight_checks(plan, loop):

@@ -17,8 +17,8 @@ from scipy.spatial import cKDTree
 
 from drake_gnc.config import load_mission
 from drake_gnc.errors import InputError
-from drake_gnc.flight import fly
-from drake_gnc.planning import plan_mission
+from drake_gnc.outputs.flight_folder import fly
+from drake_gnc.planning.plan import plan_mission
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "maps"))

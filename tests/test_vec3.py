@@ -10,7 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from drake_gnc.vec3 import as_vec3, dot, mat_vec, vec3
+from drake_gnc.math.vec3 import as_vec3, dot, mat_vec, vec3
 
 finite = st.floats(-1e6, 1e6, allow_nan=False, width=64)
 vectors = arrays(np.float64, 3, elements=finite)

@@ -18,23 +18,26 @@ from hypothesis import strategies as st
 from processes import start_fly
 
 from drake_gnc import cli
-from drake_gnc.config import Obstacle, load_mission
-from drake_gnc.controller import (
+from drake_gnc.config import load_mission
+from drake_gnc.errors import FlightError
+from drake_gnc.outputs.flight_folder import fly
+from drake_gnc.outputs.metrics import corridor_excursion_m
+from drake_gnc.planning.plan import plan_mission
+from drake_gnc.planning.waypoints import make_waypoints
+from drake_gnc.sim.diagram import HORIZON_TICKS, build_closed_loop, tick_period
+from drake_gnc.sim.flight import simulate
+from drake_gnc.sim.stability import hover_trajectory
+from drake_gnc.sim.verdict import FlightChecks, Surroundings, surroundings
+from drake_gnc.systems.controller import (
     allocate,
     bearing,
     desired_attitude,
     heading_profile,
     make_gains,
 )
-from drake_gnc.diagram import HORIZON_TICKS, build_closed_loop, simulate, tick_period
-from drake_gnc.errors import FlightError
-from drake_gnc.flight import fly
-from drake_gnc.metrics import corridor_excursion_m, surroundings
-from drake_gnc.planning import plan_mission
-from drake_gnc.stability import hover_trajectory
-from drake_gnc.terrain import OccupancyGrid, Terrain
-from drake_gnc.verdict import FlightChecks, Surroundings
-from drake_gnc.waypoints import make_waypoints
+from drake_gnc.world.dem import Terrain
+from drake_gnc.world.grid import OccupancyGrid
+from drake_gnc.world.obstacles import Obstacle
 
 ROOT = Path(__file__).resolve().parents[1]
 FLAT = ROOT / "maps" / "flat_rectangle"
@@ -293,7 +296,7 @@ def test_checks_name_every_other_failure():
 def test_corridor_excursion_and_coverage_can_fail(flat_plan):
     """A point 0.2 m into an inflated row measures 0.2 m (to a cell); a path along one
     corridor covers about a fifth of the field."""
-    from drake_gnc.coverage import coverage_fraction
+    from drake_gnc.planning.isoa import coverage_fraction
 
     inflation = flat_plan.field.inflation_m
     y_in = 0.3 + inflation - 0.2  # 0.2 m past the inflated edge of the row at y = 0
@@ -384,12 +387,12 @@ def test_sample_free_with_barely_more_free_cells_than_asked():
 
 
 def test_internal_error_exits_3_with_its_traceback_in_a_file(tmp_path, monkeypatch, capsys):
-    import drake_gnc.planning
+    import drake_gnc.planning.plan
 
     def broken(mission):
         raise ZeroDivisionError("a bug of ours")
 
-    monkeypatch.setattr(drake_gnc.planning, "plan_mission", broken)
+    monkeypatch.setattr(drake_gnc.planning.plan, "plan_mission", broken)
     out = tmp_path / "out"
     assert cli.main(["plan", str(FLAT / "mission.yaml"), "--out", str(out)]) == 3
     err = capsys.readouterr().err.strip().splitlines()
@@ -410,7 +413,7 @@ def test_failed_flight_exits_1_with_its_folder(tmp_path, capsys):
 def test_failure_while_writing_keeps_the_previous_folder(tmp_path, monkeypatch):
     """A failure after DIR's files have started to be written: the old DIR stays as it was,
     nothing temporary is left; a later success replaces it whole."""
-    import drake_gnc.flight
+    import drake_gnc.outputs.flight_folder
 
     out = tmp_path / "out"
     fly(FLAT / "mission.yaml", out, t_final=6.0)
@@ -419,7 +422,7 @@ def test_failure_while_writing_keeps_the_previous_folder(tmp_path, monkeypatch):
     def broken_report(*args, **kwargs):
         raise RuntimeError("disk full")
 
-    monkeypatch.setattr(drake_gnc.flight, "write_report", broken_report)
+    monkeypatch.setattr(drake_gnc.outputs.flight_folder, "write_report", broken_report)
     with pytest.raises(RuntimeError):
         fly(FLAT / "mission.yaml", out, seed=3, t_final=6.0)
     assert {p.name: p.read_bytes() for p in out.iterdir()} == before

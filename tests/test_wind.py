@@ -13,8 +13,8 @@ from scipy.integrate import solve_ivp
 from scipy.signal import welch
 
 from drake_gnc.config import VehicleConfig, WindConfig
-from drake_gnc.plant import add_quadrotor
-from drake_gnc.wind import Aerodynamics, DrydenModel, aero_step, dryden_intensities
+from drake_gnc.systems.plant import add_quadrotor
+from drake_gnc.systems.wind import Aerodynamics, DrydenModel, aero_step, dryden_intensities
 
 FT = 0.3048
 
@@ -133,7 +133,7 @@ def test_same_seed_same_gusts(seed):
 
 def _windy_flight(tmp_path, k_i):
     from drake_gnc.config import load_mission
-    from drake_gnc.flight import simulate_mission
+    from drake_gnc.sim.mission import simulate_mission
 
     mission = flat_rectangle_mission(
         tmp_path / f"k{k_i}",

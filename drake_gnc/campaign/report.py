@@ -1,0 +1,189 @@
+"""A campaign's page (`DIR/campaign.html`, offline): the success rate with its confidence
+interval, the distributions of the flights' figures, their dependence on each varied key,
+the failures and the worst flights with links to their reports."""
+
+from __future__ import annotations
+
+import html
+import json
+import math
+
+import numpy as np
+
+from drake_gnc.outputs.report import figure_png, figures_html, html_page, plt
+
+WORST = 3  # completed flights with the largest tracking error also get their folders
+FIGURES = (
+    ("max_position_error_m", "max tracking error (mm)", 1e3),
+    ("min_airframe_clearance_m", "airframe clearance (m)", 1.0),
+    ("max_corridor_excursion_m", "corridor excursion (m)", 1.0),
+    ("flight_time_s", "flight time (s)", 1.0),
+    ("realtime_factor", "real-time factor", 1.0),
+)
+
+
+def wilson_interval(successes, n, z=1.959963984540054):
+    """The Wilson score interval of a binomial proportion (95 % by default)."""
+    if n == 0:
+        return (0.0, 1.0)
+    p = successes / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return (max(0.0, centre - half), min(1.0, centre + half))
+
+
+def _values(metrics, key):
+    return np.array([m.get(key) if m.get(key) is not None else np.nan for m in metrics], float)
+
+
+def summary(prepared, metrics: dict, wall_s, flown, fly_wall_s, workers) -> dict:
+    """The campaign's figures: success rate and interval, error percentiles, throughput
+    (flights over the wall time from their submission to the last one's end: the cluster's
+    start is left out, the workers' first imports are in)."""
+    ms = [metrics[r] for r in sorted(metrics)]
+    ok = sum(bool(m.get("mission_completed")) for m in ms)
+    err = _values(ms, "max_position_error_m")
+    err = err[np.isfinite(err)]
+    sim = sum(m.get("flight_time_s") or 0.0 for m in ms)
+    out = {
+        "runs": len(ms),
+        "completed": ok,
+        "success_rate": ok / len(ms),
+        "success_rate_95ci": wilson_interval(ok, len(ms)),
+        "max_position_error_mm_percentiles": {
+            f"p{q}": float(np.percentile(err, q)) * 1e3 for q in (50, 90, 99, 100)
+        }
+        if len(err)
+        else {},
+        "flown_now": flown,
+        "wall_s": wall_s,
+        "flying_wall_s": fly_wall_s,
+        "simulated_s": sim,
+    }
+    if flown and fly_wall_s > 0:
+        out["flights_per_minute"] = 60.0 * flown / fly_wall_s
+        if workers:
+            out["flights_per_core_hour"] = 3600.0 * flown / (fly_wall_s * workers)
+    return out
+
+
+def _scalar(v):
+    """One number for a varied value: a vector's norm, a list's length, a choice's own."""
+    if isinstance(v, bool):
+        return float(v)
+    if isinstance(v, (int, float)):
+        return float(v)
+    if isinstance(v, list) and v and all(isinstance(x, (int, float)) for x in v):
+        return float(np.linalg.norm(v))
+    if isinstance(v, list):
+        return float(len(v))
+    return None
+
+
+def _unit_of(v):
+    if isinstance(v, list) and v and all(isinstance(x, (int, float)) for x in v):
+        return " (magnitude)"
+    return " (count)" if isinstance(v, list) else ""
+
+
+def _figures(prepared, metrics):
+    ms = [metrics[r] for r in sorted(metrics)]
+    ok = np.array([bool(m.get("mission_completed")) for m in ms])
+    figs = []
+    fig, axs = plt.subplots(1, len(FIGURES), figsize=(15, 3.2), dpi=80)
+    for ax, (key, label, scale) in zip(axs, FIGURES, strict=True):
+        v = _values(ms, key) * scale
+        for sel, colour, name in ((ok, "tab:blue", "completed"), (~ok, "tab:red", "failed")):
+            x = np.sort(v[sel & np.isfinite(v)])
+            if len(x):
+                ax.step(
+                    x, np.arange(1, len(x) + 1) / len(v), where="post", color=colour, label=name
+                )
+        ax.set_xlabel(label)
+        ax.set_ylim(0, 1)
+    axs[0].set_ylabel("share of runs")
+    axs[0].legend(fontsize=7)
+    fig.suptitle("Empirical distributions (CDFs) over the runs")
+    fig.tight_layout()
+    figs.append(("Distributions", figure_png(fig)))
+    for key in prepared.campaign.vary:
+        x = np.array([_scalar(prepared.values[r][key]) for r in sorted(metrics)], dtype=object)
+        if any(v is None for v in x):
+            labels = sorted({json.dumps(prepared.values[r][key]) for r in sorted(metrics)})
+            x = np.array(
+                [labels.index(json.dumps(prepared.values[r][key])) for r in sorted(metrics)]
+            )
+        x = x.astype(float)
+        fig, axs = plt.subplots(1, 2, figsize=(10, 3.2), dpi=80)
+        for ax, (mkey, label, scale) in zip(axs, FIGURES[:2], strict=True):
+            y = _values(ms, mkey) * scale
+            ax.scatter(x[ok], y[ok], s=10, c="tab:blue", label="completed")
+            ax.scatter(x[~ok], y[~ok], s=14, c="tab:red", marker="x", label="failed")
+            ax.set_xlabel(f"{key}{_unit_of(prepared.values[0][key])}")
+            ax.set_ylabel(label)
+        axs[0].legend(fontsize=7)
+        fig.tight_layout()
+        figs.append((f"Against {key}", figure_png(fig)))
+    return figs
+
+
+def write_campaign_report(path, prepared, metrics: dict, s: dict):
+    lo, hi = s["success_rate_95ci"]
+    pct = s["max_position_error_mm_percentiles"]
+    rows = [
+        ("runs", s["runs"]),
+        ("completed", s["completed"]),
+        (
+            "success rate",
+            f"{100 * s['success_rate']:.1f} % (95 % CI {100 * lo:.1f}-{100 * hi:.1f} %)",
+        ),
+        *((f"max tracking error {k} (mm)", f"{v:.2f}") for k, v in pct.items()),
+        ("flown in this command", s["flown_now"]),
+        ("wall time (s)", f"{s['wall_s']:.1f}"),
+    ]
+    if "flights_per_minute" in s:
+        rows.append(("flights per minute", f"{s['flights_per_minute']:.2f}"))
+    if "flights_per_core_hour" in s:
+        rows.append(("flights per core-hour", f"{s['flights_per_core_hour']:.0f}"))
+    table = "\n".join(
+        f"<tr><td>{html.escape(str(k))}</td><td>{html.escape(str(v))}</td></tr>" for k, v in rows
+    )
+    failed = [r for r in sorted(metrics) if not metrics[r].get("mission_completed")]
+    fail_rows = "\n".join(
+        f'<tr><td><a href="runs/{r}/report.html">{r}</a></td>'
+        f"<td>{html.escape(str(metrics[r].get('failure')))}</td>"
+        f"<td>{html.escape(json.dumps(prepared.values[r]))}</td></tr>"
+        for r in failed
+    )
+    worst = sorted(
+        (r for r in metrics if metrics[r].get("mission_completed")),
+        key=lambda r: -(metrics[r].get("max_position_error_m") or 0.0),
+    )[:WORST]
+    worst_rows = "\n".join(
+        f'<tr><td><a href="runs/{r}/report.html">{r}</a></td>'
+        f"<td>{1e3 * metrics[r]['max_position_error_m']:.2f}</td>"
+        f"<td>{html.escape(json.dumps(prepared.values[r]))}</td></tr>"
+        for r in worst
+    )
+    figs = figures_html(_figures(prepared, metrics))
+    name = html.escape(prepared.campaign.path.name)
+    body = f"""<h1>Campaign {name}: {s["completed"]} of {s["runs"]} flights completed</h1>
+<p>Base mission <code>{html.escape(str(prepared.campaign.mission_path))}</code>, campaign seed
+{prepared.campaign.seed}; every run's values and metrics are in <code>runs.csv</code>.</p>
+<h2>Summary</h2>
+<table id="summary">
+{table}
+</table>
+<h2>Failures ({len(failed)})</h2>
+<table id="failures"><tr><td>run</td><td>reason</td><td>values</td></tr>
+{fail_rows}
+</table>
+<h2>Worst completed flights by tracking error</h2>
+<table id="worst"><tr><td>run</td><td>max error (mm)</td><td>values</td></tr>
+{worst_rows}
+</table>
+<h2>Figures</h2>
+{figs}"""
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(html_page(f"drake_gnc campaign: {prepared.campaign.path.name}", body, 72))
+    tmp.replace(path)

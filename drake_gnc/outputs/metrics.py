@@ -1,0 +1,338 @@
+"""Figures of a flight computed from its log (docs/contracts.md `metrics.json`).
+
+Every number here is computed from the logged time series, never from the simulation's
+internals, so a log written to `log.npz` and read back gives the same figures.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy import ndimage
+
+from drake_gnc.planning.isoa import coverage_fraction
+from drake_gnc.sim.flight_log import blocks, length, read_rows
+from drake_gnc.sim.verdict import KINDS, TRANSIENT_S, mission_failure, surroundings
+
+
+def angle_deg(a, b):
+    """Angle between rows of a and b (unit vectors), degrees."""
+    c = np.einsum("ij,ij->i", a, b) / (np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1))
+    return np.degrees(np.arccos(np.clip(c, -1.0, 1.0)))
+
+
+def settled(t, sortie, takeoff_s):
+    """Which samples (times t; sortie numbers from 1, or None: the paper's single flight) come
+    after their sortie's take-over transient: t over its take-off time (`takeoff_s`, per
+    sortie from 1) plus TRANSIENT_S."""
+    takeoff = np.asarray(takeoff_s, float)
+    index = np.zeros(len(t), int) if sortie is None else np.asarray(sortie) - 1
+    return np.asarray(t) - takeoff[index] > TRANSIENT_S
+
+
+def _settled_blocks(log, keys, takeoff_s):
+    """(first row, block of `keys`, its settled samples) a block at a time (flight_log)."""
+    extra = tuple(k for k in ("t", "sortie") if k in log and k not in keys)
+    for a, r in blocks(log, (*keys, *extra)):
+        yield a, r, settled(r["t"], r.get("sortie"), takeoff_s)
+
+
+class _Tracking:
+    """tracking_figures' running figures, fed a block of settled samples at a time (`err`:
+    their |x - x_ref|), so that flight_metrics computes them in its own pass."""
+
+    KEYS = ("position", "reference_position", "torque", "b2", "pointing_command")
+
+    def __init__(self):
+        self.err_max = self.err_sq = self.pointing = 0.0
+        self.count, self.tau_max, self.tau_sq = 0, np.zeros(3), np.zeros(3)
+
+    def add(self, r, w, err):
+        if not w.any():
+            return
+        tau = r["torque"][w]
+        self.err_max = max(self.err_max, float(err.max()))
+        self.err_sq, self.count = self.err_sq + np.sum(err**2), self.count + len(err)
+        angle = angle_deg(r["b2"][w], r["pointing_command"][w])
+        self.pointing = max(self.pointing, float(angle.max()))
+        self.tau_max = np.maximum(self.tau_max, np.abs(tau).max(axis=0))
+        self.tau_sq = self.tau_sq + np.sum(tau**2, axis=0)
+
+    def figures(self):
+        if not self.count:
+            return {}
+        return {
+            "max_position_error_m": self.err_max,
+            "rms_position_error_m": float(np.sqrt(self.err_sq / self.count)),
+            "max_pointing_error_deg": self.pointing,
+            "peak_torque_n_m": self.tau_max.tolist(),
+            "rms_torque_n_m": np.sqrt(self.tau_sq / self.count).tolist(),
+        }
+
+
+class _Navigation:
+    """navigation_figures' running figures, fed a block of settled samples at a time."""
+
+    KEYS = ("position", "estimated_position", "reference_position", "quaternion_wxyz",
+            "estimated_quaternion_wxyz")  # fmt: skip
+
+    def __init__(self):
+        self.tracked = self.estimated = self.attitude = self.sq = 0.0
+        self.count = 0
+
+    def add(self, r, w):
+        if not w.any():
+            return
+        x, x_hat = r["position"][w], r["estimated_position"][w]
+        q, q_hat = r["quaternion_wxyz"][w], r["estimated_quaternion_wxyz"][w]
+        q_hat = q_hat / np.linalg.norm(q_hat, axis=1, keepdims=True)
+        cos_half = np.clip(np.abs(np.einsum("ij,ij->i", q, q_hat)), 0.0, 1.0)
+        off = np.linalg.norm(x_hat - r["reference_position"][w], axis=1)
+        self.tracked = max(self.tracked, float(off.max()))
+        self.estimated = max(self.estimated, float(np.linalg.norm(x_hat - x, axis=1).max()))
+        self.sq, self.count = (
+            self.sq + np.sum(np.sum((x_hat - x) ** 2, axis=1)),
+            self.count + len(x),
+        )
+        self.attitude = max(self.attitude, float(np.degrees(2.0 * np.arccos(cos_half)).max()))
+
+    def figures(self):
+        if not self.count:
+            return {}
+        return {
+            "max_estimated_position_error_m": self.tracked,
+            "max_estimation_error_m": self.estimated,
+            "rms_estimation_error_m": float(np.sqrt(self.sq / self.count)),
+            "max_attitude_estimation_error_deg": self.attitude,
+        }
+
+
+def tracking_figures(log, takeoff_s=(0.0,)):
+    """Max/RMS position error, max pointing error, peak/RMS torque per axis, over the settled
+    samples (`settled`; the thrust's peak, over the whole flight, is in `flight_metrics`);
+    empty when no sample is."""
+    sums = _Tracking()
+    for _, r, w in _settled_blocks(log, _Tracking.KEYS, takeoff_s):
+        sums.add(r, w, np.linalg.norm(r["position"][w] - r["reference_position"][w], axis=1))
+    return sums.figures()
+
+
+def navigation_figures(log, takeoff_s=(0.0,)):
+    """With an estimator (docs/estimator.md), over the settled samples (as tracking_figures):
+    the tracking error against the position the controller read (the estimate), and the
+    estimate's own errors: position (m), attitude (deg, the angle of R_hat^T R). Empty
+    without one, or when no sample is settled."""
+    if "estimated_position" not in log:
+        return {}
+    sums = _Navigation()
+    for _, r, w in _settled_blocks(log, _Navigation.KEYS, takeoff_s):
+        sums.add(r, w)
+    return sums.figures()
+
+
+class CorridorExcursion:
+    """How far points lie past the inflated free space of `field` (0 inside it), m: the
+    distance transform of the inflated obstacles (computed once), read at the points' cells."""
+
+    def __init__(self, field):
+        self.grid = g = field.inflated
+        outside = ~g.free
+        self.dist = (
+            ndimage.distance_transform_edt(outside) * g.resolution if outside.any() else None
+        )
+
+    def __call__(self, xy):
+        if self.dist is None:
+            return np.zeros(len(xy))
+        g = self.grid
+        i, j = g.to_cell(xy[:, 0], xy[:, 1])
+        h, w = g.shape
+        inside = (i >= 0) & (i < h) & (j >= 0) & (j < w)
+        out = np.full(len(xy), np.inf)
+        out[inside] = np.maximum(self.dist[i[inside], j[inside]] - 0.5 * g.resolution, 0.0)
+        return out
+
+
+def corridor_excursion_m(field, xy):
+    """CorridorExcursion of `field` at the points xy (K, 2)."""
+    return CorridorExcursion(field)(xy)
+
+
+def outcome_metrics(outcome):
+    """`flight_metrics` of a simulated flight (sim.mission.Outcome)."""
+    return flight_metrics(
+        outcome.plan,
+        outcome.log,
+        outcome.wall_s,
+        outcome.plan.mission.seed,
+        outcome.failure,
+        outcome.surroundings,
+    )
+
+
+class _Clearance:
+    """The airframe's least clearance, per kind of surface and overall with its time and kind,
+    fed a block at a time; `airframe` is the block's own, per sample."""
+
+    def __init__(self, around):
+        self.around = around
+        self.kinds = dict.fromkeys(KINDS, np.inf)
+        self.closest = (np.inf, None, None)  # (m, t, kind)
+
+    def add(self, r):
+        hull = self.around.hull_clearance(r["position"])
+        airframe = np.minimum.reduce(list(hull.values()))
+        for k, v in hull.items():
+            self.kinds[k] = min(self.kinds[k], float(v.min()))
+        k = int(np.argmin(airframe))
+        if airframe[k] < self.closest[0]:
+            kind = min(hull, key=lambda q: hull[q][k])
+            self.closest = (float(airframe[k]), float(r["t"][k]), kind)
+        return airframe
+
+
+class _Peaks:
+    """The corridor excursion's, thrust's and yaw rate command's peaks and the rotors' ranges
+    (of the thrust and of its demand), over every sample."""
+
+    ROTORS = ("rotor_thrust", "rotor_thrust_demand")
+    KEYS = ("thrust", "heading_rate_rad_s", *ROTORS)
+
+    def __init__(self, field):
+        self.excursion = CorridorExcursion(field)
+        self.exc = self.thrust = self.yaw_rate = 0.0
+        self.rotors = {k: [np.inf, -np.inf] for k in self.ROTORS}
+
+    def add(self, r):
+        self.exc = max(self.exc, float(self.excursion(r["position"][:, :2]).max()))
+        self.thrust = max(self.thrust, float(r["thrust"].max()))
+        self.yaw_rate = max(self.yaw_rate, float(np.abs(r["heading_rate_rad_s"]).max()))
+        for key, span in self.rotors.items():
+            span[0], span[1] = min(span[0], float(r[key].min())), max(span[1], float(r[key].max()))
+
+
+class _Sorties:
+    """Per sortie: its last sample's time and position, worst settled tracking error, least
+    airframe clearance (sortie_figures' input)."""
+
+    def __init__(self):
+        self.flown = {}
+
+    def add(self, r, w, err, airframe):
+        pos = r["position"]
+        number = r["sortie"] if "sortie" in r else np.ones(len(pos), int)
+        for s in np.unique(number):
+            mine = number == s
+            last = np.flatnonzero(mine)[-1]
+            f = self.flown.setdefault(int(s), {"error": None, "airframe": np.inf})
+            f["t_end"], f["end"] = float(r["t"][last]), pos[last].copy()
+            if (mine & w).any():
+                f["error"] = max(f["error"] or 0.0, float(err[mine & w].max()))
+            f["airframe"] = min(f["airframe"], float(airframe[mine].min()))
+
+
+def flight_metrics(plan, log, wall_s, seed, failure=None, around=None):
+    """`metrics.json` (docs/contracts.md), every figure from the log, read a block of rows at a time
+    (a flight of any length in bounded memory), in one pass (an hour's log is gigabytes to
+    read). The verdict (`sim.verdict.mission_failure`) on the rule broken in flight, if any
+    (`failure`: simulate checked them as it flew), and on the whole log."""
+    n = length(log)
+    t_end = float(read_rows(log, "t", n - 1, n)[0])
+    final_err = float(
+        np.linalg.norm(read_rows(log, "position", n - 1, n)[0] - plan.waypoints.position[-1])
+    )
+    around = surroundings(plan) if around is None else around
+    step = max(n // 20000, 1)  # the flown points the coverage is measured on
+    clearance, peaks, per_sortie = _Clearance(around), _Peaks(plan.field), _Sorties()
+    track = _Tracking()
+    nav = _Navigation() if "estimated_position" in log else None
+    keys = {*_Tracking.KEYS, *_Peaks.KEYS}
+    keys = tuple(sorted(keys | set(_Navigation.KEYS if nav else ())))
+    flown_xy = []
+    for a, r, w in _settled_blocks(log, keys, [s.t_takeoff_s for s in plan.sorties]):
+        airframe = clearance.add(r)
+        peaks.add(r)
+        flown_xy.append(r["position"][(-a) % step :: step, :2].copy())  # a view: the block
+        err = np.linalg.norm(r["position"] - r["reference_position"], axis=1)
+        track.add(r, w, err[w])
+        if nav is not None:
+            nav.add(r, w)
+        per_sortie.add(r, w, err, airframe)
+    failure = mission_failure(failure, clearance.closest, final_err, t_end, plan.trajectory.t_final)
+    m = {"mission_completed": failure is None, "failure": failure}
+    tracking = track.figures()
+    m.update(_accuracy_figures(plan, around, clearance, peaks, tracking, np.concatenate(flown_xy)))
+    sorties = sortie_figures(plan, per_sortie.flown)
+    flown = float(sum(s["flight_time_s"] for s in sorties))
+    m.update(
+        {
+            "flight_time_s": flown,
+            "sim_wall_time_s": float(wall_s),
+            "realtime_factor": flown / wall_s if wall_s > 0 else None,
+            "seed": int(seed),
+            "final_waypoint_error_m": final_err,
+        }
+    )
+    m.update(_peak_figures(peaks, tracking))
+    if nav is not None:
+        m.update(nav.figures())
+    m["sorties"] = sorties
+    return m
+
+
+def _accuracy_figures(plan, around, clearance, peaks, tracking, flown_xy):
+    """Tracking, clearance, corridor and coverage figures of metrics.json."""
+    kinds = clearance.kinds
+    return {
+        "max_position_error_m": tracking.get("max_position_error_m"),
+        "rms_position_error_m": tracking.get("rms_position_error_m"),
+        "max_pointing_error_deg": tracking.get("max_pointing_error_deg"),
+        # The hull's clearance plus its radius: the centre's, to the nearest obstacle.
+        "min_obstacle_clearance_m": (
+            kinds["obstacles"] + around.radius_m if around.cylinders else None
+        ),
+        "min_airframe_clearance_m": clearance.closest[0],
+        # null for a kind that is absent (no obstacles): JSON has no infinity.
+        "min_airframe_clearance_by_kind_m": {
+            k: v if np.isfinite(v) else None for k, v in kinds.items()
+        },
+        "max_corridor_excursion_m": peaks.exc,
+        "coverage_fraction": coverage_fraction(
+            plan.field.grid, flown_xy, plan.mission.swath_width_m
+        ),
+        "path_length_m": float(plan.path.length_m),
+    }
+
+
+def _peak_figures(peaks, tracking):
+    """Torque, thrust, rotor and yaw rate figures of metrics.json."""
+    return {
+        "peak_torque_n_m": tracking.get("peak_torque_n_m"),
+        "rms_torque_n_m": tracking.get("rms_torque_n_m"),
+        "peak_thrust_n": peaks.thrust,
+        "rotor_thrust_range_n": peaks.rotors["rotor_thrust"],
+        "rotor_thrust_demand_range_n": peaks.rotors["rotor_thrust_demand"],
+        "peak_yaw_rate_command_rad_s": peaks.yaw_rate,
+    }
+
+
+def sortie_figures(plan, flown):
+    """Per sortie flown (`flown`: sortie number -> its last sample's time and position, worst
+    settled tracking error and least airframe clearance): its take-off and last sample (s),
+    flown time, how far from its planned landing point it ended, and those two figures."""
+    out = []
+    for number, f in flown.items():
+        s = plan.sorties[number - 1]
+        landing = plan.waypoints.position[np.searchsorted(plan.waypoints.t, s.t_landing_s)]
+        out.append(
+            {
+                "sortie": s.index,
+                "t_takeoff_s": s.t_takeoff_s,
+                "t_end_s": f["t_end"],
+                "flight_time_s": f["t_end"] - s.t_takeoff_s,
+                "planned_flight_time_s": s.flight_time_s,
+                "landing_error_m": float(np.linalg.norm(f["end"] - landing)),
+                "max_position_error_m": f["error"],
+                "min_airframe_clearance_m": f["airframe"],
+            }
+        )
+    return out

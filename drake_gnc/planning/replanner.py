@@ -1,0 +1,644 @@
+"""Online re-planning around unmapped obstacles: the improved APF (paper Sec. 2.3.3, Eqs.
+14-19) as a Drake system between the reference source and the controller. Our reasons where
+the paper is silent or misprinted are in docs/replanner.md (cited as [name]).
+
+How the particle of the paper becomes a reference the quadrotor can fly:
+- a *carrot* point moves through the improved potential field toward the target (the next
+  corner of the global path), at most at `max_speed` (Eqs. 14-19: attraction k_att (P_g - P),
+  repulsion F_rep1 away from the obstacle's nearest point and F_rep2 toward the target);
+- the reference is the carrot passed through a linear filter (s + w)^-5 realised as the chain
+  position..snap driven by crackle. Its impulse response is positive with unit area, so the
+  reference's speed never exceeds the carrot's, and |a| <= 0.39 w max_speed: w is chosen from
+  `max_accel`, which makes both limits hold by construction; position to snap are continuous;
+- the collinear local minimum is escaped by tilting the repulsion toward an escape axis
+  chosen when the obstacle is sensed [escape]: up when the obstacle is low enough to fly
+  over, else sideways toward the side of the corridor with room; the corridor's sides (the
+  inflated vine rows) repel too, so the detour stays between the rows. An obstacle neither
+  low enough nor with room beside it blocks the corridor: the reference stops and the flight
+  ends with a report;
+- at the target the chain merges onto the global trajectory, shifted in time by the detour's
+  delay: its error from it decays by the filter's own dynamics, and once they agree to 1e-9
+  in every derivative the reference hands back to it: no jump.
+
+The parts: the field (`cylinder_distance`, `apf_velocity`), the chain filter (`ChainFilter`),
+the episode's plan (`plan_episode`), and the mode machine: a pure `step(setup, state, sensed,
+t) -> state` on an immutable `PlannerState`, with `reference_at` giving the reference a state
+plays. What it senses (`Sensed`: the obstacles it knows of and the distances to them) comes
+from the paper's ideal `RangeSensor` or from perception.Perception's lidar estimates. The
+Drake systems are thin wrappers: `Replanner` keeps its `PlannerState` (with its world
+model, the obstacles sensed so far) in the Context.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.linalg import expm
+
+from drake_gnc.planning.isoa import segment_is_free
+from drake_gnc.planning.trajectory import PiecewiseReference, polynomial_values
+from drake_gnc.signals import REFERENCE, REPLANNER_STATUS
+from drake_gnc.world.obstacles import (
+    UNSEEN_TOP_HEIGHT_M,
+    Obstacle,
+    cylinder_distance,
+    surface_distances,
+)
+
+
+class Mode(enum.IntEnum):
+    """The re-planner's mode: in its state, in an episode's plan, and on its status port."""
+
+    IDLE = 0  # watching: the global trajectory passes
+    AVOIDING = 1  # the carrot moves through the field toward the next corner
+    RESUMED = 2  # the global trajectory, delayed by the detours
+    BLOCKED = 3  # stopped: no way past the obstacle, or the escape did not reach the corner
+    MERGING = 4  # the chain's error from the delayed global trajectory decays
+
+
+class Way(enum.Enum):
+    """How an episode passes its obstacle."""
+
+    OVER = "over"
+    BESIDE = "beside"
+
+
+_TANGENT = 2.0  # weight of the tangent in a "beside" episode's repulsion
+_MAX_EPISODE_S = 60.0
+_ROOM_MARGIN_M = 0.1  # m from the inflated free space's edge where the carrot slides along it
+_MERGE_TOL = 0.01  # m and m/s from rest at the corner before merging
+_AHEAD_DT_S = 0.05  # s between the samples of the global path the re-planner looks along
+# an avoidance still going after this is reported, not waited for
+_ACCEL_BOUND = 4**4 * math.exp(-4.0) / 12.0  # int |h'| = 2 max h for (s + w)^-5, over w
+
+
+@dataclass(frozen=True)
+class Episode:
+    """What the re-planner decided when an obstacle was sensed: to avoid it (AVOIDING, over or
+    beside it) or that it blocks the corridor (BLOCKED, with the reason)."""
+
+    mode: Mode  # AVOIDING or BLOCKED
+    way: Way | None  # None when blocked
+    escape: tuple  # unit escape axis (map frame)
+    walls: tuple  # ((point, inward normal), ...) of the corridor's sides, horizontal
+    barrier: float  # m kept from obstacle surfaces: vehicle.radius + safety_radius + clearance
+    wall_reach: float = 0.5  # m: the corridor's sides repel within this of them
+    reason: str = ""
+    sense: float = 1.0  # +1: round the obstacle counter-clockwise seen from above
+
+
+def _improved_repulsion(rho, grad, p, target, d_o, k_rep, n):
+    """Eqs. 18-19 ([k-rep], [directions]): F_rep1 along grad (away from the obstacle), F_rep2 toward
+    the target; zero beyond d_o. rho must be > 0.
+
+    The distance correction rho_g^n uses rho_g capped at d_o: near the target it vanishes as
+    the paper's does (the target stays the global minimum), but the target here is the next
+    corner, up to a corridor's length away, and an uncapped (20 m)^2 would make the
+    repulsion a hundred times the attraction and stall the carrot against the corridor."""
+    if rho >= d_o:
+        return (0.0, 0.0, 0.0)
+    g = (target[0] - p[0], target[1] - p[1], target[2] - p[2])
+    rg = math.sqrt(g[0] ** 2 + g[1] ** 2 + g[2] ** 2)
+    rc = min(rg, d_o)
+    a = 1.0 / rho - 1.0 / d_o
+    f1 = k_rep * a * rc**n / (rho * rho)
+    f2 = 0.5 * n * k_rep * a * a * rc ** (n - 1) / rg if rg > 1e-12 else 0.0
+    return (f1 * grad[0] + f2 * g[0], f1 * grad[1] + f2 * g[1], f1 * grad[2] + f2 * g[2])
+
+
+def _wall_repulsion(rho, normal, d_w, k_rep):
+    """The corridor's sides: a conventional repulsion, k_rep (1/rho - 1/d_w) / rho^2."""
+    if rho >= d_w:
+        return (0.0, 0.0, 0.0)
+    f = k_rep * (1.0 / rho - 1.0 / d_w) / (rho * rho)
+    return (f * normal[0], f * normal[1], 0.0)
+
+
+def apf_velocity(p, target, obstacles, episode: Episode, cfg):
+    """The carrot's velocity: the improved APF force (Eqs. 14-19), its repulsion tilted toward
+    the escape axis [escape], the corridor's sides repelling, capped at max_speed.
+
+    Distances are measured to a barrier `episode.barrier` outside each obstacle's surface
+    (the airframe's radius, the safety radius and the re-planner's clearance), so the field
+    keeps the carrot at least that far from it."""
+    k_att, k_rep, n, d_o = cfg.k_att, cfg.k_rep, cfg.n, cfg.d_o_m
+    F = [k_att * (target[i] - p[i]) for i in range(3)]  # Eq. 15
+    beside = episode.way is Way.BESIDE
+    e = episode.escape
+    for c in obstacles:
+        rho, grad = cylinder_distance(p, c, infinite=beside)
+        rho = max(rho - episode.barrier, 1e-3)
+        if rho >= d_o:
+            continue
+        if beside:
+            # Circulate: tilt the repulsion toward the tangent on the escape side, so an
+            # obstacle dead ahead steers the carrot round it instead of holding it back.
+            # The sense is fixed per episode: where the repulsion points along the escape
+            # axis, the tangent points forward.
+            sense = episode.sense
+            t = (-sense * grad[1], sense * grad[0])
+            tilted = (grad[0] + _TANGENT * t[0], grad[1] + _TANGENT * t[1], 0.0)
+        else:
+            tilted = (grad[0] + e[0], grad[1] + e[1], grad[2] + e[2])
+        k = 1.0 / math.sqrt(tilted[0] ** 2 + tilted[1] ** 2 + tilted[2] ** 2)
+        f = _improved_repulsion(
+            rho, (tilted[0] * k, tilted[1] * k, tilted[2] * k), p, target, d_o, k_rep, n
+        )
+        F = [F[i] + f[i] for i in range(3)]
+    for point, normal in episode.walls:
+        rho = (p[0] - point[0]) * normal[0] + (p[1] - point[1]) * normal[1]
+        rho = max(rho, 1e-3)
+        f = _wall_repulsion(rho, normal, episode.wall_reach, k_rep)
+        F = [F[i] + f[i] for i in range(3)]
+    speed = math.sqrt(F[0] ** 2 + F[1] ** 2 + F[2] ** 2)
+    if speed > cfg.max_speed_m_s:
+        F = [f * cfg.max_speed_m_s / speed for f in F]
+    return F
+
+
+class ChainFilter:
+    """The reference as the carrot filtered by w^5 / (s + w)^5, one segment of `length` s at a
+    time: per axis the chain z = (p, v, a, j, s) driven by a carrot moving at constant
+    velocity over the segment, exactly, as the polynomial in local time the reference source
+    plays (its Taylor series, summed to round-off).
+
+    A chain state `x` is 15 numbers, (p, v, a, j, s) of the three axes interleaved by
+    derivative, as the reference's layout."""
+
+    def __init__(self, max_speed, max_accel, length):
+        self.w = w = max_accel / (_ACCEL_BOUND * max_speed)
+        self.length = length
+        k = [w**5, 5 * w**4, 10 * w**3, 10 * w**2, 5 * w]  # (s + w)^5
+        # Autonomous per axis: (p, v, a, j, s, carrot, carrot's velocity).
+        M = np.zeros((7, 7))
+        M[:4, 1:5] = np.eye(4)
+        M[4, :5] = [-ki for ki in k]
+        M[4, 5] = k[0]
+        M[5, 6] = 1.0
+        exact = expm(M * length)[:5]
+        for n in range(8, 41):
+            # Position's Taylor coefficients a_m = (M^m z)_0 / m!, and the rows of its first
+            # four derivatives: R[d, m] maps z to the coefficient of tau^m in derivative d.
+            pos = np.array([np.linalg.matrix_power(M, m)[0] / math.factorial(m) for m in range(n)])
+            R = np.zeros((5, n, 7))
+            for d in range(5):
+                for m in range(n - d):
+                    R[d, m] = pos[m + d] * (math.factorial(m + d) / math.factorial(m))
+            end = np.einsum("dmk,m->dk", R, length ** np.arange(n))
+            if np.abs(end - exact).max() <= 1e-13 * max(1.0, np.abs(exact).max()):
+                break
+        else:
+            raise ValueError(f"chain filter: w = {w:.3g} rad/s too fast for {length} s segments")
+        self._R, self._end, self._n = R.reshape(5 * n, 7), end, n
+
+    def carrot_for(self, x):
+        """Where the carrot starts for the chain at state x: p + (5/w) v, the place of a
+        carrot that had moved at the reference's velocity, which the filter lags by 5/w. (A
+        carrot matching x's acceleration too would need a past speed above the limit.)"""
+        k = 5.0 / self.w
+        return [x[ax] + k * x[3 + ax] for ax in range(3)]
+
+    def segment(self, x, carrot=(0.0, 0.0, 0.0), velocity=(0.0, 0.0, 0.0)):
+        """The chain over one segment from state x, the carrot moving from `carrot` at
+        `velocity` (both zero: the free response, how an error decays). Returns the 15
+        rows' coefficients in local time (15, n) and the state at the segment's end (15)."""
+        Z = np.array([*x, *carrot, *velocity]).reshape(7, 3)
+        coeffs = (self._R @ Z).reshape(5, self._n, 3).transpose(0, 2, 1).reshape(15, self._n)
+        return coeffs, (self._end @ Z).reshape(15)
+
+
+def corridor_walls(field, point, direction, span=3.0, step=0.05):
+    """The corridor's sides around `point` across `direction` (horizontal unit): the inflated
+    free space's extent along the normal each way. Returns (w_minus, w_plus, normal)."""
+    n = (-direction[1], direction[0])
+    s = np.arange(step, span + step, step)
+    out = []
+    for sign in (-1.0, 1.0):
+        x = point[0] + sign * n[0] * s
+        y = point[1] + sign * n[1] * s
+        free = field.inflated.is_free(x, y)
+        k = int(np.argmin(free)) if not free.all() else len(s)
+        out.append(s[k - 1] if k > 0 else 0.0)
+    return out[0], out[1], n
+
+
+def plan_episode(field, obstacle: Obstacle, ref_p, direction, ceiling, cfg, barrier) -> Episode:
+    """Choose how to pass the sensed obstacle: over it (when its top plus the barrier is
+    under the ceiling), beside it (when the corridor, inflated already by the airframe's and
+    the safety radius, leaves `barrier` beside it), or report it blocking."""
+    c = (obstacle.x, obstacle.y)
+    # The corridor's centre line through the reference, at the obstacle's along-track place.
+    along = (c[0] - ref_p[0]) * direction[0] + (c[1] - ref_p[1]) * direction[1]
+    foot = (ref_p[0] + along * direction[0], ref_p[1] + along * direction[1])
+    w_minus, w_plus, n = corridor_walls(field, foot, direction)
+    walls = (
+        ((foot[0] - w_minus * n[0], foot[1] - w_minus * n[1]), (n[0], n[1])),
+        ((foot[0] + w_plus * n[0], foot[1] + w_plus * n[1]), (-n[0], -n[1])),
+    )
+    # The sides repel only near themselves: in a corridor inflated thin, walls reaching past
+    # its middle would push from both sides at once, and their stiff balance would take the
+    # carrot's speed budget.
+    reach = min(cfg.wall_influence_m, 0.5 * min(w_minus, w_plus))
+    if reach <= 0.0:
+        reach = cfg.wall_influence_m
+    if obstacle.top + barrier <= ceiling:
+        return Episode(Mode.AVOIDING, Way.OVER, (0.0, 0.0, 1.0), walls, barrier, reach)
+    s_c = (c[0] - foot[0]) * n[0] + (c[1] - foot[1]) * n[1]  # obstacle's lateral offset
+    room_plus = w_plus - (s_c + obstacle.radius)
+    room_minus = (s_c - obstacle.radius) + w_minus
+    room, sign = max((room_plus, 1.0), (room_minus, -1.0))
+    # The inflated walls already keep the airframe clear of the rows; from the obstacle the
+    # centre must keep the barrier, with 5 cm to move in.
+    if room >= barrier + 0.05:
+        e = (sign * n[0], sign * n[1])
+        sense = 1.0 if (-e[1] * direction[0] + e[0] * direction[1]) >= 0 else -1.0  # (z x e).d
+        return Episode(
+            Mode.AVOIDING, Way.BESIDE, (e[0], e[1], 0.0), walls, barrier, reach, sense=sense
+        )
+    if obstacle.height >= UNSEEN_TOP_HEIGHT_M:
+        over = "its top unseen (the lidar's highest beam still hits it): not flown over"
+    else:
+        over = (
+            f"too tall to fly over (top {obstacle.top:.2f} m + barrier {barrier:.2f} m"
+            f" > ceiling {ceiling:.2f} m)"
+        )
+    return Episode(
+        Mode.BLOCKED,
+        None,
+        (0.0, 0.0, 0.0),
+        walls,
+        barrier,
+        reach,
+        f"{over}, and no room beside it ({max(room, 0.0):.2f} m left in the corridor,"
+        f" {barrier + 0.05:.2f} m needed)",
+    )
+
+
+@dataclass(frozen=True)
+class Room:
+    """The inflated free space (where the vehicle's centre may go) as a signed distance
+    field: > 0 inside, m to its edge; < 0 outside [room]."""
+
+    signed_m: np.ndarray  # (rows, cols) at the grid's cell centres
+    normal: np.ndarray  # (rows, cols, 2) unit gradient of signed_m: inward
+    origin: np.ndarray
+    resolution: float
+
+    @classmethod
+    def build(cls, inflated):
+        from scipy import ndimage
+
+        res = inflated.resolution
+        free = np.pad(inflated.free, 1, constant_values=False)  # the map's edge is a wall
+        signed = ndimage.distance_transform_edt(free) - ndimage.distance_transform_edt(~free)
+        signed = signed[1:-1, 1:-1] * res
+        gy, gx = np.gradient(signed)
+        norm = np.hypot(gx, gy)
+        norm[norm == 0.0] = 1.0
+        return cls(signed, np.stack([gx / norm, gy / norm], axis=-1), inflated.origin.copy(), res)
+
+    def at(self, p):
+        """(signed distance m, inward unit normal) at the cell holding point p."""
+        h, w = self.signed_m.shape
+        j = min(max(int((p[0] - self.origin[0]) // self.resolution), 0), w - 1)
+        i = min(max(int((p[1] - self.origin[1]) // self.resolution), 0), h - 1)
+        return float(self.signed_m[i, j]), self.normal[i, j]
+
+    def confine(self, p, v, margin):
+        """The carrot's velocity v at p with what would take it out of the room removed once
+        it is within `margin` of the edge, and a way back in from outside: the field's
+        walls are local to the corridor, and past a corridor's end (a headland, the field's
+        edge) nothing else holds the carrot in."""
+        d, n = self.at(p)
+        if d >= margin:
+            return v
+        out = v[0] * n[0] + v[1] * n[1]
+        vx, vy = v[0], v[1]
+        if out < 0.0:
+            vx, vy = vx - out * n[0], vy - out * n[1]
+        if d < 0.0:
+            speed = math.hypot(v[0], v[1])
+            vx, vy = vx + speed * n[0], vy + speed * n[1]
+        return (vx, vy, v[2])
+
+
+def run_particle(start, target, obstacles, episode, cfg, dt=0.002, t_max=60.0):
+    """The paper's particle test: the carrot alone moved by the field from start to target.
+    Returns the (K, 3) path."""
+    p = list(map(float, start))
+    path = [tuple(p)]
+    for _ in range(int(t_max / dt)):
+        v = apf_velocity(p, target, obstacles, episode, cfg)
+        p = [p[i] + dt * v[i] for i in range(3)]
+        path.append(tuple(p))
+        if math.dist(p, target) < 1e-3:
+            break
+    return np.array(path)
+
+
+@dataclass(frozen=True)
+class Sensed:
+    """What the re-planner is given at an update: the obstacles it knows of (Obstacle, local
+    frame, standing on the ground; a list that only grows, in a fixed order) and the distance
+    from the vehicle to each one's surface (m). The paper's model hands it the true ones
+    (`RangeSensor`); the realistic one, perception.Perception's estimates."""
+
+    obstacles: tuple
+    ranges: tuple
+
+
+@dataclass(frozen=True)
+class ReplannerSetup:
+    """What the re-planner knows before the flight (fixed for a diagram, shared by its
+    simulations): the field, the global reference and its corners, the flight's height, its
+    configuration and its period. The obstacles it learns in flight (`Sensed`)."""
+
+    field: object  # terrain.Field: the corridors (inflated) and the rows' sight lines
+    cfg: object  # config.ReplannerConfig
+    global_reference: PiecewiseReference
+    corner_times: np.ndarray  # s: the global trajectory's corners, where episodes aim
+    altitude_agl_m: float  # a detour over an obstacle flies at most max_climb above this
+    barrier: float  # m kept from obstacle surfaces: vehicle.radius + safety_radius + clearance
+    chain: ChainFilter  # over one period
+    period_s: float  # s between updates
+    ahead: tuple  # the global path sampled every _AHEAD_DT_S: (times, positions, arc length)
+    room: Room  # the inflated free space the carrot is kept in
+
+    @classmethod
+    def build(cls, field, trajectory, corner_times, altitude_agl_m, barrier, cfg, period_s):
+        """From the field, the global trajectory (riccati.MinSnapTrajectory) and its corners'
+        times, the flight's height above the ground (m) and the barrier (m)."""
+        ts = np.arange(0.0, trajectory.t_final + _AHEAD_DT_S, _AHEAD_DT_S)
+        p = trajectory.derivatives(ts)[:, :3]
+        s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(p, axis=0), axis=1))])
+        return cls(
+            field,
+            cfg,
+            PiecewiseReference.from_trajectory(trajectory),
+            np.asarray(corner_times, float),
+            float(altitude_agl_m),
+            float(barrier),
+            ChainFilter(cfg.max_speed_m_s, cfg.max_accel_m_s2, period_s),
+            float(period_s),
+            (ts, p, s),
+            Room.build(field.inflated),
+        )
+
+
+_ZERO_CHAIN = (0.0,) * REFERENCE.size
+
+
+@dataclass(frozen=True)
+class PlannerState:
+    """The re-planner's state between two updates (immutable: `step` returns a new one).
+
+    While AVOIDING, BLOCKED or MERGING it plays one segment from `segment_start` to the next
+    update: `coeffs` (15, n) in local time, the chain itself or (MERGING) its error from the
+    delayed global trajectory; `chain_end` and `carrot_end` are where the next segment
+    starts."""
+
+    mode: Mode = Mode.IDLE
+    obstacles: tuple = ()  # Obstacle: the ones sensed so far (`Sensed`), as last sensed
+    armed: tuple = ()  # per obstacle: may it still start or join an episode
+    shift_s: float = 0.0  # the detours' delay of the global trajectory
+    obstacle: int = -1  # of the last episode
+    episodes: int = 0
+    episode_start_s: float = 0.0
+    episode: Episode | None = None
+    in_corridor: tuple = ()  # the obstacles the episode's field repels from
+    target: tuple = (0.0, 0.0, 0.0)  # the corner the episode aims at (m)
+    target_time_s: float = 0.0  # its time on the global trajectory
+    segment_start_s: float = 0.0
+    coeffs: np.ndarray | None = None
+    chain_end: tuple = _ZERO_CHAIN
+    carrot_end: tuple = (0.0, 0.0, 0.0)
+    blocked_reason: str = ""
+
+    def __deepcopy__(self, memo):
+        return self  # immutable: a cloned Context may share it
+
+    def status(self):
+        """The status port's values (signals.REPLANNER_STATUS)."""
+        out = np.zeros(REPLANNER_STATUS.size)
+        out[REPLANNER_STATUS.mode] = self.mode
+        out[REPLANNER_STATUS.obstacle] = self.obstacle
+        out[REPLANNER_STATUS.time_shift_s] = self.shift_s
+        out[REPLANNER_STATUS.episodes] = self.episodes
+        out[REPLANNER_STATUS.episode_start_s] = self.episode_start_s
+        return out
+
+
+def initial_state(setup: ReplannerSetup) -> PlannerState:
+    return PlannerState()
+
+
+def reference_at(setup: ReplannerSetup, s: PlannerState, t):
+    """The reference (signals.REFERENCE) that state s plays at time t."""
+    if s.mode == Mode.IDLE:
+        return setup.global_reference.values(t)
+    if s.mode == Mode.RESUMED:
+        return setup.global_reference.values(t - s.shift_s)
+    value = polynomial_values(s.coeffs, t - s.segment_start_s)
+    if s.mode == Mode.MERGING:
+        value = value + setup.global_reference.values(t - s.shift_s)
+    return value
+
+
+def step(setup: ReplannerSetup, s: PlannerState, sensed: Sensed, t) -> PlannerState:
+    """One update at time t, with what is sensed then (`Sensed`): take in the obstacles as
+    now sensed (a new one armed), start or join an episode for an obstacle in the way, then
+    plan the segment the state plays until the next update."""
+    if sensed.obstacles != s.obstacles:
+        grown = len(sensed.obstacles) - len(s.armed)
+        s = dataclasses.replace(
+            s, obstacles=tuple(sensed.obstacles), armed=s.armed + (True,) * grown
+        )
+    s = _watch(setup, s, list(sensed.ranges), t)
+    if s.mode in (Mode.AVOIDING, Mode.BLOCKED, Mode.MERGING):
+        s = _next_segment(setup, s, t)
+    return s
+
+
+def _watch(setup, s, ranges, t):
+    """Start (or join) an episode for an obstacle sensed in sight.
+
+    While avoiding, every obstacle sensed in sight joins the episode's field. At any other
+    time (watching, merging, resumed) an obstacle sensed in sight starts an episode when it
+    stands within the barrier of the path ahead: the global trajectory (delayed by the
+    detours) over the next 2 d_det of its length. So no obstacle that is in range and in the
+    way is ever ignored: not after a merge, not on the leg after a corner, not the one an
+    episode has just passed (only the running episode's own obstacles are disarmed)."""
+    n, d_det = len(s.obstacles), setup.cfg.d_det_m
+    armed = list(s.armed) if s.mode == Mode.AVOIDING else [True] * n
+    hits = [i for i in range(n) if armed[i] and ranges[i] <= d_det]
+    if hits and s.mode not in (Mode.AVOIDING, Mode.BLOCKED):
+        ahead = _path_ahead(setup, t - s.shift_s, 2.0 * d_det)
+        hits = [i for i in hits if _threatens(setup, s.obstacles[i], ahead)]
+    if hits:  # one behind a vine row, in the next corridor, is no threat
+        now = reference_at(setup, s, t)
+        hits = [i for i in hits if _in_sight(setup, now[0:2], s.obstacles[i])]
+    if s.mode == Mode.AVOIDING:  # a second obstacle joins the running episode
+        joined = [*s.in_corridor, *(i for i in hits if i not in s.in_corridor)]
+        for i in hits:
+            armed[i] = False
+        return dataclasses.replace(s, armed=tuple(armed), in_corridor=tuple(joined))
+    if tuple(armed) != s.armed:
+        s = dataclasses.replace(s, armed=tuple(armed))
+    if hits and s.mode != Mode.BLOCKED:
+        i = min(hits, key=lambda k: ranges[k])
+        return _start(setup, s, i, now, t)
+    return s
+
+
+def _start(setup, s, i, chain, t):
+    """A new episode for obstacle i sensed at t, the chain starting at `chain` (the reference
+    playing then)."""
+    armed = list(s.armed)
+    armed[i] = False
+    corners = setup.corner_times
+    k = min(int(np.searchsorted(corners, t - s.shift_s + 1e-6)), len(corners) - 1)
+    # Where the global trajectory is at that corner (at rest [corners]).
+    target = tuple(setup.global_reference.values(corners[k])[0:3].tolist())
+    p = chain[0:3].tolist()
+    # The corridor runs toward the target corner (the velocity turns at corners).
+    h = math.hypot(target[0] - p[0], target[1] - p[1])
+    d = ((target[0] - p[0]) / h, (target[1] - p[1]) / h) if h > 1e-6 else (1.0, 0.0)
+    obstacles = s.obstacles
+    c = obstacles[i]
+    in_corridor = tuple(
+        j for j in range(len(armed)) if j == i or _in_sight(setup, p[0:2], obstacles[j])
+    )
+    ceiling = c.base + setup.altitude_agl_m + setup.cfg.max_climb_m
+    episode = plan_episode(setup.field, c, p, d, ceiling, setup.cfg, setup.barrier)
+    holding = [j for j in in_corridor if cylinder_distance(target, obstacles[j])[0] < setup.barrier]
+    if episode.mode != Mode.BLOCKED and holding:
+        # The corner the detour must reach lies within an obstacle's barrier: the carrot
+        # would stall short of it [room]. Say so now, not after the episode's 60 s.
+        j = holding[0]
+        episode = dataclasses.replace(
+            episode,
+            mode=Mode.BLOCKED,
+            way=None,
+            reason=f"the corner at ({target[0]:.2f}, {target[1]:.2f}) m it must reach lies "
+            f"within {setup.barrier:.2f} m of obstacle {j}",
+        )
+    if episode.mode == Mode.BLOCKED:
+        reason = (
+            f"obstacle {i} at ({c.x:.2f}, {c.y:.2f}) m blocks the corridor: "
+            f"{episode.reason}; sensed at t = {t:.2f} s with the vehicle at "
+            f"({p[0]:.2f}, {p[1]:.2f}, {p[2]:.2f}) m"
+        )
+        carrot = tuple(p)  # stop: the chain brakes onto here
+    else:
+        reason, carrot = "", _carrot_outside(setup, chain, [obstacles[j] for j in in_corridor])
+    return dataclasses.replace(
+        s,
+        mode=episode.mode,
+        armed=tuple(armed),
+        obstacle=i,
+        episodes=s.episodes + 1,
+        episode_start_s=t,
+        episode=episode,
+        in_corridor=in_corridor,
+        target=target,
+        target_time_s=float(corners[k]),
+        chain_end=tuple(chain.tolist()),
+        carrot_end=carrot,
+        blocked_reason=reason,
+    )
+
+
+def _carrot_outside(setup, chain, obstacles):
+    """Where the carrot starts: `ChainFilter.carrot_for` (ahead of the reference by the
+    filter's lag), pulled back toward the reference as far as keeps it outside the barrier
+    of the episode's obstacles. Sensed late, the lag's place can lie within the barrier or
+    beyond the obstacle, and the chain would follow the carrot into it; pulled back, the
+    chain brakes while the field moves the carrot round."""
+    p, ahead = np.asarray(chain[0:3]), np.asarray(setup.chain.carrot_for(chain))
+    for k in np.linspace(1.0, 0.0, 21):
+        q = p + k * (ahead - p)
+        if all(cylinder_distance(q, c)[0] >= setup.barrier for c in obstacles):
+            return tuple(q.tolist())
+    return tuple(p.tolist())
+
+
+def _next_segment(setup, s, t):
+    """The segment from t to the next update, from where the last one ended."""
+    g = setup.global_reference
+    mode, shift, reason = s.mode, s.shift_s, s.blocked_reason
+    z, carrot, target = np.array(s.chain_end), s.carrot_end, s.target
+    if (
+        mode == Mode.AVOIDING
+        and math.dist(carrot, target) < 1e-3
+        and math.dist(z[0:3], target) < _MERGE_TOL
+        and np.linalg.norm(z[3:6]) < _MERGE_TOL
+    ):
+        # The chain has come (nearly) to rest at the corner, where the global trajectory
+        # stops too: merge from there, so the error to take out is small. From here the chain
+        # is kept as its error from the delayed global trajectory.
+        mode, shift = Mode.MERGING, t - s.target_time_s
+        z = z - g.values(s.target_time_s)
+    if mode in (Mode.AVOIDING, Mode.MERGING) and t - s.episode_start_s > _MAX_EPISODE_S:
+        if mode == Mode.MERGING:  # back to the chain itself
+            z = z + g.values(t - shift)
+        mode, carrot = Mode.BLOCKED, tuple(z[0:3].tolist())  # a minimum the escape didn't break
+        reason = (
+            f"the re-planner did not reach the corner at ({target[0]:.2f}, {target[1]:.2f}) m"
+            f" within {_MAX_EPISODE_S:.0f} s of sensing obstacle {s.obstacle}: stuck near"
+            f" ({z[0]:.2f}, {z[1]:.2f}) m"
+        )
+    if mode == Mode.MERGING and np.abs(z).max() < 1e-9:
+        # Merged, with no jump: from here on the delayed global trajectory.
+        return dataclasses.replace(
+            s, mode=Mode.RESUMED, shift_s=shift, coeffs=None, chain_end=_ZERO_CHAIN
+        )
+    if mode == Mode.MERGING:
+        # Onto the delayed global trajectory: the chain's error from it decays by the
+        # filter's own dynamics.
+        coeffs, end = setup.chain.segment(z)
+    else:
+        v = (0.0, 0.0, 0.0)
+        if mode == Mode.AVOIDING:
+            known = [s.obstacles[k] for k in s.in_corridor]
+            v = apf_velocity(carrot, target, known, s.episode, setup.cfg)
+            v = setup.room.confine(carrot, v, _ROOM_MARGIN_M)
+        coeffs, end = setup.chain.segment(z, carrot, v)
+        carrot = tuple(carrot[i] + setup.period_s * v[i] for i in range(3))
+    coeffs.setflags(write=False)
+    return dataclasses.replace(
+        s,
+        mode=mode,
+        shift_s=shift,
+        segment_start_s=t,
+        coeffs=coeffs,
+        chain_end=tuple(end.tolist()),
+        carrot_end=carrot,
+        blocked_reason=reason,
+    )
+
+
+def _path_ahead(setup, t_global, length):
+    """Samples (K, 3) of the global path from global time t_global over `length` m."""
+    ts, p, s = setup.ahead
+    k0 = min(int(np.searchsorted(ts, t_global)), len(ts) - 1)
+    k1 = int(np.searchsorted(s, s[k0] + length, "right"))
+    return p[k0 : max(k1, k0 + 1)]
+
+
+def _threatens(setup, c: Obstacle, path):
+    """Whether the path (K, 3) passes within the barrier of obstacle c."""
+    return float(surface_distances(path, c).min()) < setup.barrier
+
+
+def _in_sight(setup, xy, c: Obstacle):
+    """Whether the straight line from xy to c's surface crosses no row."""
+    d = math.hypot(c.x - xy[0], c.y - xy[1])
+    if d <= c.radius:
+        return True
+    k = 1.0 - c.radius / d  # up to the obstacle's surface
+    end = (xy[0] + k * (c.x - xy[0]), xy[1] + k * (c.y - xy[1]))
+    return segment_is_free(setup.field.grid, xy, end)

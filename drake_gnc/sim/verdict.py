@@ -1,0 +1,261 @@
+"""When is a flight a completed mission? The rules, checked while the flight runs.
+
+A flight is never "completed" when (docs/verdict.md):
+- the airframe, a sphere of `vehicle.radius` about the centre, touches a vine row, the field's
+  edge (any occupied cell, taken as infinitely tall: the map is 2D and the plan never flies
+  over a row), an obstacle or the ground;
+- a rotor is asked for a thrust outside [0, `vehicle.rotor_max_thrust`] (the mixer then gave
+  something up: the flight did not do what its controller asked);
+- after the transient the tracking or the pointing error passes its limit (`verdict`);
+- the state holds NaN, or the vehicle diverges from its reference;
+- the re-planner gives up (`replanner_failure`, read by `Flight.run` at each chunk);
+- a sortie flies longer than the battery's endurance (`battery_failure`);
+- the flight ends away from the last way-point or before the mission's end
+  (`mission_failure`, on the whole log).
+
+Every rule, its threshold and its message is here, nowhere else. `Surroundings` measures the
+hull's clearance (m, negative when it cuts into something); `FlightChecks` raises FlightError
+on the first sample that breaks a rule, saying where.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import ndimage
+from scipy.spatial import cKDTree
+
+from drake_gnc.errors import FlightError
+from drake_gnc.planning.replanner import Mode
+from drake_gnc.world.obstacles import obstacle_clearance_m
+
+TRANSIENT_S = 5.0  # the window of the accuracy figures starts after the take-over transient
+DIVERGENCE_M = 2.0  # a position error past this is a divergence, whatever the mission's limit
+# Rotor demands within this of [0, rotor_max_thrust] are inside it (the mixer's round-off).
+ROTOR_LIMIT_TOLERANCE_N = 1e-9
+FINAL_WAYPOINT_TOLERANCE_M = 0.1  # a completed flight ends this near its last way-point
+END_TIME_TOLERANCE_S = 0.01  # and no earlier than this before the trajectory's end
+_NEAREST = 8  # occupied cells whose squares are measured exactly, nearest centres first
+_BLOCK = 100_000  # points measured at a time
+
+
+class Surroundings:
+    """Distances from points to what the airframe must not touch: the occupied cells' squares
+    and the map's edge (horizontally), the obstacles' cylinders, and the ground."""
+
+    def __init__(self, field, cylinders, radius_m):
+        self.grid, self.terrain = field.grid, field.terrain
+        self.cylinders, self.radius_m = list(cylinders), float(radius_m)
+        occ = ~self.grid.free
+        # The nearest occupied square to a free point is one with a free 8-neighbour.
+        near_free = ndimage.binary_dilation(self.grid.free, structure=np.ones((3, 3), bool))
+        i, j = np.nonzero(occ & near_free)
+        self._centres = np.column_stack(self.grid.cell_centres(i, j))
+        self._tree = cKDTree(self._centres) if len(i) else None
+
+    def to_rows(self, xy):
+        """Horizontal distance (m) from each point (K, 2) to the nearest occupied cell's square
+        or the map's edge (0 inside an occupied cell, negative outside the map)."""
+        xy = np.atleast_2d(np.asarray(xy, float))
+        x0, x1, y0, y1 = self.grid.extent
+        d = np.minimum.reduce([xy[:, 0] - x0, x1 - xy[:, 0], xy[:, 1] - y0, y1 - xy[:, 1]])
+        if self._tree is not None:
+            k = min(_NEAREST, len(self._centres))
+            _, idx = self._tree.query(xy, k=k)
+            c = self._centres[np.asarray(idx).reshape(len(xy), k)]
+            gap = np.maximum(np.abs(c - xy[:, None, :]) - 0.5 * self.grid.resolution, 0.0)
+            d = np.minimum(d, np.hypot(gap[..., 0], gap[..., 1]).min(axis=1))
+        return d
+
+    def to_obstacles(self, p):
+        """Distance (m) from each point (K, 3) to the nearest obstacle's surface (negative
+        inside); +inf without obstacles."""
+        p = np.atleast_2d(p)
+        if not self.cylinders:
+            return np.full(len(p), np.inf)
+        return obstacle_clearance_m(self.cylinders, p)
+
+    def to_ground(self, p):
+        """Distance (m) from each point (K, 3) to the ground's local tangent plane."""
+        p = np.atleast_2d(p)
+        x, y = p[:, 0], p[:, 1]
+        return (p[:, 2] - self.terrain.height(x, y)) / self.terrain.tilt(x, y)
+
+    def hull_clearance(self, p):
+        """Per point (K, 3): the hull's clearance (m) from each kind of surface (KINDS)."""
+        if len(p) > _BLOCK:  # an hour's log: the nearest-cell arrays would take gigabytes
+            parts = [self.hull_clearance(p[a : a + _BLOCK]) for a in range(0, len(p), _BLOCK)]
+            return {k: np.concatenate([q[k] for q in parts]) for k in parts[0]}
+        p = np.asarray(p, float)
+        r = self.radius_m
+        return {
+            "rows": self.to_rows(np.atleast_2d(p)[:, :2]) - r,
+            "obstacles": self.to_obstacles(p) - r,
+            "ground": self.to_ground(p) - r,
+        }
+
+
+KINDS = {
+    "rows": "a vine row or the field's edge",
+    "obstacles": "an obstacle",
+    "ground": "the ground",
+}
+
+
+@dataclass(frozen=True)
+class FlightChecks:
+    """The rules a simulation checks as it runs (all on for `fly`; a test or the recovery
+    sweep switches off what it studies). NaN and divergence are always checked."""
+
+    divergence_m: float = DIVERGENCE_M
+    surroundings: Surroundings | None = None
+    ground_only: bool = False  # hull against the ground alone (the recovery sweep)
+    mixer: np.ndarray | None = None  # (4, 4): rotor thrust demand = mixer @ (f, tau)
+    rotor_max_thrust_n: float = np.inf
+    max_position_error_m: float = np.inf
+    max_pointing_error_deg: float = np.inf
+    transient_s: float = TRANSIENT_S
+
+    @classmethod
+    def for_flight(cls, plan, mixer, surroundings):
+        v = plan.mission.verdict
+        return cls(
+            surroundings=surroundings,
+            mixer=mixer,
+            rotor_max_thrust_n=plan.mission.vehicle.rotor_max_thrust_n,
+            max_position_error_m=v.max_position_error_m,
+            max_pointing_error_deg=v.max_pointing_error_deg,
+        )
+
+    def check_log(self, log):
+        """`check` on rows of a flight log (diagram.collect_log's keys)."""
+        command = np.column_stack([log["thrust"], log["torque"]])
+        self.check(
+            log["t"],
+            log["position"],
+            log["reference_position"],
+            command,
+            log["b2"],
+            log["pointing_command"],
+        )
+
+    def check(self, t, position, reference, command, b2, pointing):
+        """Raise FlightError at the first sample of this chunk that breaks a rule (the earliest
+        of all rules; at one sample, the first rule listed). Arrays are (K, n) rows of the
+        log: times, position, reference position, (f, tau), b2, b2d."""
+        err = np.linalg.norm(position - reference, axis=1)
+        # (mask over the samples, message for sample k), in the rules' order.
+        broken = [
+            (~np.all(np.isfinite(position), axis=1), lambda k: "NaN in the vehicle state"),
+            (err > self.divergence_m, lambda k: f"diverged: position error {err[k]:.2f} m"),
+            *self._rotor_rule(command),
+            *self._contact_rules(position),
+            *self._accuracy_rules(t, err, b2, pointing),
+        ]
+        firsts = [(int(np.argmax(mask)), i) for i, (mask, _) in enumerate(broken) if mask.any()]
+        if firsts:
+            k, i = min(firsts)
+            error = FlightError(f"{broken[i][1](k)} at t = {t[k]:.3f} s")
+            error.t_s = float(t[k])
+            raise error
+
+    def _rotor_rule(self, command):
+        """No rotor asked for a thrust outside [0, rotor_max_thrust]."""
+        if self.mixer is None:
+            return []
+        demand = command @ self.mixer.T
+        top = self.rotor_max_thrust_n
+        tol = ROTOR_LIMIT_TOLERANCE_N
+        over = (demand < -tol) | (demand > top + tol)
+        return [
+            (
+                over.any(axis=1),
+                lambda k: (
+                    f"rotor limit: rotor thrusts {np.array2string(demand[k], precision=2)} N "
+                    f"asked for, each must be in [0, {top:g}] N"
+                ),
+            )
+        ]
+
+    def _contact_rules(self, position):
+        """The airframe touches nothing: a rule per kind of surface (KINDS)."""
+        if self.surroundings is None:
+            return []
+        rules = []
+        for kind, clear in self.surroundings.hull_clearance(position).items():
+            if self.ground_only and kind != "ground":
+                continue
+            rules.append(
+                (
+                    clear < 0.0,
+                    lambda k, what=KINDS[kind], clear=clear: (
+                        f"collision: the airframe touched {what} ({-clear[k]:.3f} m into it) "
+                        f"at ({position[k, 0]:.2f}, {position[k, 1]:.2f}, "
+                        f"{position[k, 2]:.2f}) m"
+                    ),
+                )
+            )
+        return rules
+
+    def _accuracy_rules(self, t, err, b2, pointing):
+        """After the transient: the tracking and pointing errors within their limits."""
+        late = t > self.transient_s
+        cosine = np.einsum("ij,ij->i", b2, pointing) / (
+            np.linalg.norm(b2, axis=1) * np.linalg.norm(pointing, axis=1)
+        )
+        ang = np.degrees(np.arccos(np.clip(cosine, -1.0, 1.0)))
+        return [
+            (
+                late & (err > self.max_position_error_m),
+                lambda k: (
+                    f"tracking error {err[k]:.3f} m over the limit "
+                    f"{self.max_position_error_m:g} m (verdict.max_position_error)"
+                ),
+            ),
+            (
+                late & (ang > self.max_pointing_error_deg),
+                lambda k: (
+                    f"pointing error {ang[k]:.1f} deg over the limit "
+                    f"{self.max_pointing_error_deg:g} deg (verdict.max_pointing_error)"
+                ),
+            ),
+        ]
+
+
+def surroundings(plan):
+    """What the airframe must keep clear of, for `plan` (verdict.Surroundings)."""
+    m = plan.mission
+    return Surroundings(plan.field, plan.obstacles(), m.vehicle.radius_m)
+
+
+def replanner_failure(state):
+    """The re-planner's giving up (its `PlannerState` blocked), as a FlightError to end the
+    flight with; None while it flies on."""
+    if state is not None and state.mode == Mode.BLOCKED:
+        return FlightError(state.blocked_reason)
+    return None
+
+
+def battery_failure(sortie, flown_s, endurance_s):
+    """A sortie that flew longer than the battery's endurance (s; None: no limit)."""
+    if endurance_s is not None and flown_s > endurance_s:
+        return (
+            f"battery: sortie {sortie} flew {flown_s:.1f} s, more than the endurance "
+            f"{endurance_s:g} s"
+        )
+    return None
+
+
+def mission_failure(failure, closest, final_error_m, t_end_s, t_final_s):
+    """The verdict on the whole log: the first rule broken in flight (`failure`), else a
+    contact the chunks' checks missed (`closest`: the airframe's least clearance (m), its
+    time (s) and surface kind), an end away from the last way-point (m), or before the
+    trajectory's end (s). None: the mission is completed."""
+    if failure is None and closest[0] < 0.0:  # the flight's checks should have said so
+        failure = f"collision: the airframe touched {KINDS[closest[2]]} at t = {closest[1]:.3f} s"
+    if failure is None and final_error_m >= FINAL_WAYPOINT_TOLERANCE_M:
+        failure = f"ended {final_error_m:.3f} m from the last way-point"
+    if failure is None and t_end_s < t_final_s - END_TIME_TOLERANCE_S:
+        failure = f"ended at t = {t_end_s:.2f} s, before the mission's end"
+    return failure
