@@ -383,8 +383,8 @@ REPLAY_ON_A_THREAD = """
 import gc, sys, threading
 from pathlib import Path
 from drake_gnc.config import load_mission
-from drake_gnc.flight import simulate_mission
-from drake_gnc.replay import write_replay
+from drake_gnc.sim.mission import simulate_mission
+from drake_gnc.outputs.replay import write_replay
 
 out = simulate_mission(load_mission(sys.argv[1]), t_final=1.0)
 t = threading.Thread(target=write_replay, args=(Path(sys.argv[2]), out.plan, out.log))
