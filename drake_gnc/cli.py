@@ -25,7 +25,7 @@ from drake_gnc.outputs.folders import atomic_folder
 def _plan(args):
     with deferred_sigint():  # Ctrl-C inside an extension's initialisation breaks the import
         from drake_gnc.config import load_mission
-        from drake_gnc.outputs.plan_files import write_plan
+        from drake_gnc.outputs.plan_files import corridor_line, write_plan
         from drake_gnc.planning.plan import plan_mission
 
     mission = load_mission(args.mission)
@@ -33,6 +33,7 @@ def _plan(args):
         plan = plan_mission(mission)
     with atomic_folder(args.out) as tmp:
         write_plan(plan, tmp)
+    print(corridor_line(plan))
     print(f"plan written to {Path(args.out) / 'plan.json'}")
     return 0
 

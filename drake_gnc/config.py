@@ -197,10 +197,14 @@ class ReplannerConfig:
 @dataclass(frozen=True)
 class VerdictConfig:
     """When a flight is not a completed mission, beyond touching anything, a rotor limit or
-    the re-planner giving up: tracking or pointing worse than these after the transient."""
+    the re-planner giving up: tracking or pointing worse than these after the transient, or
+    less of the flyable corridors covered than min_coverage."""
 
     max_position_error_m: float = _f(0.2, "max_position_error", lo=0.0, lo_open=True)
     max_pointing_error_deg: float = _f(15.0, "max_pointing_error", lo=0.0, lo_open=True)
+    # The share of the flyable corridors' length (less what was truly blocked) a completed
+    # flight has flown, and a plan must cover to be flown (docs/coverage.md [verdict]).
+    min_coverage: float = _f(0.95, lo=0.0, hi=1.0)
 
 
 @dataclass(frozen=True)

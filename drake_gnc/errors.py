@@ -18,6 +18,11 @@ class NothingToCover(ValueError):
     are internal errors."""
 
 
+class TooNarrow(NothingToCover):
+    """No corridor of the map is wide enough for the airframe: the message names the widths
+    found and the width needed (the planner reports it under the keys that set the width)."""
+
+
 class FlightError(Exception):
     """Trouble in flight (NaN, divergence, a rotor limit, a collision, a blocked corridor).
     `log` and `wall_s` hold the flight up to it, when the simulation got that far; `t_s` is

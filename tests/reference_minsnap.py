@@ -1,4 +1,5 @@
-"""Independent references for the min-snap optimum; they share no code with drake_gnc.planning.riccati.
+"""Independent references for the min-snap optimum; they share no code with
+drake_gnc.planning.riccati.
 
 - `kkt_min_snap`: with Q = 0 the optimum is a degree-7 polynomial per interval
   (docs/trajectory.md [polynomial]);

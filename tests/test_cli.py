@@ -137,8 +137,8 @@ def test_corridors_that_cannot_be_joined(tmp_path):
     # side) fit in the corridors (1.9 m) but not round the rows' ends.
     rect = [[0.0, 0.0], [20.0, 0.0], [20.0, 10.0], [0.0, 10.0]]
     make_maps.write_scenario("narrow", rect, 0.0, [2.5, 5.0, 7.5], 1.3, (0, 0, 0), root=tmp_path)
-    line = _bad(tmp_path / "narrow", tmp_path, key="image")
-    assert "the corridors cannot all be joined" in line and "widen" in line, line
+    line = _bad(tmp_path / "narrow", tmp_path, key="verdict.min_coverage")
+    assert "no way in" in line and "widen the headlands" in line, line
 
 
 def test_dem_off_map(scenario, tmp_path):

@@ -3,18 +3,25 @@
 import numpy as np
 import pytest
 from fields import vineyard
+from scipy.spatial import cKDTree
 
 from drake_gnc.planning.isoa import _densify, plan_coverage
 from drake_gnc.planning.waypoints import make_waypoints
+from drake_gnc.world.clearance import Clearance
 from drake_gnc.world.dem import Terrain
 
 
-def _check(grid, path, swath=2.5):
-    inflated = grid.inflated(0.3)
+def _check(grid, path, radius=0.3):
+    """The path keeps `radius` from the canopy less what the cells cannot tell (half a cell,
+    docs/coverage.md [clearance]): brute force over every occupied cell's centre."""
     pts = _densify(path.vertices, 0.02)
-    assert grid.inflated(0.3 - 0.02).is_free(pts[:, 0], pts[:, 1]).all(), "enters an obstacle"
-    assert path.min_clearance_m >= 0.3 - 1e-6
-    return inflated
+    i, j = np.nonzero(np.pad(~grid.free, 1, constant_values=True))
+    cx = grid.origin[0] + (j - 0.5) * grid.resolution
+    cy = grid.origin[1] + (i - 0.5) * grid.resolution
+    tree = cKDTree(np.column_stack([cx, cy]))
+    clearance = tree.query(pts)[0] - 0.5 * grid.resolution
+    assert clearance.min() >= radius - 0.5 * grid.resolution - 1e-9, "enters an obstacle"
+    assert path.min_clearance_m >= radius - 0.5 * grid.resolution - 1e-9
 
 
 def _corridors_flown(path, theta_deg, offsets):
@@ -34,7 +41,7 @@ def test_finds_row_direction_and_covers(theta):
     box = (np.array([[-1, -2.5], [19, -2.5], [19, 10], [-1, 10]]) @ R.T).tolist()
     offsets = [0.0, 2.5, 5.0, 7.5]
     grid = vineyard(box, theta, offsets)
-    path = plan_coverage(grid, grid.inflated(0.3), 2.5)
+    path = plan_coverage(grid, Clearance(grid), 2.5, 0.3)
     err = (path.theta_deg - theta + 90) % 180 - 90
     assert abs(err) < 1.0
     _check(grid, path)
@@ -49,7 +56,7 @@ def test_row_with_gap_still_covers():
         [0.0, 2.5, 5.0, 7.5],
         gaps=[(1, 9.0, 12.0)],
     )
-    path = plan_coverage(grid, grid.inflated(0.3), 2.5)
+    path = plan_coverage(grid, Clearance(grid), 2.5, 0.3)
     assert abs(path.theta_deg) < 1.0
     _check(grid, path)
     assert _corridors_flown(path, 0.0, [0.0, 2.5, 5.0, 7.5])
@@ -60,7 +67,7 @@ def test_l_shaped_field():
     poly = [(-1, -2.5), (30, -2.5), (30, 5), (12, 5), (12, 15), (-1, 15)]
     offsets = [2.5 * k for k in range(6)]
     grid = vineyard(poly, 0.0, offsets, headland=1.5)
-    path = plan_coverage(grid, grid.inflated(0.3), 2.5)
+    path = plan_coverage(grid, Clearance(grid), 2.5, 0.3)
     assert abs(path.theta_deg) < 1.0
     _check(grid, path)
     assert path.coverage_fraction > 0.95
@@ -76,7 +83,7 @@ def test_l_shaped_field():
 
 def test_sloped_ground_sets_waypoint_heights():
     grid = vineyard([(-1, -2.5), (19, -2.5), (19, 10), (-1, 10)], 0.0, [0.0, 2.5, 5.0, 7.5])
-    path = plan_coverage(grid, grid.inflated(0.3), 2.5)
+    path = plan_coverage(grid, Clearance(grid), 2.5, 0.3)
     xs = np.arange(-3.0, 22.0, 0.5)
     ys = np.arange(-6.0, 14.0, 0.5)
     X, Y = np.meshgrid(xs, ys)
@@ -108,7 +115,7 @@ def test_large_field_row_direction_between_coarse_angles():
     box = (np.array([[-2, -2.5], [98, -2.5], [98, 77.5], [-2, 77.5]]) @ R.T).tolist()
     offsets = [2.5 * k for k in range(31)]
     grid = vineyard(box, theta, offsets)
-    path = plan_coverage(grid, grid.inflated(0.3), 2.5)
+    path = plan_coverage(grid, Clearance(grid), 2.5, 0.3)
     err = (path.theta_deg - theta + 90) % 180 - 90
     assert abs(err) < 0.2
     assert _corridors_flown(path, theta, offsets)
@@ -122,7 +129,7 @@ def test_beam_coverage_is_the_distance_to_the_flown_samples():
     from drake_gnc.planning.isoa import ISOAPlanner, _Beam
 
     grid = vineyard([[0, 0], [30, 0], [24, 18], [3, 14]], 20.0, [2.5 * k for k in range(8)])
-    planner = ISOAPlanner(grid, grid.inflated(0.3), 2.5)
+    planner = ISOAPlanner(grid, Clearance(grid), 2.5, 0.3)
     rng = np.random.default_rng(3)
     xy = rng.uniform([-2.0, -2.0], [32.0, 20.0], (3000, 2))
     for theta, offset, step in zip(
@@ -138,31 +145,6 @@ def test_beam_coverage_is_the_distance_to_the_flown_samples():
             gap = np.hypot(u[mine, None] - flown[None, :], (s[mine] - beam.s[i])[:, None])
             expected[mine] |= (gap <= 1.25).any(axis=1)
         assert beam.coverage(xy) == pytest.approx(expected.mean(), abs=1e-12)
-
-
-def test_min_clearance_is_brute_force_over_the_edge_cells():
-    """The path's clearance (a search round each point that skips the points its Lipschitz
-    bound clears) against every point against every occupied cell with a free side, and the
-    map's edge, on random grids and random walks that double back."""
-    from drake_gnc.planning.isoa import min_clearance
-    from drake_gnc.world.grid import OccupancyGrid
-
-    rng = np.random.default_rng(4)
-    for _ in range(20):
-        grid = OccupancyGrid(rng.random((40, 50)) > 0.15, 0.1, rng.uniform(-3.0, 3.0, 2))
-        x0, x1, y0, y1 = grid.extent
-        steps = rng.normal(0.0, 0.05, (300, 2))
-        path = np.clip(rng.uniform([x0, y0], [x1, y1]) + np.cumsum(steps, axis=0),
-                       [x0 + 0.01, y0 + 0.01], [x1 - 0.01, y1 - 0.01])  # fmt: skip
-        occ = np.pad(~grid.free, 1, constant_values=True)
-        side = ~(occ[:-2, 1:-1] & occ[2:, 1:-1] & occ[1:-1, :-2] & occ[1:-1, 2:])
-        i, j = np.nonzero(~grid.free & side)
-        cx, cy = grid.cell_centres(i, j)
-        d = np.hypot(path[:, 0, None] - cx[None, :], path[:, 1, None] - cy[None, :]).min(axis=1)
-        edge = np.minimum.reduce([path[:, 0] - x0, x1 - path[:, 0], path[:, 1] - y0,
-                                  y1 - path[:, 1]])  # fmt: skip
-        expected = min((d - 0.05).min(), edge.min())
-        assert min_clearance(grid, path) == pytest.approx(expected, abs=1e-12)
 
 
 def test_coverage_fraction_is_the_distance_to_the_path():

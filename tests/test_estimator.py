@@ -21,6 +21,7 @@ from drake_gnc.sim.diagram import build_closed_loop, tick_period
 from drake_gnc.sim.flight import Flight, simulate
 from drake_gnc.sim.stability import hover_trajectory
 from drake_gnc.systems.sensors import Gnss, InertialSensors
+from drake_gnc.world.clearance import Clearance
 from drake_gnc.world.dem import Terrain
 from drake_gnc.world.field import Field
 from drake_gnc.world.grid import OccupancyGrid
@@ -90,7 +91,7 @@ def test_gyro_bias_is_a_random_walk_of_its_rate():
     sens = SensorConfig(model="realistic", gyro_bias_walk=0.01, gyro_noise_std_rad_s=0.002)
     period = 0.002
     grid = OccupancyGrid(np.ones((4, 4), bool), 1.0, np.zeros(2))
-    imu = InertialSensors(sens, G, Field(grid, grid, Terrain(), 0.0), period)
+    imu = InertialSensors(sens, G, Field(grid, Clearance(grid), grid, Terrain(), 0.0), period)
     state = np.zeros(PLANT_STATE.size)
     state[PLANT_STATE.quaternion] = (1.0, 0.0, 0.0, 0.0)
     diagram, log = _sensor_diagram(

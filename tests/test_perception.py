@@ -26,6 +26,7 @@ from drake_gnc.systems.perception import (
     cast_ray,
     fit_circle,
 )
+from drake_gnc.world.clearance import Clearance
 from drake_gnc.world.dem import Terrain
 from drake_gnc.world.field import Field
 from drake_gnc.world.obstacles import Obstacle
@@ -40,7 +41,7 @@ def _field():
     ys = y0 + np.arange(0, 16, 0.5)
     heights = 0.1 + SLOPE[0] * xs[None, :] + SLOPE[1] * ys[:, None]
     terrain = Terrain(heights, xs[0], ys[0], 0.5, 0.5)
-    return Field(grid, grid, terrain, 0.0)
+    return Field(grid, Clearance(grid), grid, terrain, 0.0)
 
 
 CYLINDERS = (Obstacle(8.0, 3.75, 0.2, 1.5, base=0.2), Obstacle(14.0, 6.25, 0.1, 4.0, base=0.2))

@@ -5,6 +5,7 @@ import pytest
 from PIL import Image
 
 from drake_gnc.errors import InputError
+from drake_gnc.world.clearance import Clearance
 from drake_gnc.world.dem import load_dem, write_dem
 from drake_gnc.world.rosmap import load_occupancy_map
 
@@ -49,19 +50,20 @@ def test_pgm_image(tmp_path):
     assert g.free.tolist() == [[True, False]]
 
 
-def test_inflation_keeps_radius_from_every_point(tmp_path):
+def test_inflation_keeps_radius_from_every_occupied_centre(tmp_path):
+    """One occupied cell in an open map: the inflated free cells are exactly those whose
+    centre is at least the radius from its centre (by hand: 0.3 m at 0.1 m cells is three
+    cells along an axis, and (2, 2) cells is 0.283 m, too near, (2, 3) 0.361 m, far enough)."""
     px = np.full((41, 41), 254, np.uint8)
     px[20, 20] = 0
     g = load_occupancy_map(_map(tmp_path, px, res=0.1))
-    inf = g.inflated(0.3)
+    inf = Clearance(g).inflated(0.3)
+    assert inf.free[20, 23] and not inf.free[20, 22]
+    assert not inf.free[22, 22] and inf.free[22, 23]
     i, j = np.nonzero(inf.free)
     x, y = g.cell_centres(i, j)
     ox, oy = g.cell_centres(20, 20)
-    # Distance between a free cell's square and the occupied cell's square (side 0.1 m).
-    gap = np.hypot(np.maximum(np.abs(x - ox) - 0.1, 0), np.maximum(np.abs(y - oy) - 0.1, 0))
-    assert gap.min() >= 0.3 - 1e-9
-    # ... and no tighter than it needs to be: a cell whose square is 0.3 m away stays free.
-    assert not inf.free[20, 23] and inf.free[20, 24]
+    assert np.hypot(x - ox, y - oy).min() >= 0.3 - 1e-9
 
 
 def test_dem_bilinear_plane(tmp_path):
@@ -130,23 +132,38 @@ def test_line_look_ups_are_is_free_at_their_points():
         )
 
 
-def test_inflation_is_scipys_dilation_by_the_disk():
-    """The row-by-row dilation against scipy.ndimage.binary_dilation with the whole disk
-    (cells whose squares come nearer than the radius) on random grids, radii and cells."""
-    from scipy import ndimage
+def _occupied_centres(g):
+    """Every occupied cell's centre, and the ring of cells round the map (outside counts
+    occupied)."""
+    i, j = np.nonzero(np.pad(~g.free, 1, constant_values=True))
+    return np.column_stack(
+        [g.origin[0] + (j - 0.5) * g.resolution, g.origin[1] + (i - 0.5) * g.resolution]
+    )
+
+
+def test_clearance_is_the_distance_to_the_nearest_occupied_centre():
+    """Clearance.at against brute force (a k-d tree of every occupied centre, less half a
+    cell) on random grids, cells and points, sparse rows and dense clutter alike; and the
+    inflated cells are exactly those whose centre is at least the radius from every
+    occupied centre."""
+    from scipy.spatial import cKDTree
 
     from drake_gnc.world.grid import OccupancyGrid
 
     rng = np.random.default_rng(5)
-    for _ in range(40):
+    for k in range(60):
         shape = rng.integers(3, 70, 2)
-        g = OccupancyGrid(rng.random(shape) > rng.uniform(0.01, 0.5),
-                          float(rng.choice([0.05, 0.1, 0.25])), np.zeros(2))  # fmt: skip
+        density = rng.uniform(0.001, 0.02) if k % 2 else rng.uniform(0.02, 0.5)
+        g = OccupancyGrid(rng.random(shape) > density, float(rng.choice([0.05, 0.1, 0.25])),
+                          rng.uniform(-5.0, 5.0, 2))  # fmt: skip
+        c = Clearance(g)
+        tree = cKDTree(_occupied_centres(g))
+        x0, x1, y0, y1 = g.extent
+        pts = rng.uniform([x0, y0], [x1, y1], (400, 2))
+        expected = tree.query(pts)[0] - 0.5 * g.resolution
+        np.testing.assert_allclose(c.at(pts), expected, rtol=0, atol=1e-9)
         radius = rng.uniform(0.01, 1.5)
-        r = int(np.ceil(radius / g.resolution)) + 1
-        yy, xx = np.mgrid[-r : r + 1, -r : r + 1]
-        gap = np.hypot(np.maximum(np.abs(xx) - 1, 0), np.maximum(np.abs(yy) - 1, 0))
-        disk = gap * g.resolution < radius - 1e-9
-        occ = np.pad(~g.free, 1, constant_values=True)
-        expected = ~ndimage.binary_dilation(occ, structure=disk)[1:-1, 1:-1]
-        assert np.array_equal(g.inflated(radius).free, expected)
+        i, j = np.nonzero(np.ones(g.shape, bool))
+        centres = np.column_stack(g.cell_centres(i, j))
+        far = (tree.query(centres)[0] >= radius).reshape(g.shape) & g.free
+        assert np.array_equal(c.inflated(radius).free, far)

@@ -4,7 +4,6 @@ speed, pointing target and an obstacle on a corridor, flown by the whole `fly` j
 cylinder's formula, computed here from the files (not by the project's code)."""
 
 import math
-import re
 import sys
 from pathlib import Path
 
@@ -16,7 +15,6 @@ from scipy import ndimage
 from scipy.spatial import cKDTree
 
 from drake_gnc.config import load_mission
-from drake_gnc.errors import InputError
 from drake_gnc.outputs.flight_folder import fly
 from drake_gnc.planning.plan import plan_mission
 
@@ -121,42 +119,41 @@ def _widest_free_point(folder):
 
 
 @pytest.mark.parametrize("seed", [0, 3, 9])
-def test_a_plan_covers_the_field_or_is_refused(tmp_path, seed):
-    """On random fields, alone and in sorties from a pad: a plan that is made covers as much
-    as the other (flying in sorties splits the coverage, it does not change it), and one
-    whose wider planning margin would close the corridors is refused with the coverage it
-    would lose, never flown in their place. (Before, the sorties of seeds 3 and 9 were
-    planned to cover under half of what the single flight does.)"""
+def test_a_plan_covers_the_field_alone_and_in_sorties(tmp_path, seed):
+    """On random fields, alone and in sorties from a pad: both plans are made and cover the
+    same (flying in sorties splits the coverage, it does not change it), every flyable
+    corridor to the end. (Before, the sorties of seeds 3 and 9 were planned to cover under
+    half of what the single flight does, and wider margins closed the corridors.)"""
 
     mission, _, _ = _random_mission(tmp_path, seed)
     x, y = _widest_free_point(mission.parent)
     in_sorties = mission.with_name("sorties.yaml")
     in_sorties.write_text(mission.read_text() + f"endurance: 260\nhome: [{x:.2f}, {y:.2f}]\n")
-    covered = []
-    for path in (mission, in_sorties):
-        try:
-            covered.append(plan_mission(load_mission(path)).path.coverage_fraction)
-        except InputError as e:
-            assert e.key == "trajectory" and "closes corridors" in e.message, e
-    assert covered, "neither plan was made"
+    paths = [plan_mission(load_mission(p)).path for p in (mission, in_sorties)]
+    covered = [p.coverage_fraction for p in paths]
     assert min(covered) > 0.85 and max(covered) - min(covered) <= 0.01
+    for p in paths:
+        assert [c for c in p.corridors if c.flyable], "no corridor found"
+        assert all(c.planned_coverage > 0.97 for c in p.corridors if c.flyable)
 
 
-def test_a_margin_that_closes_the_corridors_is_not_flown(tmp_path):
-    """Seed 2's field: its trajectory leaves the inflated space at every margin that keeps
-    the corridors open, and a wider margin closes them (a path covering under half of what
-    is there to cover): refused, saying so, rather than flown half covered; with a smaller
-    safety radius it is planned, covered."""
+def test_the_field_whose_margins_closed_its_corridors_is_flown_covered(tmp_path):
+    """Seed 2's field was refused: every planning margin that kept its corridors open let the
+    trajectory out of the free space inflated on cells, and a wider one closed them. In
+    metres (docs/coverage.md [clearance]) it plans at the default radii, every corridor
+    covered, and its trajectory keeps vehicle.radius + safety_radius from every occupied
+    pixel's centre of its own PNG, less half a pixel and a centimetre (checked here with a
+    k-d tree of the pixels, and the field's edge as the ring of pixels round the image)."""
 
     mission, _, _ = _random_mission(tmp_path, 2)
-    with pytest.raises(InputError, match="closes corridors") as refused:
-        plan_mission(load_mission(mission))
-    would, there = map(
-        int, re.search(r"cover (\d+)% of the field, against (\d+)%", str(refused.value)).groups()
-    )
-    # What a wider margin would cost, against the field's own free area: corridors lost.
-    assert there > 90 and would < 0.6 * there
-    # Lowering the radii, the remedy the message gives, flies it covered.
-    text = mission.read_text().replace("safety_radius: 0.3", "safety_radius: 0.2")
-    mission.write_text(text)
-    assert plan_mission(load_mission(mission)).path.coverage_fraction > 0.9
+    plan = plan_mission(load_mission(mission))
+    assert all(c.planned_coverage > 0.97 for c in plan.path.corridors if c.flyable)
+    assert plan.path.corridor_coverage_fraction > 0.97
+    meta = yaml.safe_load((mission.parent / "ogm.yaml").read_text())
+    img = np.pad(np.array(Image.open(mission.parent / meta["image"]))[::-1], 1)
+    i, j = np.nonzero(img < 128)
+    res, (x0, y0) = meta["resolution"], meta["origin"][:2]
+    tree = cKDTree(np.column_stack([x0 + (j - 0.5) * res, y0 + (i - 0.5) * res]))
+    t, xyz = plan.dense(200_000)
+    clearance = tree.query(xyz[:, :2])[0] - 0.5 * res
+    assert clearance.min() >= RADIUS_M + 0.3 - 0.5 * res - 0.01 - 1e-9

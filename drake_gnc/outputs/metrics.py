@@ -9,6 +9,7 @@ from __future__ import annotations
 import numpy as np
 from scipy import ndimage
 
+from drake_gnc.planning.corridors import CorridorBands, corridor_coverage
 from drake_gnc.planning.isoa import coverage_fraction
 from drake_gnc.sim.flight_log import blocks, length, read_rows
 from drake_gnc.sim.verdict import KINDS, TRANSIENT_S, mission_failure, surroundings
@@ -230,6 +231,33 @@ class _Sorties:
             f["airframe"] = min(f["airframe"], float(airframe[mine].min()))
 
 
+class _CorridorCoverage:
+    """Which of the corridors' measured centre points the flown path passed within their half
+    width of, fed a block at a time (every sample the flown path's points are at most half a
+    cell apart at the cruise speed: each centre point is then some flown point's nearest)."""
+
+    def __init__(self, plan, period_s):
+        self.corridors = plan.path.corridors
+        self.bands = CorridorBands(self.corridors)
+        self.covered = np.zeros(len(self.bands.half) if self.bands.count else 0, bool)
+        speed = max(plan.mission.cruise_speed_m_s, 1e-3)
+        self.stride = max(int(0.5 * plan.field.grid.resolution / (speed * period_s)), 1)
+
+    def add(self, a, r):
+        if not self.bands.count:
+            return
+        p = r["position"][(-a) % self.stride :: self.stride, :2]
+        dist, k = self.bands.tree.query(p)
+        near = dist <= self.bands.half[k]
+        self.covered[k[near]] = True
+
+    def shares(self):
+        """Per corridor, the share of its centre points covered."""
+        if not self.bands.count:
+            return []
+        return [float(self.covered[self.bands.owner == i].mean()) for i in range(self.bands.count)]
+
+
 def flight_metrics(plan, log, wall_s, seed, failure=None, around=None):
     """`metrics.json` (docs/contracts.md), every figure from the log, read a block of rows at a time
     (a flight of any length in bounded memory), in one pass (an hour's log is gigabytes to
@@ -248,19 +276,28 @@ def flight_metrics(plan, log, wall_s, seed, failure=None, around=None):
     keys = {*_Tracking.KEYS, *_Peaks.KEYS}
     keys = tuple(sorted(keys | set(_Navigation.KEYS if nav else ())))
     flown_xy = []
+    t = read_rows(log, "t", 0, min(n, 2))
+    corridors = _CorridorCoverage(plan, float(t[1] - t[0]) if len(t) > 1 else 1.0)
     for a, r, w in _settled_blocks(log, keys, [s.t_takeoff_s for s in plan.sorties]):
         airframe = clearance.add(r)
         peaks.add(r)
+        corridors.add(a, r)
         flown_xy.append(r["position"][(-a) % step :: step, :2].copy())  # a view: the block
         err = np.linalg.norm(r["position"] - r["reference_position"], axis=1)
         track.add(r, w, err[w])
         if nav is not None:
             nav.add(r, w)
         per_sortie.add(r, w, err, airframe)
-    failure = mission_failure(failure, clearance.closest, final_err, t_end, plan.trajectory.t_final)
+    shares = corridors.shares()
+    covered = corridor_coverage(plan.path.corridors, shares)
+    failure = mission_failure(failure, clearance.closest, final_err, t_end, plan.trajectory.t_final,
+                              covered, plan.mission.verdict.min_coverage,
+                              _missed(plan.path.corridors, shares))  # fmt: skip
     m = {"mission_completed": failure is None, "failure": failure}
     tracking = track.figures()
     m.update(_accuracy_figures(plan, around, clearance, peaks, tracking, np.concatenate(flown_xy)))
+    m["corridor_coverage_fraction"] = covered
+    m["coverage_lost"] = []
     sorties = sortie_figures(plan, per_sortie.flown)
     flown = float(sum(s["flight_time_s"] for s in sorties))
     m.update(
@@ -276,7 +313,22 @@ def flight_metrics(plan, log, wall_s, seed, failure=None, around=None):
     if nav is not None:
         m.update(nav.figures())
     m["sorties"] = sorties
+    m["corridors"] = [
+        {"corridor": c.index, "part": c.part, "flyable": c.flyable, "flown_coverage": f}
+        for c, f in zip(plan.path.corridors, shares, strict=True)
+    ]
     return m
+
+
+def _missed(corridors, shares):
+    """The flyable corridors the flight left partly unflown, for the verdict's message."""
+    out = [
+        f"corridor {c.index}{'' if c.part == 1 else f'.{c.part}'} ({f:.0%} flown, "
+        f"({c.narrowest[0]:.2f}, {c.narrowest[1]:.2f}) m)"
+        for c, f in zip(corridors, shares, strict=True)
+        if c.flyable and f < 0.999
+    ]
+    return ", ".join(out[:6]) + (f" and {len(out) - 6} more" if len(out) > 6 else "")
 
 
 def _accuracy_figures(plan, around, clearance, peaks, tracking, flown_xy):

@@ -48,7 +48,60 @@ def plan_summary(plan: Plan) -> dict:
         "pointing_target": plan.field.to_map(plan.pointing_target()).tolist(),
         "georeference": georeference_summary(plan.field),
         "sorties": sortie_summary(plan),
+        "corridor_width_needed_m": 2.0 * plan.field.inflation_m,
+        "corridor_coverage_fraction": p.corridor_coverage_fraction,
+        "corridors": corridor_table(plan.field, p.corridors),
+        "unreachable": [
+            {"at": np.round(plan.field.to_map(at), 4).tolist(), "length_m": length}
+            for at, length in p.unreachable
+        ],
     }
+
+
+def corridor_table(field, corridors, flown=None):
+    """plan.json's `corridors` (and metrics.json's with `flown`, the flown path's share of
+    each): one entry a corridor part, across the rows and along each, in the map frame."""
+    out = []
+    for k, c in enumerate(corridors):
+        entry = {
+            "corridor": c.index,
+            "part": c.part,
+            "centre_line": np.round(field.to_map(c.centre), 4).tolist(),
+            "length_m": c.length_m,
+            "width_m": c.width_m,
+            "mean_width_m": c.mean_width_m,
+            "narrowest": np.round(field.to_map(c.narrowest), 4).tolist(),
+            "flyable": c.flyable,
+            "reason": c.reason,
+            "planned_coverage": c.planned_coverage,
+        }
+        if flown is not None:
+            entry["flown_coverage"] = flown[k]
+        out.append(entry)
+    return out
+
+
+def corridor_line(plan) -> str:
+    """One line for the terminal: corridors found, flyable, covered; the ones skipped."""
+    cs = plan.path.corridors
+    if not cs:
+        return "corridors: none (no rows on the map): the ISOA covers the open ground"
+    fly = [c for c in cs if c.flyable]
+    line = (
+        f"corridors: {len(cs)} found, {len(fly)} flyable ({2.0 * plan.field.inflation_m:.2f} m "
+        f"needed), {plan.path.corridor_coverage_fraction:.1%} of them covered by the plan"
+    )
+    skipped = [c for c in cs if not c.flyable]
+    if skipped:
+        line += "; skipped: " + ", ".join(
+            f"{c.index}{'' if c.part == 1 else f'.{c.part}'} ({c.reason})" for c in skipped[:8]
+        )
+        if len(skipped) > 8:
+            line += f" and {len(skipped) - 8} more"
+    for at, length in plan.path.unreachable[:4]:
+        x, y = plan.field.to_map(at)
+        line += f"; left out: {length:.1f} m of ground at ({x:.2f}, {y:.2f}) m, no way in"
+    return line
 
 
 def sortie_summary(plan: Plan) -> dict:

@@ -11,6 +11,7 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+from matplotlib.collections import LineCollection  # noqa: E402
 
 from drake_gnc.sim import flight_log  # noqa: E402
 from drake_gnc.sim.flight_log import blocks, length, sortie_rows, take  # noqa: E402
@@ -106,8 +107,10 @@ def plot_plan(plan, out_png):
     fig, ax = plt.subplots(figsize=(8, 6), dpi=110)
     _map_axes(ax, plan.field)
     v = plan.path.vertices
-    for (a, b), kind in zip(zip(v[:-1], v[1:], strict=True), plan.path.kinds, strict=True):
-        ax.plot([a[0], b[0]], [a[1], b[1]], color="black" if kind == "main" else "red", lw=1.2)
+    pieces = np.stack([v[:-1], v[1:]], axis=1)
+    main = np.array([kind == "main" for kind in plan.path.kinds])
+    for mask, colour in ((main, "black"), (~main, "red")):  # one collection each: 10 ha has
+        ax.add_collection(LineCollection(pieces[mask], colors=colour, lw=1.2))  # 1e4 pieces
     _, xyz = plan.dense()
     ax.plot(xyz[:, 0], xyz[:, 1], color="tab:blue", lw=0.8, label="trajectory")
     w = plan.waypoints
@@ -469,6 +472,7 @@ _ROWS = (
     ("min_obstacle_clearance_m", "min obstacle clearance (m)", "{:.3f}"),
     ("max_corridor_excursion_m", "max corridor excursion (m)", "{:.3f}"),
     ("coverage_fraction", "coverage of the free cells", "{:.3f}"),
+    ("corridor_coverage_fraction", "coverage of the flyable corridors", "{:.3f}"),
     ("path_length_m", "coverage path length (m)", "{:.1f}"),
     ("flight_time_s", "flight time (s)", "{:.1f}"),
     ("sim_wall_time_s", "simulation wall time (s)", "{:.2f}"),
@@ -522,6 +526,58 @@ def figures_html(figs):
     )
 
 
+def corridor_section(plan, log, metrics):
+    """The corridors (docs/coverage.md [corridors]): a map of them coloured by how much of
+    each the flight flew, and their table: width, flyable or why not, planned and flown."""
+    corridors = plan.path.corridors
+    if not corridors:
+        return "<h2>Corridors</h2><p>No rows on the map: the ISOA covered the open ground.</p>"
+    flown = {(c["corridor"], c["part"]): c["flown_coverage"] for c in metrics.get("corridors", [])}
+    fig, ax = plt.subplots(figsize=(8, 6), dpi=90)
+    _map_axes(ax, plan.field)
+    d = _decimate(log)
+    ax.plot(d["position"][:, 0], d["position"][:, 1], color="0.4", lw=0.6, label="flown")
+    for c in corridors:
+        f = flown.get((c.index, c.part), 0.0)
+        if not c.flyable:
+            style = {"color": "tab:red", "ls": ":", "lw": 2.0}
+        else:
+            style = {"color": plt.cm.RdYlGn(f), "lw": 3.0, "alpha": 0.8}
+        ax.plot(c.centre[:, 0], c.centre[:, 1], **style)
+        x, y = c.centre[len(c.centre) // 2]
+        ax.annotate(f"{c.index}" if c.part == 1 else f"{c.index}.{c.part}", (x, y), fontsize=7)
+    ax.plot([], [], color="tab:red", ls=":", lw=2.0, label="too narrow: skipped")
+    ax.plot([], [], color=plt.cm.RdYlGn(1.0), lw=3.0, label="flown (red: not flown)")
+    _finish(ax, "Corridors: flown share of each, and those the airframe does not fit")
+    rows = "\n".join(
+        "<tr>"
+        + "".join(
+            f"<td>{html.escape(v)}</td>"
+            for v in (
+                f"{c.index}" if c.part == 1 else f"{c.index}.{c.part}",
+                f"{c.length_m:.1f}",
+                f"{c.width_m:.3f}",
+                "yes" if c.flyable else "no",
+                c.reason or "",
+                f"{c.planned_coverage:.3f}",
+                "n/a" if (c.index, c.part) not in flown else f"{flown[(c.index, c.part)]:.3f}",
+            )
+        )
+        + "</tr>"
+        for c in corridors
+    )
+    need = 2.0 * plan.field.inflation_m
+    return f"""<h2>Corridors</h2>
+<p>{len(corridors)} corridor parts between the rows; a corridor is flyable when it is at least
+{need:.2f} m wide (2 x (vehicle.radius + safety_radius)).</p>
+{figures_html([("Corridors", figure_png(fig))])}
+<table id="corridors">
+<tr><th>corridor</th><th>length (m)</th><th>width (m)</th><th>flyable</th><th>why not</th>
+<th>planned</th><th>flown</th></tr>
+{rows}
+</table>"""
+
+
 def write_report(path, plan, log, metrics, diagram_svg=None):
     """One self-contained page: metrics, the paper's figures, the replay link, the diagram."""
     rows = "\n".join(
@@ -554,6 +610,7 @@ Mission file: <code>{html.escape(str(plan.mission.path))}</code>.
 </table>
 <h2>Figures</h2>
 {figs}
+{corridor_section(plan, log, metrics)}
 {sorties}
 <h2>The Drake diagram</h2>
 {diagram}"""

@@ -34,7 +34,19 @@ from scipy import ndimage
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import dijkstra
 
-from drake_gnc.errors import NothingToCover
+from drake_gnc.errors import NothingToCover, TooNarrow
+from drake_gnc.planning.corridors import (
+    NO_WAY_IN,
+    CorridorBands,
+    corridor_coverage,
+    corridor_segment,
+    covered_shares,
+    find_corridors,
+    in_corridor,
+    row_direction,
+    without_corridors,
+)
+from drake_gnc.world.clearance import edge_tolerance_m
 from drake_gnc.world.grid import OccupancyGrid
 
 _UNCOVERED_PENALTY = 8.0  # metres of path charged per metre of swath left uncovered
@@ -64,6 +76,14 @@ class CoveragePath:
     min_clearance_m: float
     planning_time_s: float
     main_segments: list = field(default_factory=list)  # [(p_start, p_end)] in flight order
+    corridors: list = field(default_factory=list)  # corridors.Corridor, across the rows
+    roomy: OccupancyGrid | None = None  # where its joins went: inflated, narrow corridors out
+    unreachable: list = field(default_factory=list)  # [(point, length m)] segments left out
+
+    @property
+    def corridor_coverage_fraction(self):
+        """The share of the flyable corridors' length the path covers (1 without any)."""
+        return corridor_coverage(self.corridors)
 
     @property
     def theta_deg(self):
@@ -185,10 +205,14 @@ def _search_even(samples, x, right):
 
 
 class ISOAPlanner:
-    def __init__(self, grid: OccupancyGrid, inflated: OccupancyGrid, swath_width_m: float):
+    """The orientation and offset search over the grid's free space inflated by radius_m
+    (`clearance.inflated`): the beam's look-ups, its objective and its seeds."""
+
+    def __init__(self, grid: OccupancyGrid, clearance, swath_width_m: float, radius_m: float):
+        inflated = clearance.inflated(radius_m)
         self.grid, self.inflated, self.swath = grid, inflated, float(swath_width_m)
         self.min_segment = max(2 * grid.resolution, 0.2 * self.swath)
-        self.deep = inflated.inflated(_SIDE_REACH * self.swath)
+        self.deep = clearance.inflated(radius_m + _SIDE_REACH * self.swath)
         self.sample_xy, self.free_area = grid.sample_free(_OBJECTIVE_CELLS, seed=0)
         self.inflated_xy, inflated_area = inflated.sample_free(_OBJECTIVE_CELLS, seed=1)
         if inflated_area == 0:
@@ -242,8 +266,9 @@ class ISOAPlanner:
         """Row direction from the peak of the occupancy's 2D spectrum near |k| = 1/swath.
 
         The map is block-averaged to cells of about swath/5 (it keeps the row frequency well
-        below Nyquist and bounds the FFT's size) and zero-padded for a finer angle."""
-        g = self.inflated
+        below Nyquist and bounds the FFT's size) and zero-padded for a finer angle. Of the map
+        itself, not its inflated copy: a corridor inflated thin still has its rows."""
+        g = self.grid
         f = max(1, int(self.swath / 5 / g.resolution))
         h, w = (np.array(g.shape) // f) * f
         if min(h, w) < 2 * f:
@@ -320,24 +345,60 @@ def occupied_per_block(free, f):
 
 def plan_coverage(
     grid: OccupancyGrid,
-    inflated: OccupancyGrid,
+    clearance,
     swath_width_m: float,
+    radius_m: float,
+    margin_m: float = 0.0,
     theta_rad: float | None = None,
 ) -> CoveragePath:
-    """Plan the coverage path (ISOA, Sec. 2.2). `theta_rad` fixes the orientation (no search)."""
+    """Plan the coverage path (ISOA, Sec. 2.2, docs/coverage.md [corridors]) over `grid`,
+    the airframe's centre keeping `radius_m` (vehicle.radius + safety_radius) from the canopy
+    (`clearance`, world.clearance.Clearance) and `margin_m` more in the open, where the path
+    turns. Each flyable corridor is flown down its measured centre line; the beam of the
+    ISOA covers the open ground; `theta_rad` fixes the orientation (else the rows' direction
+    from the map, or the ISOA's search on a map without rows)."""
     t_start = time.perf_counter()
-    planner = ISOAPlanner(grid, inflated, swath_width_m)
+    planner = ISOAPlanner(grid, clearance, swath_width_m, radius_m + margin_m)
+    need = 2.0 * radius_m
+    if theta_rad is None:
+        theta_rad = row_direction(grid)
     beam = planner.search() if theta_rad is None else planner.refine_offset(theta_rad)
-    if not beam.segments:
-        raise NothingToCover("nothing to cover: no main segment fits")
+    corridors = find_corridors(grid, beam.theta, swath_width_m, need)
+    if corridors and not any(c.flyable for c in corridors):
+        widths = sorted({round(c.width_m, 2) for c in corridors})
+        raise TooNarrow(
+            f"no corridor is wide enough to fly: they are "
+            f"{', '.join(f'{w:.2f}' for w in widths)} m wide, and the airframe needs {need:.2f} m"
+        )
+    roomy = without_corridors(planner.inflated, [c for c in corridors if not c.flyable])
+    tolerance = edge_tolerance_m(grid.resolution)
     segs = [
-        _centred(beam.s[i] * beam.n + a * beam.d, beam.s[i] * beam.n + b * beam.d, beam, inflated)
-        for i, a, b in beam.segments
+        seg
+        for c in corridors
+        if c.flyable
+        for seg in corridor_segment(c, clearance, roomy, radius_m - tolerance)
     ]
-    order = _visiting_order(segs)
-    vertices, kinds, mains = _join(order, inflated)
+    bands = CorridorBands(corridors)
+    for i, a, b in beam.segments:
+        p0, p1 = beam.s[i] * beam.n + a * beam.d, beam.s[i] * beam.n + b * beam.d
+        if not in_corridor(p0, p1, bands):  # a corridor's own segment flies it
+            segs.append(np.array(_centred(p0, p1, beam, roomy)))
+    if not segs:
+        raise NothingToCover("nothing to cover: no main segment fits")
+    segs, parts, unreachable = _reachable(segs, roomy)
+    for at, _ in unreachable:  # a corridor's segment cut off from the rest
+        inside = bands.inside(at)[0]
+        if inside >= 0:
+            corridors[inside].note = NO_WAY_IN
+    if not segs:
+        raise NothingToCover("nothing to cover: no main segment can be reached")
+    order = _visiting_order(segs, parts)
+    vertices, kinds, mains = _join(order, roomy)
     length = float(np.linalg.norm(np.diff(vertices, axis=0), axis=1).sum())
     samples = _densify(vertices, grid.resolution)
+    coarse = _densify(vertices, 0.25)  # a quarter metre: a corridor's half width is a metre
+    for c, share in zip(corridors, covered_shares(corridors, coarse), strict=True):
+        c.planned_coverage = share
     return CoveragePath(
         vertices=vertices,
         kinds=kinds,
@@ -347,10 +408,53 @@ def plan_coverage(
         length_m=length,
         turns=len(vertices) - 2,
         coverage_fraction=coverage_fraction(grid, vertices, swath_width_m),
-        min_clearance_m=min_clearance(grid, samples),
+        min_clearance_m=float(clearance.at(samples).min()),
         planning_time_s=time.perf_counter() - t_start,
         main_segments=mains,
+        corridors=corridors,
+        roomy=roomy,
+        unreachable=unreachable,
     )
+
+
+def _reachable(segs, roomy: OccupancyGrid):
+    """The segments the path can join, and each one's ends' parts of `roomy` (its cells
+    joined to their eight neighbours): the parts are joined by the segments that span two
+    (a corridor between two headlands), and the group of parts that holds the most
+    main-segment length is kept; the others, cut off by space too narrow for the airframe,
+    are left out. Returns (kept, their parts, [(point, length m)] of those left out)."""
+    labels, _ = ndimage.label(roomy.free, structure=np.ones((3, 3), bool))
+    h, w = roomy.shape
+
+    def part(p):
+        i, j = roomy.to_cell(p[0], p[1])
+        return int(labels[min(max(i, 0), h - 1), min(max(j, 0), w - 1)])
+
+    parts = [(part(seg[0]), part(seg[-1])) for seg in segs]
+    group = {}
+
+    def root(p):
+        while group.get(p, p) != p:
+            p = group[p]
+        return p
+
+    for a, b in parts:
+        if a and b:  # 0: an end on a cell the space does not hold, joined to nothing
+            group[root(a)] = root(b)
+    size = {}
+    for seg, (a, b) in zip(segs, parts, strict=True):
+        if a and b:
+            length = float(np.linalg.norm(np.diff(seg, axis=0), axis=1).sum())
+            size[root(a)] = size.get(root(a), 0.0) + length
+    best = max(size, key=size.get) if size else None
+    ok = [bool(a and b) and root(a) == best for a, b in parts]
+    kept = [(seg, ab) for seg, ab, k in zip(segs, parts, ok, strict=True) if k]
+    left = [
+        (seg[0], float(np.linalg.norm(np.diff(seg, axis=0), axis=1).sum()))
+        for seg, k in zip(segs, ok, strict=True)
+        if not k
+    ]
+    return [k for k, _ in kept], [ab for _, ab in kept], left
 
 
 def _centred(p0, p1, beam, inflated: OccupancyGrid):
@@ -373,40 +477,84 @@ def _centred(p0, p1, beam, inflated: OccupancyGrid):
     return (q0, q1) if inflated.is_free(moved[:, 0], moved[:, 1]).all() else (p0, p1)
 
 
-def _visiting_order(segs):
-    """Segments oriented and ordered: nearest-end greedy from each extreme segment's ends."""
-    ends = np.array([[a, b] for a, b in segs])  # (S, 2, 2)
+def _visiting_order(segs, parts):
+    """The segments (polylines) oriented and ordered: nearest-end greedy from each extreme
+    segment's ends, the shortest kept. A join goes through the free space between two ends
+    in the same part of it (`parts`: each segment's ends' parts); where no segment left has
+    an end in the part the path is in, it goes back through a corridor already flown (a
+    corridor may be the only way between two headlands). Returns [(polyline, kind)], kind
+    "main" or "aux" (a corridor flown again to cross)."""
+    ends = np.array([[seg[0], seg[-1]] for seg in segs])  # (S, 2, 2)
     n = len(segs)
-    starts = {0, n - 1}
     best = None
-    for s in starts:
+    for first in {0, n - 1}:
         for e in (0, 1):
-            order = _greedy(ends, s, e)
+            order = _greedy(ends, parts, first, e)
+            if order is None:
+                continue
             length = _order_length(ends, order)
             if best is None or length < best[0] - 1e-9:
                 best = (length, order)
-    return [(ends[i, e], ends[i, 1 - e]) for i, e in best[1]]
+    if best is None:
+        raise NothingToCover(
+            "the corridors cannot all be joined: a part of the field has no way in"
+        )
+    return [(segs[i] if e == 0 else segs[i][::-1], kind) for i, e, kind in best[1]]
 
 
-def _greedy(ends, first, first_entry):
+def _greedy(ends, parts, first, first_entry):
+    """One nearest-end greedy order from segment `first` entered at its end `first_entry`:
+    [(segment, entry end, kind)], or None when some segment cannot be reached."""
     n = len(ends)
     visited = np.zeros(n, bool)
-    order = [(first, first_entry)]
+    order = [(first, first_entry, "main")]
     visited[first] = True
+    here = parts[first][1 - first_entry]
     pos = ends[first, 1 - first_entry]
-    for _ in range(n - 1):
+    elsewhere = np.array([[a, b] for a, b in parts])
+    while not visited.all():
         d = np.linalg.norm(ends - pos, axis=2)  # (S, 2)
         d[visited] = np.inf
-        i, e = np.unravel_index(np.argmin(d), d.shape)
-        order.append((int(i), int(e)))
-        visited[i] = True
-        pos = ends[i, 1 - e]
+        d[elsewhere != here] = np.inf
+        if np.isfinite(d).any():
+            i, e = np.unravel_index(np.argmin(d), d.shape)
+            order.append((int(i), int(e), "main"))
+            visited[i] = True
+            here, pos = parts[i][1 - e], ends[i, 1 - e]
+            continue
+        crossing = _crossing(parts, visited, here)
+        if crossing is None:
+            return None
+        for i, e in crossing:
+            order.append((i, e, "aux"))
+            here, pos = parts[i][1 - e], ends[i, 1 - e]
     return order
+
+
+def _crossing(parts, visited, here):
+    """The flown segments to fly again, from the part `here`, to the nearest part (by the
+    number of crossings) with a segment left to fly: [(segment, entry end)], or None."""
+    want = {p for i, ab in enumerate(parts) if not visited[i] for p in ab}
+    frontier, seen = [(here, [])], {here}
+    while frontier:
+        nxt = []
+        for part, route in frontier:
+            if part in want and route:
+                return route
+            for i, (a, b) in enumerate(parts):
+                if not visited[i] or a == b:
+                    continue
+                for e, (p, q) in enumerate(((a, b), (b, a))):
+                    if p == part and q not in seen:
+                        seen.add(q)
+                        nxt.append((q, [*route, (i, e)]))
+        frontier = nxt
+    return None
 
 
 def _order_length(ends, order):
     total = 0.0
-    for (i, e), (j, f) in zip(order[:-1], order[1:], strict=True):
+    for (i, e, _), (j, f, _) in zip(order[:-1], order[1:], strict=True):
         total += np.linalg.norm(ends[j, f] - ends[i, 1 - e])
     return total
 
@@ -425,17 +573,21 @@ def segment_is_free(grid: OccupancyGrid, a, b):
 
 
 def _join(order, inflated):
-    """Chain the oriented main segments with auxiliary segments into one polyline."""
-    vertices = [order[0][0], order[0][1]]
-    kinds = ["main"]
-    mains = [order[0]]
-    for a, b in order[1:]:
-        aux = grid_path(inflated, vertices[-1], a)
+    """Chain the oriented main segments (polylines) with auxiliary segments into one
+    polyline; returns its vertices, each piece's kind, and each main segment's ends. A
+    segment of kind "aux" (a corridor flown again to cross) is an auxiliary segment."""
+    first, _ = order[0]
+    vertices = list(first)
+    kinds = ["main"] * (len(first) - 1)
+    mains = [(first[0], first[-1])]
+    for seg, kind in order[1:]:
+        aux = grid_path(inflated, vertices[-1], seg[0])
         vertices.extend(aux[1:])
         kinds.extend(["aux"] * (len(aux) - 1))
-        vertices.append(b)
-        kinds.append("main")
-        mains.append((a, b))
+        vertices.extend(seg[1:])
+        kinds.extend([kind] * (len(seg) - 1))
+        if kind == "main":
+            mains.append((seg[0], seg[-1]))
     v = np.array(vertices)
     keep = np.ones(len(v), bool)
     keep[1:] = np.linalg.norm(np.diff(v, axis=0), axis=1) > 1e-9
@@ -567,46 +719,3 @@ def _within(pts, xy, reach):
             if out[q]:
                 break
     return out
-
-
-def min_clearance(grid: OccupancyGrid, path_xy) -> float:
-    """Smallest distance from the path (points in order along it) to an occupied cell's edge
-    (or the map's edge), m; an occupied cell's edge counted as its centre's distance less half
-    a cell, of the occupied cells with a free side (the nearest are among them)."""
-    p = np.ascontiguousarray(np.asarray(path_xy, float)[:, :2])
-    x0, x1, y0, y1 = grid.extent
-    edge = np.minimum.reduce([p[:, 0] - x0, x1 - p[:, 0], p[:, 1] - y0, y1 - p[:, 1]])
-    res = float(grid.resolution)
-    return float(_min_clearance(grid.padded_free(), p, x0, y0, res, float(edge.min()), 5 * res))
-
-
-@njit
-def _min_clearance(free, p, x0, y0, res, best, reach):
-    """`min_clearance` below `best`: each point's nearest edge cell looked for in the grid
-    (`free` padded with an occupied cell all round) within `reach` past the best so far.
-    Clearance is 1-Lipschitz, so the points after it that are nearer to it than its clearance
-    less the best can't do better, and are skipped."""
-    h, w = free.shape[0] - 2, free.shape[1] - 2
-    k = 0
-    while k < len(p):
-        radius = best + 0.5 * res + reach  # cell centres beyond it can't lower `best`
-        m = int(math.ceil(radius / res)) + 1
-        ci, cj = int(math.floor((p[k, 1] - y0) / res)), int(math.floor((p[k, 0] - x0) / res))
-        d2 = radius * radius
-        for i in range(max(ci - m, 0), min(ci + m + 1, h)):
-            for j in range(max(cj - m, 0), min(cj + m + 1, w)):
-                # An occupied cell (padded index i + 1, j + 1) with a free side.
-                if free[i + 1, j + 1] or not (
-                    free[i, j + 1] or free[i + 2, j + 1] or free[i + 1, j] or free[i + 1, j + 2]
-                ):
-                    continue
-                dx = p[k, 0] - (x0 + (j + 0.5) * res)
-                dy = p[k, 1] - (y0 + (i + 0.5) * res)
-                d2 = min(d2, dx * dx + dy * dy)
-        c = math.sqrt(d2) - 0.5 * res  # the clearance, or a bound below it (none within reach)
-        best = min(best, c)
-        n = k + 1
-        while n < len(p) and math.hypot(p[n, 0] - p[k, 0], p[n, 1] - p[k, 1]) <= c - best:
-            n += 1
-        k = n
-    return best

@@ -27,8 +27,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numba
 import numpy as np
-from scipy.linalg import cho_factor, cho_solve, expm, lu_factor, lu_solve
+from scipy.linalg import cho_factor, cho_solve, expm
 
 NX, NU, NY = 12, 3, 9
 
@@ -168,55 +169,43 @@ def solve_min_snap(t_wp, Y, x0, S, Q, R, t0=None) -> MinSnapTrajectory:
     if len(knots) == 1:
         raise ValueError("need at least one way-point after t0")
     h = np.diff(knots)
-    back = _BackwardFlows(H)
-    steps, P_plus, eta_plus = _backward_sweep(back, h, wp_of_knot, C, S, Y)
-    z, x_end = _forward_pass(H, h, steps, x0)
+    # The flows over each distinct interval length (to 1e-12 s), computed once ([nilpotent]).
+    lengths, which = np.unique(np.round(h, 12), return_inverse=True)
+    back = np.array([expm(-H * key) for key in lengths])
+    fwd = np.array([expm(H * key) for key in lengths])
+    CtS = C.T @ S
+    maps, offsets, P_plus, eta_plus = _backward_sweep(back, which, wp_of_knot, CtS @ C, CtS, Y)
+    z, x_end = _forward_pass(fwd, which, maps, offsets, np.asarray(x0, float))
     xs_wp = np.vstack([z[:, :NX], x_end])[wp_of_knot >= 0]
     residuals = xs_wp @ C.T - Y
-    cost = _cost(H, Q, R, Rinv_Bt, back.lengths(), h, z, residuals, S)
+    cost = _cost(H, Q, R, Rinv_Bt, lengths, which, z, residuals, S)
     return MinSnapTrajectory(
         knots, z, P_plus, eta_plus, H, Rinv_Bt, float(cost), residuals, t_wp, x_end
     )
 
 
-class _BackwardFlows:
-    """expm(-H h) for each distinct interval length h (to 1e-12 s), computed once."""
-
-    def __init__(self, H):
-        self.H, self.cache = H, {}
-
-    def __call__(self, hk):
-        key = round(float(hk), 12)
-        if key not in self.cache:
-            self.cache[key] = expm(-self.H * hk)
-        return self.cache[key]
-
-    def lengths(self):
-        return list(self.cache)
-
-
-def _backward_sweep(back, h, wp_of_knot, C, S, Y):
-    """Eqs. 8-9 exactly over each interval, from P(t_N) = C^T S C, eta(t_N) = -C^T S y_N,
-    with the jumps of Eqs. 12-13 at the way-points (Eq. 13 corrected, docs/trajectory.md).
-    Returns each interval's closed-loop map (for the forward pass) and P, eta at its start."""
-    K = len(h)
-    CtSC = C.T @ S @ C
-    CtS = C.T @ S
+@numba.njit(cache=True)
+def _backward_sweep(back, which, wp_of_knot, CtSC, CtS, Y):
+    """Eqs. 8-9 exactly over each interval (its flow `back[which[k]]` = expm(-H h)), from
+    P(t_N) = C^T S C, eta(t_N) = -C^T S y_N, with the jumps of Eqs. 12-13 at the way-points
+    (Eq. 13 corrected, docs/trajectory.md). Returns each interval's closed-loop map (M, f:
+    x(t_{k+1}) = M^-1 (x(t_k) - f), Eq. 10) for the forward pass, and P, eta at its start.
+    Compiled: a 10 ha field has ten thousand intervals."""
+    K = len(which)
     P = CtSC.copy()
-    eta = -CtS @ Y[-1]
+    eta = -(CtS @ Y[-1])
+    maps = np.empty((K, NX, NX))
+    offsets = np.empty((K, NX))
     P_plus = np.empty((K, NX, NX))
     eta_plus = np.empty((K, NX))
-    steps = [None] * K
     for k in range(K - 1, -1, -1):
-        Phi = back(h[k])
-        F11, F12, F21, F22 = Phi[:NX, :NX], Phi[:NX, NX:], Phi[NX:, :NX], Phi[NX:, NX:]
+        Phi = back[which[k]]
+        F11, F12 = Phi[:NX, :NX].copy(), Phi[:NX, NX:].copy()
+        F21, F22 = Phi[NX:, :NX].copy(), Phi[NX:, NX:].copy()
         M = F11 + F12 @ P
         N = F21 + F22 @ P
-        lu = lu_factor(M)
-        # x(t_{k+1}) = M^-1 (x(t_k) - F12 eta(t_{k+1}^-)): the closed-loop map of Eq. 10 over
-        # the interval, kept for the forward pass.
-        steps[k] = (lu, F12 @ eta)
-        P = lu_solve(lu, N.T, trans=1).T  # N M^-1
+        maps[k], offsets[k] = M, F12 @ eta
+        P = np.linalg.solve(M.T.copy(), N.T.copy()).T.copy()  # N M^-1
         P = 0.5 * (P + P.T)
         eta = (F22 - P @ F12) @ eta
         P_plus[k], eta_plus[k] = P, eta
@@ -224,45 +213,43 @@ def _backward_sweep(back, h, wp_of_knot, C, S, Y):
         if i >= 0:  # Eqs. 12-13 at a way-point (a constant at t0 when t0 is one)
             P = P + CtSC
             eta = eta - CtS @ Y[i]
-    return steps, P_plus, eta_plus
+    return maps, offsets, P_plus, eta_plus
 
 
-def _forward_pass(H, h, steps, x0):
+@numba.njit(cache=True)
+def _forward_pass(fwd, which, maps, offsets, x0):
     """Eq. 10 (with A, not A^T) through the stored closed-loop maps: the state and costate
     at each interval's start (z, (K, 2 NX)) and the end state. lambda(t_k^+) = P x + eta
     would cancel catastrophically (P reaches 1e9 with S = 1e6), so the costate is recovered
-    from the two end states instead: x_{k+1} = E11 x_k + E12 lambda_k with E = expm(H h)."""
-    K = len(h)
+    from the two end states instead: x_{k+1} = E11 x_k + E12 lambda_k with E = expm(H h)
+    (`fwd[which[k]]`)."""
+    K = len(which)
     xs = np.empty((K + 1, NX))
     xs[0] = x0
     for k in range(K):
-        lu, f = steps[k]
-        xs[k + 1] = lu_solve(lu, xs[k] - f)
+        xs[k + 1] = np.linalg.solve(maps[k], xs[k] - offsets[k])
     z = np.empty((K, 2 * NX))
     z[:, :NX] = xs[:-1]
-    fwd = {}
     for k in range(K):
-        key = round(float(h[k]), 12)
-        if key not in fwd:
-            E = expm(H * key)
-            fwd[key] = (E[:NX, :NX], lu_factor(E[:NX, NX:]))
-        E11, lu12 = fwd[key]
-        z[k, NX:] = lu_solve(lu12, xs[k + 1] - E11 @ xs[k])
+        E = fwd[which[k]]
+        E11, E12 = E[:NX, :NX].copy(), E[:NX, NX:].copy()
+        z[k, NX:] = np.linalg.solve(E12, xs[k + 1] - E11 @ xs[k])
     return z, xs[-1]
 
 
-def _cost(H, Q, R, Rinv_Bt, lengths, h, z, residuals, S):
-    """J exactly: the way-point penalty and, per interval, the integral of x^T Q x + u^T R u
-    along the Hamiltonian flow (Van Loan's integral, one exponential per interval length)."""
+def _cost(H, Q, R, Rinv_Bt, lengths, which, z, residuals, S):
+    """J exactly: the way-point penalty and, per interval (of length lengths[which[k]]), the
+    integral of x^T Q x + u^T R u along the Hamiltonian flow (Van Loan's integral, one
+    exponential per interval length)."""
     W = np.zeros((2 * NX, 2 * NX))
     W[:NX, :NX] = Q
     W[NX:, NX:] = Rinv_Bt.T @ R @ Rinv_Bt
-    grams = {}
+    grams = []
     for key in lengths:
         # Van Loan: int_0^h e^{H^T s} W e^{H s} ds from one exponential.
         E = expm(np.block([[-H.T, W], [np.zeros_like(H), H]]) * key)
-        grams[key] = E[2 * NX :, 2 * NX :].T @ E[: 2 * NX, 2 * NX :]
-    integral = sum(z[k] @ grams[round(float(h[k]), 12)] @ z[k] for k in range(len(h)))
+        grams.append(E[2 * NX :, 2 * NX :].T @ E[: 2 * NX, 2 * NX :])
+    integral = sum(z[k] @ grams[i] @ z[k] for k, i in enumerate(which))
     penalty = np.einsum("ij,jk,ik->", residuals, S, residuals)
     return 0.5 * (penalty + integral)
 
@@ -281,16 +268,28 @@ def corridor_deviation(positions_xy, vertices_xy, piece):
     beside it (a smoothed corner cuts from one piece to the next), not against every piece:
     a trajectory that strays into the next corridor has strayed, however near that
     corridor's own line is. Returns (max, per-sample distances)."""
-    p = np.asarray(positions_xy, float)[:, :2]
-    v = np.asarray(vertices_xy, float)[:, :2]
-    n_pieces = max(len(v) - 1, 1)
-    best = np.full(len(p), np.inf)
-    for side in (-1, 0, 1):
-        k = np.clip(np.asarray(piece) + side, 0, n_pieces - 1)
-        a, b = v[k], v[np.minimum(k + 1, len(v) - 1)]
-        d = b - a
-        L2 = np.einsum("ij,ij->i", d, d)
-        s = np.einsum("ij,ij->i", p - a, d) / np.where(L2 > 0, L2, 1.0)
-        s = np.clip(np.where(L2 > 0, s, 0.0), 0.0, 1.0)
-        best = np.minimum(best, np.linalg.norm(p - (a + s[:, None] * d), axis=1))
+    p = np.ascontiguousarray(np.asarray(positions_xy, float)[:, :2])
+    v = np.ascontiguousarray(np.asarray(vertices_xy, float)[:, :2])
+    best = _deviation(p, v, np.asarray(piece, np.int64))
     return float(best.max()) if len(best) else 0.0, best
+
+
+@numba.njit(cache=True)
+def _deviation(p, v, piece):
+    """corridor_deviation's distances, compiled (a plan checks millions of samples)."""
+    n_pieces = max(len(v) - 1, 1)
+    out = np.empty(len(p))
+    for i in range(len(p)):
+        best = np.inf
+        for side in (-1, 0, 1):
+            k = min(max(piece[i] + side, 0), n_pieces - 1)
+            ax, ay = v[k, 0], v[k, 1]
+            bx, by = v[min(k + 1, len(v) - 1), 0], v[min(k + 1, len(v) - 1), 1]
+            dx, dy = bx - ax, by - ay
+            L2 = dx * dx + dy * dy
+            s = ((p[i, 0] - ax) * dx + (p[i, 1] - ay) * dy) / L2 if L2 > 0 else 0.0
+            s = min(max(s, 0.0), 1.0)
+            ex, ey = p[i, 0] - (ax + s * dx), p[i, 1] - (ay + s * dy)
+            best = min(best, np.sqrt(ex * ex + ey * ey))
+        out[i] = best
+    return out

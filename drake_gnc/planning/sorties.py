@@ -60,15 +60,17 @@ def polyline_time(vertices, speed_m_s, interval_s):
 
 
 class HomeGeodesics:
-    """Shortest paths from home through the free space `roomy` (the inflated grid with the
-    planning margin) kept TRANSIT_ROOM_M from its edge where there is room: Dijkstra once on
-    a coarsened copy of that space (a coarse cell is free only when all its cells are, so its
-    paths are free), then each transit shortened by line of sight and joined to home and to
-    its end point through `roomy`."""
+    """Shortest paths from home through the free space `clear` (`roomy`, the inflated grid
+    with the planning margin, kept TRANSIT_ROOM_M further from the canopy where there is
+    room; `roomy` itself when None): Dijkstra once on a coarsened copy of that space (a
+    coarse cell is free only when all its cells are, so its paths are free), then each
+    transit shortened by line of sight and joined to home and to its end point through
+    `roomy`."""
 
-    def __init__(self, roomy: OccupancyGrid, home_xy, pad: OccupancyGrid, room_m=TRANSIT_ROOM_M):
+    def __init__(self, roomy: OccupancyGrid, home_xy, pad: OccupancyGrid, clear=None):
         self.roomy, self.home, self.pad = roomy, np.asarray(home_xy, float), pad
-        self.clear = roomy.inflated(room_m) if room_m > 0 else roomy
+        self.clear = roomy if clear is None else clear
+        room_m = TRANSIT_ROOM_M if clear is not None else 0.0
         f = max(1, math.ceil(math.sqrt(roomy.free.size / _COARSE_CELLS)))
         h, w = (np.array(roomy.shape) // f) * f
         blocks = self.clear.free[:h, :w].reshape(h // f, f, w // f, f)
@@ -147,9 +149,9 @@ class Transits:
     """Transits from home: kept TRANSIT_ROOM_M clear of the free space's edge where that
     space reaches the end point, else through the whole free space (built when needed)."""
 
-    def __init__(self, roomy, home_xy, pad):
+    def __init__(self, roomy, home_xy, pad, clear):
         self.roomy, self.home, self.pad = roomy, np.asarray(home_xy, float), pad
-        self._spaces = [HomeGeodesics(roomy, home_xy, pad)]
+        self._spaces = [HomeGeodesics(roomy, home_xy, pad, clear)]
 
     def lower_bound_m(self, p):
         return float(np.hypot(*(np.asarray(p) - self.home)))
@@ -158,7 +160,7 @@ class Transits:
         leg = self._spaces[0].path_to(p)
         if leg is None:
             if len(self._spaces) == 1:
-                self._spaces.append(HomeGeodesics(self.roomy, self.home, self.pad, 0.0))
+                self._spaces.append(HomeGeodesics(self.roomy, self.home, self.pad))
             leg = self._spaces[1].path_to(p)
         return leg
 
@@ -172,18 +174,29 @@ def _corners(points):
     return [points[0], *points[1:-1][turn], points[-1]]
 
 
-def main_pieces(path: CoveragePath):
-    """Index of each main segment's piece in the path's polyline, in flight order."""
-    return [k for k, kind in enumerate(path.kinds) if kind == "main"]
+def main_runs(path: CoveragePath):
+    """Each main segment's first and last piece in the path's polyline, in flight order (a
+    corridor's centre line may be several pieces)."""
+    runs = []
+    for k, kind in enumerate(path.kinds):
+        if kind != "main":
+            continue
+        if runs and runs[-1][1] == k - 1:
+            runs[-1][1] = k
+        else:
+            runs.append([k, k])
+    return np.array(runs, int).reshape(-1, 2)
 
 
-def plan_sorties(path: CoveragePath, roomy, pad, home_xy, usable_s, climb_s, speed, interval,
-                 file):  # fmt: skip
+def plan_sorties(path: CoveragePath, roomy, pad, clear, home_xy, usable_s, climb_s, speed,
+                 interval, file):  # fmt: skip
     """Split `path` into sorties of at most `usable_s` seconds of flight (take-off to
     landing; `climb_s` for the climb and again for the landing), their transits through
-    `roomy` (home's first leg through `pad`, the free space of the airframe's centre).
+    `roomy` (home's first leg through `pad`, the free space of the airframe's centre; where
+    there is room, through `clear`: `roomy` TRANSIT_ROOM_M further from the canopy).
     Returns (sorties, figures)."""
-    costs = _SortieCosts(path, Transits(roomy, home_xy, pad), speed, interval, file)
+    transits = Transits(roomy, home_xy, pad, clear)
+    costs = _SortieCosts(path, transits, speed, interval, file)
     n = len(costs.mains)
     # The split is costed from the transits' lower bounds; the transits it uses are then
     # made exactly, until it uses exact ones alone.
@@ -211,13 +224,13 @@ class _SortieCosts:
 
     def __init__(self, path, geo, speed, interval, file):
         self.path, self.geo, self.speed, self.interval, self.file = path, geo, speed, interval, file
-        self.mains = main_pieces(path)
+        self.mains = main_runs(path)  # (S, 2): first and last piece
         v = path.vertices
         piece_s = np.array(
             [piece_time(L, speed, interval) for L in np.linalg.norm(np.diff(v, axis=0), axis=1)]
         )
         self.cum = np.concatenate([[0.0], np.cumsum(piece_s)])
-        self.starts, self.ends = v[self.mains], v[np.array(self.mains) + 1]
+        self.starts, self.ends = v[self.mains[:, 0]], v[self.mains[:, 1] + 1]
         self.exact = {}
 
     def _end(self, kind, j):
@@ -241,18 +254,18 @@ class _SortieCosts:
         self.exact[(kind, j)] = (polyline_time(leg, self.speed, self.interval), leg)
 
     def coverage_s(self, j0, j1):
-        return self.cum[self.mains[j1] + 1] - self.cum[self.mains[j0]]
+        return self.cum[self.mains[j1, 1] + 1] - self.cum[self.mains[j0, 0]]
 
     def sortie(self, index, a, b):
         """Sortie `index` over main segments a..b: home, transit in, coverage, transit out,
         home."""
         mains, path = self.mains, self.path
         leg_in, leg_out = self.exact[("in", a)][1], self.exact[("out", b)][1][::-1]
-        cover = path.vertices[mains[a] : mains[b] + 2]
+        cover = path.vertices[mains[a, 0] : mains[b, 1] + 2]
         poly = np.vstack([leg_in, cover[1:], leg_out[1:]])
         kinds = (
             ["transit"] * (len(leg_in) - 1)
-            + path.kinds[mains[a] : mains[b] + 1]
+            + path.kinds[mains[a, 0] : mains[b, 1] + 1]
             + ["transit"] * (len(leg_out) - 1)
         )
         keep = np.r_[True, np.linalg.norm(np.diff(poly, axis=0), axis=1) > 1e-9]
@@ -268,7 +281,7 @@ class _SortieCosts:
         in straight lines."""
         cum, mains = self.cum, self.mains
         room = usable_s - 2 * climb_s
-        n_min = max(math.ceil((cum[mains[-1] + 1] - cum[mains[0]]) / room - 1e-9), 1)
+        n_min = max(math.ceil((cum[mains[-1, 1] + 1] - cum[mains[0, 0]]) / room - 1e-9), 1)
         bound = sum(
             float(np.sort(np.hypot(*(q - self.geo.home).T))[:n_min].sum())
             for q in (self.starts, self.ends)

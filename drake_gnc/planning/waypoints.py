@@ -59,14 +59,16 @@ def make_waypoints(vertices_xy, terrain, altitude_agl_m, cruise_speed_m_s, inter
     xy = np.array(xy)
     vel2 = np.array(vel)
     z = terrain.height(xy[:, 0], xy[:, 1]) + altitude_agl_m
-    # Along a sloped ground the velocity follows the ground's height change along the piece.
+    # Along a sloped ground the velocity follows the ground's height change along the piece
+    # (a central difference 5 cm each way, all inner way-points at once).
     vz = np.zeros(len(xy))
-    for i in np.nonzero(~np.array(corner))[0]:
-        h = 0.05
-        dirn = vel2[i] / max(np.hypot(*vel2[i]), 1e-12)
-        p1, p0 = xy[i] + h * dirn, xy[i] - h * dirn
-        slope = (terrain.height(p1[0], p1[1]) - terrain.height(p0[0], p0[1])) / (2 * h)
-        vz[i] = float(slope) * np.hypot(*vel2[i])
+    inner = np.nonzero(~np.array(corner))[0]
+    h = 0.05
+    speed = np.hypot(vel2[inner, 0], vel2[inner, 1])
+    dirn = vel2[inner] / np.maximum(speed, 1e-12)[:, None]
+    p1, p0 = xy[inner] + h * dirn, xy[inner] - h * dirn
+    slope = (terrain.height(p1[:, 0], p1[:, 1]) - terrain.height(p0[:, 0], p0[:, 1])) / (2 * h)
+    vz[inner] = slope * speed
     n = len(xy)
     return Waypoints(
         t=np.arange(n) * float(interval_s),

@@ -10,8 +10,9 @@ A flight is never "completed" when (docs/verdict.md):
 - the state holds NaN, or the vehicle diverges from its reference;
 - the re-planner gives up (`replanner_failure`, read by `Flight.run` at each chunk);
 - a sortie flies longer than the battery's endurance (`battery_failure`);
-- the flight ends away from the last way-point or before the mission's end
-  (`mission_failure`, on the whole log).
+- the flight ends away from the last way-point or before the mission's end, or has flown
+  less of the flyable corridors than `verdict.min_coverage` (`mission_failure`, on the whole
+  log).
 
 Every rule, its threshold and its message is here, nowhere else. `Surroundings` measures the
 hull's clearance (m, negative when it cuts into something); `FlightChecks` raises FlightError
@@ -247,15 +248,22 @@ def battery_failure(sortie, flown_s, endurance_s):
     return None
 
 
-def mission_failure(failure, closest, final_error_m, t_end_s, t_final_s):
+def mission_failure(failure, closest, final_error_m, t_end_s, t_final_s, coverage=1.0,
+                    min_coverage=0.0, missed=""):  # fmt: skip
     """The verdict on the whole log: the first rule broken in flight (`failure`), else a
     contact the chunks' checks missed (`closest`: the airframe's least clearance (m), its
     time (s) and surface kind), an end away from the last way-point (m), or before the
-    trajectory's end (s). None: the mission is completed."""
+    trajectory's end (s), or less of the flyable corridors flown (`coverage`, their share)
+    than verdict.min_coverage (`missed`: which). None: the mission is completed."""
     if failure is None and closest[0] < 0.0:  # the flight's checks should have said so
         failure = f"collision: the airframe touched {KINDS[closest[2]]} at t = {closest[1]:.3f} s"
     if failure is None and final_error_m >= FINAL_WAYPOINT_TOLERANCE_M:
         failure = f"ended {final_error_m:.3f} m from the last way-point"
     if failure is None and t_end_s < t_final_s - END_TIME_TOLERANCE_S:
         failure = f"ended at t = {t_end_s:.2f} s, before the mission's end"
+    if failure is None and coverage < min_coverage:
+        failure = (
+            f"coverage: the flight flew {coverage:.1%} of the flyable corridors, under "
+            f"verdict.min_coverage ({min_coverage:.0%}): missed {missed}"
+        )
     return failure

@@ -1,6 +1,6 @@
 """The mission's field in the local frame: the occupancy grid (from a ROS map or vector
-data), its copy inflated by the airframe's and the safety radius (computed once, here), the
-ground, and where it lies on the Earth.
+data), its clearance in metres and the free space inflated by the airframe's and the safety
+radius (computed once, here), the ground, and where it lies on the Earth.
 """
 
 from __future__ import annotations
@@ -11,6 +11,7 @@ import numpy as np
 from scipy import ndimage
 
 from drake_gnc.errors import InputError
+from drake_gnc.world.clearance import Clearance
 from drake_gnc.world.dem import Terrain, load_dem, north_up
 from drake_gnc.world.grid import OccupancyGrid
 from drake_gnc.world.rosmap import load_occupancy_map
@@ -19,11 +20,13 @@ from drake_gnc.world.rosmap import load_occupancy_map
 @dataclass
 class Field:
     """The mission's terrain in the local frame (the map frame shifted by `frame_origin`,
-    m; zero unless the mission has a `crs`): occupancy grid, its copy inflated by the
-    airframe's radius plus the safety radius (where the vehicle's centre may go), the ground,
-    and where the map frame is on the Earth (`georef.Georeference`, or None)."""
+    m; zero unless the mission has a `crs`): occupancy grid, its clearance (m, `Clearance`),
+    the free space inflated by `inflation_m` = vehicle.radius + safety_radius (where the
+    vehicle's centre may go: `clearance.inflated(inflation_m)`), the ground, and where the
+    map frame is on the Earth (`georef.Georeference`, or None)."""
 
     grid: OccupancyGrid
+    clearance: Clearance
     inflated: OccupancyGrid
     terrain: Terrain
     inflation_m: float
@@ -97,4 +100,6 @@ def load_field(mission) -> Field:
             boundary = translate(boundary, -origin[0], -origin[1])
     terrain = load_dem(mission.dem, grid, georef, origin) if mission.dem else Terrain()
     inflation = mission.vehicle.radius_m + mission.safety_radius_m
-    return Field(grid, grid.inflated(inflation), terrain, inflation, origin, georef, boundary)
+    clearance = Clearance(grid)
+    inflated = clearance.inflated(inflation)
+    return Field(grid, clearance, inflated, terrain, inflation, origin, georef, boundary)

@@ -1,9 +1,8 @@
-"""Maps (paper Sec. 2.1): the occupancy grid of the field and the digital elevation model.
+"""The occupancy grid of the field (paper Sec. 2.1), and its compiled look-ups.
 
-Occupancy maps are ROS map_server maps (YAML + PNG/PGM, read with Pillow); DEMs are
-single-band GeoTIFFs placed by their tie point and pixel scale (read with rasterio).
-Grid convention here: `free[i, j]` is row i counted from the *bottom* (y grows with i),
-column j (x grows with j); cell centres at origin + (j + 1/2, i + 1/2) * resolution.
+Grid convention: `free[i, j]` is row i counted from the *bottom* (y grows with i), column j
+(x grows with j); cell centres at origin + (j + 1/2, i + 1/2) * resolution. Where the
+airframe's centre may go is the grid inflated in metres (`clearance.Clearance.inflated`).
 """
 
 from __future__ import annotations
@@ -57,51 +56,15 @@ def _free_on_lines(padded, s, u, n, d, x0, y0, resolution):
     return out
 
 
-def dilated_by_rows(occ, half_width):
-    """Binary dilation of `occ` (outside it: False) by the symmetric structure whose row dy
-    (-r..r) is the run |dx| <= half_width[dy + r] (-1: an empty row): as
-    scipy.ndimage.binary_dilation with that structure, in a time that grows with the rows of
-    the structure, not its area (a 100 ha map inflated by a disk of a dozen cells)."""
-    cap = int(max(half_width.max(), 0)) + 1  # distances past the widest run all count alike
-    dtype = np.uint8 if cap < 255 else np.uint32
-    return _dilated_by_rows(occ, np.asarray(half_width, np.int64), np.empty(occ.shape, dtype))
-
-
-@numba.njit(cache=True, nogil=True)
-def _dilated_by_rows(occ, half_width, near):
-    """`dilated_by_rows`: each cell's distance (cells, capped) to the nearest set cell of its
-    own row, then each cell set where a row within reach has one within that row's run."""
-    h, w = occ.shape
-    r = (len(half_width) - 1) // 2
-    cap = max(half_width.max(), 0) + 1
-    for i in range(h):
-        d = cap
-        for j in range(w):
-            d = 0 if occ[i, j] else min(d + 1, cap)
-            near[i, j] = d
-        d = cap
-        for j in range(w - 1, -1, -1):
-            d = 0 if occ[i, j] else min(d + 1, cap)
-            near[i, j] = min(near[i, j], d)
-    out = np.zeros((h, w), np.bool_)
-    for i in range(h):
-        for dy in range(-r, r + 1):
-            reach = half_width[dy + r]
-            if reach < 0 or i + dy < 0 or i + dy >= h:
-                continue
-            for j in range(w):
-                if near[i + dy, j] <= reach:
-                    out[i, j] = True
-    return out
-
-
 @dataclass
 class OccupancyGrid:
     free: np.ndarray  # bool (rows, cols): True where the cell is known free (paper's M_ij = 1)
     resolution: float  # m per cell
     origin: np.ndarray  # (x, y) of the lower-left corner of the lower-left cell, m
-    # is_free's look-up table, built on first use: treat `free` as read-only after that.
+    # is_free's look-up table and the occupied components, built on first use: treat `free`
+    # as read-only after that.
     _padded: np.ndarray | None = field(default=None, init=False, repr=False, compare=False)
+    _components: tuple | None = field(default=None, init=False, repr=False, compare=False)
 
     @property
     def shape(self):
@@ -156,6 +119,18 @@ class OccupancyGrid:
             self._padded = np.pad(self.free, 1, constant_values=False)
         return self._padded
 
+    def occupied_components(self):
+        """The occupied cells' components (4-connected, scipy's label): (labels, count, the
+        labels of those touching the map's border: the field's edge and the world outside),
+        labelled once."""
+        if self._components is None:
+            from scipy import ndimage
+
+            labels, count = ndimage.label(~self.free)
+            edge = np.concatenate([labels[0], labels[-1], labels[:, 0], labels[:, -1]])
+            self._components = (labels, count, np.unique(edge))
+        return self._components
+
     def sample_free(self, n_max: int, seed: int = 0):
         """(x, y) centres of up to about `n_max` free cells drawn uniformly without listing
         them all (big maps), and the free area, m^2. Deterministic for a seed."""
@@ -173,19 +148,3 @@ class OccupancyGrid:
             i, j = i[keep][:n_max], j[keep][:n_max]
         x, y = self.cell_centres(i, j)
         return np.column_stack([x, y]), n_free * self.resolution**2
-
-    def inflated(self, radius_m: float) -> OccupancyGrid:
-        """Free space shrunk by `radius_m`: a cell stays free only if every point of it is at
-        least `radius_m` from every occupied cell (and the map's edge)."""
-        occ = np.pad(~self.free, 1, constant_values=True)
-        if radius_m <= 0:
-            return OccupancyGrid(self.free.copy(), self.resolution, self.origin.copy())
-        r = int(np.ceil(radius_m / self.resolution)) + 1
-        yy, xx = np.mgrid[-r : r + 1, -r : r + 1]
-        # Distance between the two cells' squares, not their centres.
-        gap = np.hypot(np.maximum(np.abs(xx) - 1, 0), np.maximum(np.abs(yy) - 1, 0))
-        disk = gap * self.resolution < radius_m - 1e-9
-        # The disk's rows are runs |dx| <= half_width (gap grows with |dx|), -1 where empty.
-        half_width = np.where(disk.any(axis=1), disk.sum(axis=1) // 2, -1)
-        grown = dilated_by_rows(occ, half_width)
-        return OccupancyGrid(~grown[1:-1, 1:-1], self.resolution, self.origin.copy())
