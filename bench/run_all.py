@@ -16,6 +16,7 @@ sys.path.insert(0, str(ROOT))
 from drake_gnc.outputs.metrics import outcome_metrics  # noqa: E402
 from drake_gnc.planning.isoa import plan_coverage  # noqa: E402
 from drake_gnc.planning.riccati import default_weights, solve_min_snap  # noqa: E402
+from drake_gnc.world.clearance import Clearance  # noqa: E402
 from drake_gnc.world.grid import OccupancyGrid  # noqa: E402
 
 RES = 0.1
@@ -53,27 +54,27 @@ def field(area_ha, shape):
 
 
 def bench_coverage(areas_ha=AREAS_HA):
-    print("\nISOA coverage planner (0.1 m cells)")
+    print("\nISOA coverage planner (0.1 m cells, the clearance's distance transform included)")
     print(
         f"{'field':>14} {'cells':>12} {'time s':>8} {'peak MB':>8} {'us/cell':>8} "
-        f"{'theta':>7} {'segments':>8} {'coverage':>8}"
+        f"{'theta':>7} {'segments':>8} {'coverage':>8} {'corridors':>9}"
     )
     for ha in areas_ha:
         for shape in ("square", "hexagon"):
             grid = field(ha, shape)
             t0 = time.perf_counter()
-            path = plan_coverage(grid, grid.inflated(0.3), 2.5)
+            path = plan_coverage(grid, Clearance(grid), 2.5, 0.3)
             dt = time.perf_counter() - t0
             # Memory in a second run: tracemalloc's bookkeeping would distort the time.
             tracemalloc.start()
-            plan_coverage(grid, grid.inflated(0.3), 2.5)
+            plan_coverage(grid, Clearance(grid), 2.5, 0.3)
             peak = tracemalloc.get_traced_memory()[1] / 1e6
             tracemalloc.stop()
             n = grid.free.size
             print(
                 f"{f'{ha} ha {shape}':>14} {n:>12,d} {dt:>8.2f} {peak:>8.0f} "
                 f"{1e6 * dt / n:>8.3f} {path.theta_deg:>7.2f} {path.n_main_segments:>8d} "
-                f"{path.coverage_fraction:>8.3f}",
+                f"{path.coverage_fraction:>8.3f} {path.corridor_coverage_fraction:>9.3f}",
                 flush=True,
             )
 
@@ -487,39 +488,48 @@ def _folder_mb(folder, names=None):
 
 
 def bench_scale():
-    """Whole commands at real size: `plan` of a 10 ha block (330 m x 303 m, 0.1 m cells) and
-    `fly` of the shipped hectare in sorties (maps/hectare_sorties)."""
+    """Whole commands at real size: `plan` of a 10 ha block (330 m x 303 m) at 0.1 and 0.05 m
+    cells, and of the same block with the tight rows of maps/tight_rows (2.2 m apart, 1.7 m
+    corridors) at 0.1 m, with the share of their corridors the plan covers; `fly` of the
+    shipped hectare in sorties (maps/hectare_sorties). Targets (issue 25): 10 s at 0.1 m,
+    25 s at 0.05 m, 2 GB, the corridors covered."""
+    import json
     import tempfile
 
     sys.path.insert(0, str(ROOT / "maps"))
     import make_maps
 
     print("\nWhole commands at real size (wall, peak resident memory, what they write)")
-    print(f"{'command':>34} {'wall s':>8} {'peak MB':>8} {'output MB':>10} {'exit':>5}")
+    print(f"{'command':>38} {'wall s':>8} {'peak MB':>8} {'output MB':>10} {'exit':>5} "
+          f"{'corridors':>10} {'covered':>8}")  # fmt: skip
     with tempfile.TemporaryDirectory() as tmp:
-        make_maps.RES = 0.1
-        rows = np.arange(2.5, 303.0 - 2.5, 2.5)
-        make_maps.write_scenario("ten_ha", [(0, 0), (330, 0), (330, 303), (0, 303)], 0.0, rows,
-                                 6.0, (0.01, 0.0, 0.0), root=tmp)  # fmt: skip
-        mission = Path(tmp) / "ten_ha" / "mission.yaml"
-        for label, extra in (
-            ("plan 10 ha", ""),
-            ("plan 10 ha, 30-min sorties", "endurance: 1800\n"),
-        ):
-            if extra:
-                mission.write_text(mission.read_text() + extra)
+        cases = (
+            ("plan 10 ha, 0.1 m cells", 0.1, 2.5, 0.6, ""),
+            ("plan 10 ha, 0.05 m cells", 0.05, 2.5, 0.6, ""),
+            ("plan 10 ha, 1.7 m corridors", 0.1, 2.2, 0.5, ""),
+            ("plan 10 ha, 30-min sorties", 0.1, 2.5, 0.6, "endurance: 1800\n"),
+        )
+        for label, res, spacing, canopy, extra in cases:
+            rows = np.arange(spacing, 303.0 - spacing, spacing)
+            make_maps.write_scenario("ten_ha", [(0, 0), (330, 0), (330, 303), (0, 303)], 0.0,
+                                     rows, 6.0, (0.01, 0.0, 0.0), root=tmp, res=res,
+                                     canopy=canopy, swath_width=spacing, extra=extra)  # fmt: skip
+            mission = Path(tmp) / "ten_ha" / "mission.yaml"
             out = Path(tmp) / "out"
             wall, peak, code = _command("plan", mission, "--out", out)
-            print(f"{label:>34} {wall:>8.1f} {peak:>8.0f} {_folder_mb(out):>10.1f} {code:>5}",
+            plan = json.loads((out / "plan.json").read_text()) if code == 0 else {}
+            table = plan.get("corridors", [])
+            print(f"{label:>38} {wall:>8.1f} {peak:>8.0f} {_folder_mb(out):>10.1f} {code:>5} "
+                  f"{len(table):>10d} {plan.get('corridor_coverage_fraction', 0.0):>8.3f}",
                   flush=True)  # fmt: skip
         out = Path(tmp) / "hectare"
         wall, peak, code = _command(
             "fly", ROOT / "maps" / "hectare_sorties" / "mission.yaml", "--out", out
         )
-        print(f"{'fly hectare_sorties':>34} {wall:>8.1f} {peak:>8.0f} {_folder_mb(out):>10.1f} "
+        print(f"{'fly hectare_sorties':>38} {wall:>8.1f} {peak:>8.0f} {_folder_mb(out):>10.1f} "
               f"{code:>5}")  # fmt: skip
         for name in ("log.npz", "replay.html", "report.html"):
-            print(f"{'  ' + name:>34} {'':>8} {'':>8} {_folder_mb(out, [name]):>10.1f}")
+            print(f"{'  ' + name:>38} {'':>8} {'':>8} {_folder_mb(out, [name]):>10.1f}")
 
 
 if __name__ == "__main__":

@@ -41,8 +41,10 @@ def _plan(args):
 def _fly(args):
     with deferred_sigint():
         from drake_gnc.outputs.flight_folder import ProgressBar, fly
+        from drake_gnc.outputs.plan_files import corridor_line
 
     res = fly(args.mission, args.out, seed=args.seed, progress=ProgressBar())
+    print(corridor_line(res.plan))
     m = res.metrics
     report = Path(args.out).resolve() / "report.html"
     if not m["mission_completed"]:

@@ -236,7 +236,7 @@ def main():
     # of 1.7 m, 0.23 m more than the airframe needs (2 x (0.435 + 0.3) m); a skewed block at
     # 34 deg, 0.1 m cells, a 3.5 m headland, three stretches of missing vines, the ground
     # rising 4 % to the north-west.
-    tight = [(0.0, 0.0), (34.0, -2.0), (37.0, 24.0), (3.0, 26.0)]
+    tight = [(0.0, 0.0), (20.4, -1.2), (22.2, 14.4), (1.8, 15.6)]
     t = np.radians(34.0)
     across = [-np.sin(t) * x + np.cos(t) * y for x, y in tight]
     write_scenario(
@@ -249,7 +249,7 @@ def main():
         source="issue 25: corridors of 1.7 m",
         res=0.1,
         canopy=0.5,
-        gaps=[(4, 14.0, 15.2), (7, 20.0, 21.5), (9, 9.0, 10.0)],
+        gaps=[(2, 8.0, 9.2), (4, 12.0, 13.5), (5, 5.0, 6.0)],
         swath_width=2.2,
     )
     # (e) The flat rectangle in the real world (docs/estimator.md, docs/wind.md): a 5 m/s

@@ -231,3 +231,88 @@ def test_the_coverage_rule_refuses_a_plan_just_under_its_threshold():
                 check_coverage(mission, field, path)
         else:
             check_coverage(mission, field, path)
+
+
+def test_the_coverage_rule_of_a_flight_at_its_threshold():
+    """verdict.min_coverage on a flight (sim.verdict.mission_failure): a flight that flew
+    exactly the minimum share of its flyable corridors is completed; a thousandth less is
+    not, and the reason names the share flown and the corridors missed."""
+    from drake_gnc.sim.verdict import mission_failure
+
+    fine = (1.0, None, None)
+    assert mission_failure(None, fine, 0.0, 10.0, 10.0, 0.95, 0.95, "corridor 2") is None
+    why = mission_failure(None, fine, 0.0, 10.0, 10.0, 0.949, 0.95, "corridor 2 (89% flown)")
+    assert why.startswith("coverage: the flight flew 94.9% of the flyable corridors")
+    assert "verdict.min_coverage (95%)" in why and "corridor 2 (89% flown)" in why
+
+
+@pytest.fixture(scope="module")
+def tight_flight(tmp_path_factory):
+    """The shipped tight vineyard flown by `fly`."""
+    from drake_gnc.cli import main
+
+    out = tmp_path_factory.mktemp("tight") / "out"
+    root = __import__("pathlib").Path(__file__).resolve().parents[1]
+    assert main(["fly", str(root / "maps" / "tight_rows" / "mission.yaml"), "--out", str(out)]) == 0
+    return root / "maps" / "tight_rows", out
+
+
+def test_the_tight_vineyard_is_flown_down_every_corridor(tight_flight):
+    """maps/tight_rows (rows 2.2 m apart, 0.5 m canopy: corridors of 1.7 m, 0.23 m more
+    than the airframe needs): every corridor found 1.7 m wide to a cell, flyable, planned;
+    the flight completed, and the share of each corridor's centre line the flown path
+    passed within its half width of, computed here from log.npz by brute force, is over
+    97 % and is what metrics.json says to 2 %; the hull kept from every occupied pixel's
+    square of the map's PNG the safety radius less what the cells cannot tell (docs/
+    coverage.md [clearance]: 0.71 of a cell and the plan's centimetre) and a centimetre of
+    tracking (a k-d tree of the pixels' centres, less half a diagonal: a bound below the
+    squares' distance)."""
+    import yaml
+    from PIL import Image
+
+    field, out = tight_flight
+    plan = json.loads((out / "plan.json").read_text())
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["mission_completed"], m["failure"]
+    table = plan["corridors"]
+    assert len(table) == 6 and all(c["flyable"] for c in table)
+    assert all(abs(c["width_m"] - 1.7) <= 0.1 for c in table)
+    log = np.load(out / "log.npz")
+    flown = cKDTree(log["position"][:, :2])
+    shares = []
+    for c in table:
+        line = np.asarray(c["centre_line"])
+        pts = np.concatenate([a + (b - a) * np.linspace(0, 1, 200)[:, None]
+                              for a, b in zip(line[:-1], line[1:], strict=True)])  # fmt: skip
+        shares.append(float(np.mean(flown.query(pts)[0] <= 0.5 * c["width_m"])))
+    assert min(shares) > 0.97
+    reported = [c["flown_coverage"] for c in m["corridors"]]
+    np.testing.assert_allclose(reported, shares, atol=0.02)
+    assert m["corridor_coverage_fraction"] > 0.97
+    meta = yaml.safe_load((field / "ogm.yaml").read_text())
+    img = np.array(Image.open(field / meta["image"]))[::-1]
+    i, j = np.nonzero(img < 128)
+    res, (x0, y0) = meta["resolution"], meta["origin"][:2]
+    squares = cKDTree(np.column_stack([x0 + (j + 0.5) * res, y0 + (i + 0.5) * res]))
+    # A square's nearest point is at most half a diagonal from its centre.
+    nearest = squares.query(log["position"][:, :2])[0] - res / np.sqrt(2.0)
+    assert nearest.min() - RADIUS_M >= SAFETY_M - res / np.sqrt(2.0) - 0.02
+
+
+@pytest.mark.parametrize(
+    "headland, expected",
+    [(1.2, "no way in"), (1.6, "too short for the turn"), (2.0, None)],
+)
+def test_a_headland_too_short_is_said_where_and_why(tmp_path, headland, expected):
+    """Three 1.9 m corridors (the airframe fits them) whose rows end `headland` m from the
+    field's edge: 1.2 m is narrower than the airframe's 1.47 m, so no corridor can be
+    entered; 1.6 m takes the airframe but not the smoothed trajectory's turn (it cuts the
+    corner by some 0.19 m); 2.0 m flies every corridor. The refusals say which and why."""
+    v = Vineyard(0.0, 0.5, [1.9, 1.9, 1.9], 14.0, headland, 2.5)
+    mission = v.write(tmp_path / "f", 0.1)
+    if expected is None:
+        assert plan_mission(load_mission(mission)).path.corridor_coverage_fraction > 0.97
+        return
+    with pytest.raises(InputError, match=expected) as e:
+        plan_mission(load_mission(mission))
+    assert "widen the headlands" in e.value.message

@@ -63,7 +63,13 @@ def test_full_flight_writes_design_files_and_meets_the_bar(flights, scenario):
     # The hexagon's slanted rim lies beyond swath/2 of any line parallel to the rows that
     # keeps the airframe's 0.435 m + 0.3 m from the edge: 0.87 of it is reached.
     assert m["coverage_fraction"] > {"flat_rectangle": 0.95, "tilted_hexagon": 0.85}[scenario]
-    assert m["min_airframe_clearance_m"] > 0.3  # the safety radius kept from everything
+    # The safety radius kept from everything, less what the map's cells cannot tell: the
+    # plan keeps it from the occupied cells' centres less a centimetre (docs/coverage.md
+    # [clearance]); a cell's square reaches half its diagonal nearer; a centimetre of tracking.
+    res = float(
+        re.search(r"resolution: ([0-9.]+)", (ROOT / "maps" / scenario / "ogm.yaml").read_text())[1]
+    )
+    assert m["min_airframe_clearance_m"] > 0.3 - res / np.sqrt(2.0) - 0.02
     assert m["min_airframe_clearance_by_kind_m"]["obstacles"] is None
     json.loads((d / "metrics.json").read_text(), parse_constant=pytest.fail)  # strict JSON
     log_rotors = np.load(d / "log.npz")["rotor_thrust"]

@@ -530,7 +530,10 @@ def test_a_post_at_the_corner_a_detour_must_reach_is_reported_at_once(tmp_path):
     )
     m = fly(mission, tmp_path / "out").metrics
     assert not m["mission_completed"]
-    assert "the corner at (19.07, 6.23) m it must reach lies within" in m["failure"], m["failure"]
+    w = np.loadtxt(tmp_path / "out" / "waypoints.csv", delimiter=",", skiprows=1)
+    corners = w[w[:, 10] == 1, 1:3]
+    x, y = corners[np.argmin(np.hypot(corners[:, 0] - 19.175, corners[:, 1] - 6.075))]
+    assert f"the corner at ({x:.2f}, {y:.2f}) m it must reach lies within" in m["failure"]
     log = np.load(tmp_path / "out" / "log.npz")
     mode, t = log["replanner_mode"], log["t"]
     sensed = t[np.argmax(mode != Mode.IDLE)]

@@ -35,6 +35,7 @@ class FlightResult:
     metrics: dict
     replay_bytes: int
     report_time_s: float
+    plan: object = None  # planning.plan.Plan
 
 
 class ProgressBar:
@@ -100,7 +101,9 @@ def write_flight(outcome: Outcome, out, metrics=None) -> FlightResult:
     `metrics`: the outcome's, when the caller has computed them already."""
     with atomic_folder(out) as tmp:
         metrics, replay_bytes = _write_folder(outcome, tmp, metrics)
-    return FlightResult(Path(out), metrics, replay_bytes, metrics["report_build_time_s"])
+    return FlightResult(
+        Path(out), metrics, replay_bytes, metrics["report_build_time_s"], outcome.plan
+    )
 
 
 def fly(mission_path, out, seed=None, progress=None, t_final=None) -> FlightResult:
@@ -120,4 +123,4 @@ def fly(mission_path, out, seed=None, progress=None, t_final=None) -> FlightResu
         metrics, replay_bytes = _write_folder(outcome, tmp)
         outcome.log = None
         shutil.rmtree(raw)
-    return FlightResult(Path(out), metrics, replay_bytes, metrics["report_build_time_s"])
+    return FlightResult(Path(out), metrics, replay_bytes, metrics["report_build_time_s"], plan)

@@ -385,6 +385,10 @@ def plan_coverage(
             segs.append(np.array(_centred(p0, p1, beam, roomy)))
     if not segs:
         raise NothingToCover("nothing to cover: no main segment fits")
+    # Across the rows, then along them: the visiting order starts from an extreme segment.
+    segs.sort(
+        key=lambda seg: (round(float(np.mean(seg @ beam.n)), 6), float(np.mean(seg @ beam.d)))
+    )
     segs, parts, unreachable = _reachable(segs, roomy)
     for at, _ in unreachable:  # a corridor's segment cut off from the rest
         inside = bands.inside(at)[0]

@@ -25,7 +25,7 @@ from drake_gnc.planning.riccati import (
 )
 from drake_gnc.planning.sorties import (
     TOUCHDOWN_GAP_M,
-    TRANSIT_ROOM_M,
+    TRANSIT_ROOMS_M,
     Sortie,
     piece_time,
     plan_sorties,
@@ -177,10 +177,14 @@ def _sorties(mission, field, path, margin, home):
     usable = np.inf
     if mission.endurance_s is not None:
         usable = mission.endurance_s * (1.0 - mission.endurance_reserve)
-    room = field.clearance.inflated(field.inflation_m + margin + TRANSIT_ROOM_M)
-    clear = OccupancyGrid(path.roomy.free & room.free, room.resolution, room.origin)
+    rooms = []
+    for room_m in TRANSIT_ROOMS_M:
+        room = field.clearance.inflated(field.inflation_m + margin + room_m)
+        rooms.append(
+            (room_m, OccupancyGrid(path.roomy.free & room.free, room.resolution, room.origin))
+        )
     sorties, figures = plan_sorties(
-        path, path.roomy, field.inflated, clear, home, usable, climb_s, v, T, mission.path
+        path, path.roomy, field.inflated, rooms, home, usable, climb_s, v, T, mission.path
     )
     wps = sortie_waypoints(
         sorties, field.terrain, z_pad, mission.altitude_agl_m, v, T, mission.battery_swap_s
@@ -305,9 +309,14 @@ def _attempt(mission, field, home, weights, margin, path):
 
 
 def _first_flyable(mission, field, home, weights) -> _Attempt:
-    """The plan at the first margin (PLANNING_MARGINS_M) whose trajectory keeps its clearance,
-    a wider margin taken only if it covers as well as the first (MARGIN_COVERAGE_LOSS)."""
-    first, attempt = None, None
+    """The plan at the first margin (PLANNING_MARGINS_M) whose trajectory keeps its clearance
+    and whose path covers the flyable corridors to verdict.min_coverage (a margin too wide
+    for a short headland leaves the corridors no way in); a wider margin taken only if it
+    covers as well as the first (MARGIN_COVERAGE_LOSS). When none covers enough: the refusal
+    of one that would, had its trajectory kept its clearance (its turns are too tight for
+    the headland), else the one that covers most (check_coverage then refuses it, saying
+    what it misses)."""
+    first, attempt, best, tight = None, None, None, None
     for margin in PLANNING_MARGINS_M:
         try:
             path = plan_coverage(
@@ -331,9 +340,18 @@ def _first_flyable(mission, field, home, weights) -> _Attempt:
         ):
             continue
         attempt = _attempt(mission, field, home, weights, margin, path)
-        if attempt.exit_at is None:
+        covers = path.corridor_coverage_fraction >= mission.verdict.min_coverage
+        if attempt.exit_at is not None:
+            # A path that covers but whose turns leave no room says why (a short headland).
+            tight = attempt if covers and tight is None else tight
+            continue
+        if covers:
             return attempt
-    raise InputError(mission.path, "trajectory", _too_near(field, attempt))
+        if best is None or path.corridor_coverage_fraction > best.path.corridor_coverage_fraction:
+            best = attempt
+    if best is not None and tight is None:
+        return best
+    raise InputError(mission.path, "trajectory", _too_near(field, tight or attempt))
 
 
 def _too_near(field, attempt):

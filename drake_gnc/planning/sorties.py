@@ -29,9 +29,10 @@ from drake_gnc.world.grid import OccupancyGrid
 # there. With no contact model the last centimetres of a landing are not simulated.
 TOUCHDOWN_GAP_M = 0.05
 _COARSE_CELLS = 1_000_000  # the geodesic field's grid: at most about this many cells
-# Transits keep this much more room than the coverage: a shortest path hugs what it passes,
-# and the smoothed trajectory bulges by centimetres beside a corner it stops at.
-TRANSIT_ROOM_M = 0.3
+# Transits keep this much more room than the coverage where they can, the first that reaches
+# the end point: a shortest path hugs what it passes, and the smoothed trajectory bulges by
+# up to some 0.2 m beside a corner it stops at (more than a coverage margin of 0.1 m holds).
+TRANSIT_ROOMS_M = (0.3, 0.15)
 
 
 @dataclass
@@ -61,16 +62,15 @@ def polyline_time(vertices, speed_m_s, interval_s):
 
 class HomeGeodesics:
     """Shortest paths from home through the free space `clear` (`roomy`, the inflated grid
-    with the planning margin, kept TRANSIT_ROOM_M further from the canopy where there is
-    room; `roomy` itself when None): Dijkstra once on a coarsened copy of that space (a
-    coarse cell is free only when all its cells are, so its paths are free), then each
-    transit shortened by line of sight and joined to home and to its end point through
-    `roomy`."""
+    with the planning margin, kept `room_m` further from the canopy; `roomy` itself when
+    None): Dijkstra once on a coarsened copy of that space (a coarse cell is free only when
+    all its cells are, so its paths are free), then each transit shortened by line of sight
+    and joined to home and to its end point through `roomy`."""
 
-    def __init__(self, roomy: OccupancyGrid, home_xy, pad: OccupancyGrid, clear=None):
+    def __init__(self, roomy: OccupancyGrid, home_xy, pad: OccupancyGrid, clear=None,
+                 room_m=0.0):  # fmt: skip
         self.roomy, self.home, self.pad = roomy, np.asarray(home_xy, float), pad
         self.clear = roomy if clear is None else clear
-        room_m = TRANSIT_ROOM_M if clear is not None else 0.0
         f = max(1, math.ceil(math.sqrt(roomy.free.size / _COARSE_CELLS)))
         h, w = (np.array(roomy.shape) // f) * f
         blocks = self.clear.free[:h, :w].reshape(h // f, f, w // f, f)
@@ -79,7 +79,7 @@ class HomeGeodesics:
         n = self.coarse.free.size
         g = csr_matrix((wts * self.coarse.resolution, (rows, cols)), shape=(n, n))
         self._cache = {}
-        # Home and the segments' ends lie in `roomy`, up to TRANSIT_ROOM_M from the clear space.
+        # Home and the segments' ends lie in `roomy`, up to room_m from the clear space.
         self._reach = math.ceil(room_m / self.coarse.resolution) + 2
         # Home may be nearer the rows than the coverage's margin: it leaves through `pad`
         # (where the airframe's centre may be at all).
@@ -146,23 +146,26 @@ class HomeGeodesics:
 
 
 class Transits:
-    """Transits from home: kept TRANSIT_ROOM_M clear of the free space's edge where that
-    space reaches the end point, else through the whole free space (built when needed)."""
+    """Transits from home: through the first of `rooms` ([(room m, free space kept that much
+    further from the canopy than `roomy`)], most room first) that reaches the end point,
+    else through the whole free space; each space's geodesics built when first needed."""
 
-    def __init__(self, roomy, home_xy, pad, clear):
+    def __init__(self, roomy, home_xy, pad, rooms=()):
         self.roomy, self.home, self.pad = roomy, np.asarray(home_xy, float), pad
-        self._spaces = [HomeGeodesics(roomy, home_xy, pad, clear)]
+        self._rooms = [*rooms, (0.0, None)]
+        self._spaces = []
 
     def lower_bound_m(self, p):
         return float(np.hypot(*(np.asarray(p) - self.home)))
 
     def path_to(self, p):
-        leg = self._spaces[0].path_to(p)
-        if leg is None:
-            if len(self._spaces) == 1:
-                self._spaces.append(HomeGeodesics(self.roomy, self.home, self.pad))
-            leg = self._spaces[1].path_to(p)
-        return leg
+        for k, (room_m, clear) in enumerate(self._rooms):
+            if k == len(self._spaces):
+                self._spaces.append(HomeGeodesics(self.roomy, self.home, self.pad, clear, room_m))
+            leg = self._spaces[k].path_to(p)
+            if leg is not None:
+                return leg
+        return None
 
 
 def _corners(points):
@@ -188,14 +191,14 @@ def main_runs(path: CoveragePath):
     return np.array(runs, int).reshape(-1, 2)
 
 
-def plan_sorties(path: CoveragePath, roomy, pad, clear, home_xy, usable_s, climb_s, speed,
+def plan_sorties(path: CoveragePath, roomy, pad, rooms, home_xy, usable_s, climb_s, speed,
                  interval, file):  # fmt: skip
     """Split `path` into sorties of at most `usable_s` seconds of flight (take-off to
     landing; `climb_s` for the climb and again for the landing), their transits through
     `roomy` (home's first leg through `pad`, the free space of the airframe's centre; where
-    there is room, through `clear`: `roomy` TRANSIT_ROOM_M further from the canopy).
-    Returns (sorties, figures)."""
-    transits = Transits(roomy, home_xy, pad, clear)
+    there is room, through the first of `rooms` that reaches: Transits). Returns (sorties,
+    figures)."""
+    transits = Transits(roomy, home_xy, pad, rooms)
     costs = _SortieCosts(path, transits, speed, interval, file)
     n = len(costs.mains)
     # The split is costed from the transits' lower bounds; the transits it uses are then

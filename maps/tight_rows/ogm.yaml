@@ -1,6 +1,6 @@
 image: ogm.png
 resolution: 0.1
-origin: [-1.000, -3.000, 0.0]
+origin: [-1.000, -2.200, 0.0]
 negate: 0
 occupied_thresh: 0.65
 free_thresh: 0.196
