@@ -192,6 +192,19 @@ class ReplannerConfig:
     max_climb_m: float = _f(1.5, "max_climb", lo=0.0, doc="above altitude_agl to fly over, m")
     wall_influence_m: float = _f(0.5, "wall_influence", lo=0.0, lo_open=True)
     range_rate_hz: float = _f(50.0, "range_rate", lo=1.0, hi=10000.0)
+    # Above the APF (docs/replanner.md [search]): `search` finds a way round, back or over
+    # when the APF is blocked; `none` is the paper's APF alone.
+    detour: str = field(default="search", metadata={"choices": ("search", "none")})
+    reach_m: float = _f(
+        0.1, "reach", lo=0.0, lo_open=True, doc="m from a detour's goal that reaches it"
+    )
+    no_progress_s: float = _f(
+        10.0, "no_progress", lo=0.0, lo_open=True,
+        doc="s without coming 5 cm nearer the goal before the detour is planned again",
+    )  # fmt: skip
+    look_s: float = _f(
+        6.0, "look", lo=0.0, doc="s held at the ceiling to see a top the lidar has not seen"
+    )
 
 
 @dataclass(frozen=True)

@@ -242,9 +242,14 @@ def test_nothing_sensed_passes_the_global_reference_exactly(tmp_path):
     np.testing.assert_array_equal(log["reference_position"], expect)
 
 
+PAPER_APF = "replanner: {detour: none}\n"  # the paper's APF alone, no search above it
+
+
 def test_blocking_obstacle_ends_the_flight_with_a_report(tmp_path):
+    """The paper's APF alone (detour: none): a post too tall and too wide to pass ends the
+    flight, stopped short of it, with the reason."""
     wall = "\n  - {x: 9.0, y: 1.25, radius: 0.5, height: 5.0}\n"
-    mission = scenario(tmp_path, wall)
+    mission = scenario(tmp_path, wall, PAPER_APF)
     res = fly(mission, tmp_path / "out")
     m = res.metrics
     assert m["mission_completed"] is False
@@ -258,7 +263,7 @@ def test_blocking_obstacle_ends_the_flight_with_a_report(tmp_path):
 
 def test_blocking_obstacle_raises_flight_error_in_simulate(tmp_path):
     wall = "\n  - {x: 9.0, y: 1.25, radius: 0.5, height: 5.0}\n"
-    plan = plan_mission(load_mission(scenario(tmp_path, wall)))
+    plan = plan_mission(load_mission(scenario(tmp_path, wall, PAPER_APF)))
     with pytest.raises(FlightError, match="blocks the corridor"):
         simulate(build_closed_loop(plan), seed=0)
 
@@ -521,12 +526,14 @@ def test_a_post_at_a_headland_turn_never_takes_the_airframe_out(tmp_path):
 
 
 def test_a_post_at_the_corner_a_detour_must_reach_is_reported_at_once(tmp_path):
-    """A post 0.16 m from the east headland's corner (a campaign's run): the corner lies within
-    the barrier, where the carrot can never come, so the episode reports it when it starts
-    instead of stalling 60 s beside it; nothing is touched."""
+    """The paper's APF alone (detour: none): a post 0.16 m from the east headland's corner (a
+    campaign's run): the corner lies within the barrier, where the carrot can never come, so
+    the episode reports it when it starts instead of stalling 60 s beside it; nothing is
+    touched."""
     mission = flat_rectangle_mission(
         tmp_path / "sc",
-        "seed: 534761\nobstacles: [{x: 19.175, y: 6.075, radius: 0.201131, height: 2.195437}]\n",
+        "seed: 534761\nobstacles: [{x: 19.175, y: 6.075, radius: 0.201131, height: 2.195437}]\n"
+        + PAPER_APF,
     )
     m = fly(mission, tmp_path / "out").metrics
     assert not m["mission_completed"]

@@ -403,7 +403,11 @@ def test_internal_error_exits_3_with_its_traceback_in_a_file(tmp_path, monkeypat
 
 
 def test_failed_flight_exits_1_with_its_folder(tmp_path, capsys):
-    mission = scenario(tmp_path, "obstacles:\n  - {x: 9.0, y: 1.25, radius: 0.5, height: 5.0}\n")
+    # The paper's APF alone (detour: none) gives up at a post it cannot pass.
+    mission = scenario(
+        tmp_path,
+        "replanner: {detour: none}\nobstacles:\n  - {x: 9.0, y: 1.25, radius: 0.5, height: 5.0}\n",
+    )
     out = tmp_path / "out"
     assert cli.main(["fly", str(mission), "--out", str(out)]) == 1
     m = json.loads((out / "metrics.json").read_text())

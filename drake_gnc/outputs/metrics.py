@@ -12,7 +12,13 @@ from scipy import ndimage
 from drake_gnc.planning.corridors import CorridorBands, corridor_coverage
 from drake_gnc.planning.isoa import coverage_fraction
 from drake_gnc.sim.flight_log import blocks, length, read_rows
-from drake_gnc.sim.verdict import KINDS, TRANSIENT_S, mission_failure, surroundings
+from drake_gnc.sim.verdict import (
+    KINDS,
+    TRANSIENT_S,
+    mission_failure,
+    surroundings,
+    truly_blocked,
+)
 
 
 def angle_deg(a, b):
@@ -167,6 +173,8 @@ def outcome_metrics(outcome):
         outcome.plan.mission.seed,
         outcome.failure,
         outcome.surroundings,
+        outcome.coverage_lost,
+        outcome.detours,
     )
 
 
@@ -240,6 +248,11 @@ class _CorridorCoverage:
         self.corridors = plan.path.corridors
         self.bands = CorridorBands(self.corridors)
         self.covered = np.zeros(len(self.bands.half) if self.bands.count else 0, bool)
+        # The centre points no flight can reach (sim.verdict.truly_blocked) are not counted.
+        self.excluded = np.zeros_like(self.covered)
+        blocked = truly_blocked(plan) if self.bands.count else None
+        if blocked is not None:
+            self.excluded = blocked(self.bands.samples)
         speed = max(plan.mission.cruise_speed_m_s, 1e-3)
         self.stride = max(int(0.5 * plan.field.grid.resolution / (speed * period_s)), 1)
 
@@ -252,16 +265,23 @@ class _CorridorCoverage:
         self.covered[k[near]] = True
 
     def shares(self):
-        """Per corridor, the share of its centre points covered."""
-        if not self.bands.count:
-            return []
-        return [float(self.covered[self.bands.owner == i].mean()) for i in range(self.bands.count)]
+        """Per corridor, the share of its reachable centre points covered (1 when none is)."""
+        out = []
+        for i in range(self.bands.count):
+            mine = (self.bands.owner == i) & ~self.excluded
+            out.append(float(self.covered[mine].mean()) if mine.any() else 1.0)
+        return out
+
+    def blocked(self):
+        """Per corridor, the share of its centre points no flight can reach."""
+        return [float(self.excluded[self.bands.owner == i].mean()) for i in range(self.bands.count)]
 
 
-def flight_metrics(plan, log, wall_s, seed, failure=None, around=None):
-    """`metrics.json` (docs/contracts.md), every figure from the log, read a block of rows at a time
-    (a flight of any length in bounded memory), in one pass (an hour's log is gigabytes to
-    read). The verdict (`sim.verdict.mission_failure`) on the rule broken in flight, if any
+def flight_metrics(plan, log, wall_s, seed, failure=None, around=None, lost=(), detours=()):
+    """`metrics.json` (docs/contracts.md), every figure from the log, read a block of rows at
+    a time (a flight of any length in bounded memory), in one pass (an hour's log is
+    gigabytes to read); `lost` and `detours`: the re-planner's records (sim.mission.Outcome).
+    The verdict (`sim.verdict.mission_failure`) on the rule broken in flight, if any
     (`failure`: simulate checked them as it flew), and on the whole log."""
     n = length(log)
     t_end = float(read_rows(log, "t", n - 1, n)[0])
@@ -288,8 +308,8 @@ def flight_metrics(plan, log, wall_s, seed, failure=None, around=None):
         if nav is not None:
             nav.add(r, w)
         per_sortie.add(r, w, err, airframe)
-    shares = corridors.shares()
-    covered = corridor_coverage(plan.path.corridors, shares)
+    shares, blocked = corridors.shares(), corridors.blocked()
+    covered = corridor_coverage(plan.path.corridors, shares, blocked)
     failure = mission_failure(failure, clearance.closest, final_err, t_end, plan.trajectory.t_final,
                               covered, plan.mission.verdict.min_coverage,
                               _missed(plan.path.corridors, shares))  # fmt: skip
@@ -297,7 +317,11 @@ def flight_metrics(plan, log, wall_s, seed, failure=None, around=None):
     tracking = track.figures()
     m.update(_accuracy_figures(plan, around, clearance, peaks, tracking, np.concatenate(flown_xy)))
     m["corridor_coverage_fraction"] = covered
-    m["coverage_lost"] = []
+    m["coverage_lost"] = [_lost_entry(plan.field, e) for e in lost]
+    m["detours"] = [
+        {"t_s": d.t_s, "obstacle": d.obstacle, "action": d.action, "detail": d.detail}
+        for d in detours
+    ]
     sorties = sortie_figures(plan, per_sortie.flown)
     flown = float(sum(s["flight_time_s"] for s in sorties))
     m.update(
@@ -314,10 +338,33 @@ def flight_metrics(plan, log, wall_s, seed, failure=None, around=None):
         m.update(nav.figures())
     m["sorties"] = sorties
     m["corridors"] = [
-        {"corridor": c.index, "part": c.part, "flyable": c.flyable, "flown_coverage": f}
-        for c, f in zip(plan.path.corridors, shares, strict=True)
+        {
+            "corridor": c.index,
+            "part": c.part,
+            "flyable": c.flyable,
+            "flown_coverage": f,
+            "truly_blocked_m": c.length_m * b,
+        }
+        for c, f, b in zip(plan.path.corridors, shares, blocked, strict=True)
     ]
     return m
+
+
+def _lost_entry(field, e):
+    """metrics.json's `coverage_lost` entry of a planning.replanner.LostStretch (map frame)."""
+    x, y, radius, height = e.at
+    return {
+        "from": np.round(field.to_map(np.array(e.start)), 4).tolist(),
+        "to": np.round(field.to_map(np.array(e.end)), 4).tolist(),
+        "length_m": e.length_m,
+        "obstacle": {
+            "index": e.obstacle,
+            "at": np.round(field.to_map(np.array([x, y])), 4).tolist(),
+            "radius_m": radius,
+            "height_m": height,
+        },
+        "reason": e.reason,
+    }
 
 
 def _missed(corridors, shares):

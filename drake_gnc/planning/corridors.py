@@ -475,12 +475,16 @@ def covered_shares(corridors, path_points):
     return out
 
 
-def corridor_coverage(corridors, shares=None):
+def corridor_coverage(corridors, shares=None, blocked=None):
     """The share of the flyable corridors' length covered, each corridor counted by its
-    `shares` entry (default: its planned coverage); 1.0 when none is flyable."""
+    `shares` entry (default: its planned coverage) over its length less its `blocked` share
+    (what no flight can reach: sim.verdict.truly_blocked; default none); 1.0 when none is
+    flyable."""
     shares = [c.planned_coverage for c in corridors] if shares is None else shares
-    fly = [(c, f) for c, f in zip(corridors, shares, strict=True) if c.flyable]
-    total = sum(c.length_m for c, _ in fly)
+    blocked = [0.0] * len(corridors) if blocked is None else blocked
+    fly = [(c.length_m * (1.0 - b), f)
+           for c, f, b in zip(corridors, shares, blocked, strict=True) if c.flyable]  # fmt: skip
+    total = sum(w for w, _ in fly)
     if total <= 0.0:
         return 1.0
-    return float(sum(c.length_m * f for c, f in fly) / total)
+    return float(sum(w * f for w, f in fly) / total)

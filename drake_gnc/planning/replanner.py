@@ -39,6 +39,16 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.linalg import expm
 
+from drake_gnc.planning.detour import (
+    SETTLE_M,
+    DetourMap,
+    blocking_discs,
+    disc_clearance,
+    find_route,
+    piece_is_clear,
+    reachable,
+    route_least_m,
+)
 from drake_gnc.planning.isoa import segment_is_free
 from drake_gnc.planning.trajectory import PiecewiseReference, polynomial_values
 from drake_gnc.signals import REFERENCE, REPLANNER_STATUS
@@ -65,6 +75,7 @@ class Way(enum.Enum):
 
     OVER = "over"
     BESIDE = "beside"
+    ROUTE = "route"  # a searched detour's goals, one at a time [search]
 
 
 _TANGENT = 2.0  # weight of the tangent in a "beside" episode's repulsion
@@ -367,6 +378,7 @@ class ReplannerSetup:
     period_s: float  # s between updates
     ahead: tuple  # the global path sampled every _AHEAD_DT_S: (times, positions, arc length)
     room: Room  # the inflated free space the carrot is kept in
+    detour: DetourMap | None = None  # the search's grid (replanner.detour: search)
 
     @classmethod
     def build(cls, field, trajectory, corner_times, altitude_agl_m, barrier, cfg, period_s):
@@ -386,6 +398,7 @@ class ReplannerSetup:
             float(period_s),
             (ts, p, s),
             Room.build(field.inflated),
+            DetourMap.build(field, route_least_m(field)) if cfg.detour == "search" else None,
         )
 
 
@@ -417,6 +430,19 @@ class PlannerState:
     chain_end: tuple = _ZERO_CHAIN
     carrot_end: tuple = (0.0, 0.0, 0.0)
     blocked_reason: str = ""
+    # The search's (replanner.detour: search) [search]:
+    goals: tuple = ()  # the goals after `target`, each (x, y, z) m; the last one a corner
+    settle: bool = False  # the target is left only once the reference has come to it
+    best: tuple = (math.inf, 0.0)  # the carrot's least distance to the target (m) and when
+    stalls: int = 0  # the running episode's searches for want of progress
+    threats: int = 0  # and for obstacles sensed since on its route
+    route_obstacles: tuple = ()  # the obstacles the goals were planned round
+    look_until_s: float = -1.0  # holding at the ceiling to see an obstacle's top till then
+    from_t_s: float = 0.0  # global time from which the path ahead is searched for a rejoin
+    carrot_t_s: float = -1.0  # the global time of the carrot's place on the path (-1: off it)
+    lost_from: int = 0  # the running episode's first entry of `lost`
+    lost: tuple = ()  # LostStretch: the coverage path's stretches left out
+    notes: tuple = ()  # DetourNote: what each episode did
 
     def __deepcopy__(self, memo):
         return self  # immutable: a cloned Context may share it
@@ -458,6 +484,8 @@ def step(setup: ReplannerSetup, s: PlannerState, sensed: Sensed, t) -> PlannerSt
             s, obstacles=tuple(sensed.obstacles), armed=s.armed + (True,) * grown
         )
     s = _watch(setup, s, list(sensed.ranges), t)
+    if setup.detour is not None and s.mode == Mode.AVOIDING:
+        s = _monitor(setup, s, t)
     if s.mode in (Mode.AVOIDING, Mode.BLOCKED, Mode.MERGING):
         s = _next_segment(setup, s, t)
     return s
@@ -526,7 +554,8 @@ def _start(setup, s, i, chain, t):
             reason=f"the corner at ({target[0]:.2f}, {target[1]:.2f}) m it must reach lies "
             f"within {setup.barrier:.2f} m of obstacle {j}",
         )
-    if episode.mode == Mode.BLOCKED:
+    search = setup.detour is not None and episode.mode == Mode.BLOCKED
+    if episode.mode == Mode.BLOCKED and not search:
         reason = (
             f"obstacle {i} at ({c.x:.2f}, {c.y:.2f}) m blocks the corridor: "
             f"{episode.reason}; sensed at t = {t:.2f} s with the vehicle at "
@@ -535,9 +564,9 @@ def _start(setup, s, i, chain, t):
         carrot = tuple(p)  # stop: the chain brakes onto here
     else:
         reason, carrot = "", _carrot_outside(setup, chain, [obstacles[j] for j in in_corridor])
-    return dataclasses.replace(
+    new = dataclasses.replace(
         s,
-        mode=episode.mode,
+        mode=Mode.AVOIDING if search else episode.mode,
         armed=tuple(armed),
         obstacle=i,
         episodes=s.episodes + 1,
@@ -550,6 +579,17 @@ def _start(setup, s, i, chain, t):
         carrot_end=carrot,
         blocked_reason=reason,
     )
+    if setup.detour is None:
+        return new
+    carrot, carrot_t = _carrot_on_path(setup, chain, t - s.shift_s, s.obstacles)
+    new = dataclasses.replace(
+        new, goals=(), settle=False, best=(math.inf, t), stalls=0, threats=0, look_until_s=-1.0,
+        from_t_s=t - s.shift_s, route_obstacles=(), carrot_end=carrot, carrot_t_s=carrot_t,
+        lost_from=len(s.lost),
+    )  # fmt: skip
+    if search:
+        return _take_over(setup, new, t, episode.reason)
+    return new
 
 
 def _carrot_outside(setup, chain, obstacles):
@@ -573,6 +613,8 @@ def _next_segment(setup, s, t):
     z, carrot, target = np.array(s.chain_end), s.carrot_end, s.target
     if (
         mode == Mode.AVOIDING
+        and not s.goals
+        and s.look_until_s < 0.0
         and math.dist(carrot, target) < 1e-3
         and math.dist(z[0:3], target) < _MERGE_TOL
         and np.linalg.norm(z[3:6]) < _MERGE_TOL
@@ -582,7 +624,11 @@ def _next_segment(setup, s, t):
         # is kept as its error from the delayed global trajectory.
         mode, shift = Mode.MERGING, t - s.target_time_s
         z = z - g.values(s.target_time_s)
-    if mode in (Mode.AVOIDING, Mode.MERGING) and t - s.episode_start_s > _MAX_EPISODE_S:
+    if (
+        mode in (Mode.AVOIDING, Mode.MERGING)
+        and setup.detour is None
+        and t - s.episode_start_s > _MAX_EPISODE_S
+    ):
         if mode == Mode.MERGING:  # back to the chain itself
             z = z + g.values(t - shift)
         mode, carrot = Mode.BLOCKED, tuple(z[0:3].tolist())  # a minimum the escape didn't break
@@ -602,7 +648,9 @@ def _next_segment(setup, s, t):
         coeffs, end = setup.chain.segment(z)
     else:
         v = (0.0, 0.0, 0.0)
-        if mode == Mode.AVOIDING:
+        if mode == Mode.AVOIDING and s.episode.way is Way.ROUTE:
+            v = _route_velocity(carrot, target, setup)
+        elif mode == Mode.AVOIDING:
             known = [s.obstacles[k] for k in s.in_corridor]
             v = apf_velocity(carrot, target, known, s.episode, setup.cfg)
             v = setup.room.confine(carrot, v, _ROOM_MARGIN_M)
@@ -642,3 +690,455 @@ def _in_sight(setup, xy, c: Obstacle):
     k = 1.0 - c.radius / d  # up to the obstacle's surface
     end = (xy[0] + k * (c.x - xy[0]), xy[1] + k * (c.y - xy[1]))
     return segment_is_free(setup.field.grid, xy, end)
+
+
+# The search above the APF (replanner.detour: search) [search].
+
+_MAX_REPLANS = 6  # an episode's searches for want of progress before the flight ends
+_MAX_THREATS = 30  # and for obstacles sensed since on the route (perception's estimates move)
+_THREAT_M = 0.02  # a route's piece this far inside a disc is threatened (it holds SETTLE_M)
+_PROGRESS_M = 0.05  # the carrot is progressing while it comes this much nearer its target
+_REJOIN_MARGIN_M = 0.05  # the path rejoined this far outside the discs
+_SETTLE_SPEED_M_S = 0.05  # the reference is at rest at a goal below this
+_REJOIN_TRIES = 3  # corners moved past, one at a time, when no route reaches the rejoin
+
+
+@dataclass(frozen=True)
+class LostStretch:
+    """A stretch of the coverage path left out: from `start` to `end` (x, y m, the local
+    frame), `length_m` along the path, because of obstacle `obstacle` (the re-planner's
+    index; `at`: its x, y, radius, height as sensed, m) and `reason`."""
+
+    start: tuple
+    end: tuple
+    length_m: float
+    obstacle: int
+    at: tuple
+    reason: str
+
+
+@dataclass(frozen=True)
+class DetourNote:
+    """What an episode's search did at `t_s` about obstacle `obstacle`: `action` (look,
+    over, route, blocked) and a sentence of detail."""
+
+    t_s: float
+    obstacle: int
+    action: str
+    detail: str
+
+
+def _carrot_on_path(setup, chain, t_global, obstacles):
+    """Where the carrot starts under the search: on the coverage path ahead of the
+    reference by the filter's lag (as `ChainFilter.carrot_for`, along the path), but not past
+    the next corner nor into a barrier. Returns ((x, y, z), its global time)."""
+    ts, P, S = setup.ahead
+    k0 = min(int(np.searchsorted(ts, t_global)), len(ts) - 1)
+    k = int(np.searchsorted(setup.corner_times, t_global + 1e-6))
+    kc = len(ts) - 1 if k >= len(setup.corner_times) else int(
+        np.searchsorted(ts, setup.corner_times[k]))  # fmt: skip
+    kc = min(max(kc, k0), len(ts) - 1)
+    discs, _ = blocking_discs(obstacles, setup.barrier, setup.altitude_agl_m)
+    inside = np.flatnonzero(disc_clearance(P[k0 : kc + 1, :2], discs) < _REJOIN_MARGIN_M)
+    limit = kc if not len(inside) else max(k0 + int(inside[0]) - 1, k0)
+    lag = 5.0 / setup.chain.w * math.sqrt(chain[3] ** 2 + chain[4] ** 2 + chain[5] ** 2)
+    kk = min(max(int(np.searchsorted(S, S[k0] + lag)), k0), limit)
+    return tuple(P[kk].tolist()), float(ts[kk])
+
+
+def _path_stops(setup, s, a):
+    """The coverage path's corners between the carrot's place on it and sample a (the
+    blocked stretch's start), and the sample before a: the route follows the path there."""
+    ts, P, _ = setup.ahead
+    if a < 1:
+        return []
+    stops = []
+    if s.carrot_t_s >= 0.0:
+        stops = [
+            _corner(setup, q)[:2]
+            for q in range(len(setup.corner_times))
+            if s.carrot_t_s < setup.corner_times[q] < ts[a - 1]
+        ]
+    return [*(np.asarray(q) for q in stops), P[a - 1, :2]]
+
+
+def _rest_here(s):
+    """The first goal of a route planned off the path (a re-plan): the carrot's own place,
+    where the reference comes to rest before the route turns. On the path, ahead of the
+    reference, the carrot goes on at once (the reference lies between the two)."""
+    return [] if s.carrot_t_s >= 0.0 else [(*s.carrot_end, -1.0)]
+
+
+def _route_episode(setup):
+    """The episode of a searched route's legs: no walls, no repulsion tilted (the route
+    keeps the barriers), the carrot straight at each goal."""
+    return Episode(Mode.AVOIDING, Way.ROUTE, (0.0, 0.0, 0.0), (), setup.barrier)
+
+
+def _route_velocity(carrot, target, setup):
+    """The carrot's velocity on a route's leg: at max_speed straight at the target, landing
+    on it at the update it reaches it."""
+    d = [target[k] - carrot[k] for k in range(3)]
+    length = math.sqrt(d[0] ** 2 + d[1] ** 2 + d[2] ** 2)
+    step = setup.cfg.max_speed_m_s * setup.period_s
+    if length <= step:
+        return tuple(dk / setup.period_s for dk in d)
+    return tuple(dk * setup.cfg.max_speed_m_s / length for dk in d)
+
+
+def _take_over(setup, s, t, why):
+    """The APF cannot pass obstacle `s.obstacle` (`why`): look at its top if it is unseen,
+    fly over it to where the coverage path is clear if its top and the ceiling allow, else
+    search a route round or back."""
+    i = s.obstacle
+    c = s.obstacles[i]
+    p = s.carrot_end
+    ceiling = c.base + setup.altitude_agl_m + setup.cfg.max_climb_m
+    unseen = c.height >= UNSEEN_TOP_HEIGHT_M
+    if unseen and s.look_until_s == -1.0 and setup.cfg.look_s > 0.0 and ceiling - p[2] > 0.2:
+        climb_s = (ceiling - p[2]) / setup.cfg.max_speed_m_s
+        return _note(
+            dataclasses.replace(
+                s,
+                episode=_route_episode(setup),
+                target=(p[0], p[1], ceiling),
+                goals=(),
+                settle=True,
+                look_until_s=t + climb_s + setup.cfg.look_s,
+                best=(math.inf, t),
+            ),
+            t, "look", f"climbing to {ceiling:.2f} m to see its top ({why})",
+        )  # fmt: skip
+    if not unseen and c.top + setup.barrier <= ceiling and s.stalls + s.threats == 0:
+        return _over(setup, s, t, why)
+    return _search(setup, s, t, why)
+
+
+def _over(setup, s, t, why):
+    """Over the obstacle along the coverage path itself: up before its barrier, along the
+    path at the height that clears its top by the barrier, down where the path is clear of
+    every barrier again, then to the corner after. When a barrier it cannot fly over covers
+    that stretch too, or the height is over the ceiling: the search."""
+    discs, owners = blocking_discs(s.obstacles, setup.barrier, setup.altitude_agl_m)
+    joined = _rejoin(setup, discs, s.from_t_s)
+    if joined is None or joined[1] is None or joined[0] < 1:
+        return _search(setup, s, t, why)
+    a, b, k = joined
+    ts, P, S = setup.ahead
+    crossed = [
+        s.obstacles[j]
+        for (x, y, r), j in zip(discs, owners, strict=True)
+        if (np.hypot(P[a - 1 : b + 1, 0] - x, P[a - 1 : b + 1, 1] - y) < r).any()
+    ]
+    z = max(c.top for c in crossed) + setup.barrier + SETTLE_M + _REJOIN_MARGIN_M
+    ceiling = min(c.base for c in crossed) + setup.altitude_agl_m + setup.cfg.max_climb_m
+    if z > ceiling or any(c.height >= UNSEEN_TOP_HEIGHT_M for c in crossed):
+        return _search(setup, s, t, why)
+    inside = [q for q in range(len(setup.corner_times)) if ts[a] < setup.corner_times[q] < ts[b]]
+    up = [P[a - 1, :2], *(_corner(setup, q)[:2] for q in inside), P[b, :2]]
+    stops = _path_stops(setup, s, a)[:-1]
+    goals = [*_rest_here(s), *(_goal(setup, q) for q in stops), (*P[a - 1].tolist(), -1.0)]
+    goals += [(float(x), float(y), max(z, float(P[a - 1, 2])), -1.0) for x, y in up]
+    goals.append((*P[b].tolist(), float(ts[b])))
+    corner = _corner(setup, k)
+    if math.dist(goals[-1][:3], corner[:3]) > 1e-6:
+        goals.append(corner)
+    s = dataclasses.replace(
+        s,
+        mode=Mode.AVOIDING,
+        episode=_route_episode(setup),
+        target=tuple(goals[0][:3]),
+        goals=tuple(goals[1:]),
+        settle=True,
+        target_time_s=float(setup.corner_times[k]),
+        best=(math.inf, t),
+        route_obstacles=s.obstacles,
+        blocked_reason="",
+    )
+    detail = f"over it at {z:.2f} m along the path to ({P[b][0]:.2f}, {P[b][1]:.2f}) m ({why})"
+    return _note(s, t, "over", detail)
+
+
+def _corner(setup, k):
+    """Corner k of the global path as a goal (x, y, z, its global time)."""
+    t_k = float(setup.corner_times[k])
+    return (*setup.global_reference.values(t_k)[0:3].tolist(), t_k)
+
+
+def _rejoin(setup, discs, from_t_s, after_t_s=None, reach=None):
+    """Where the coverage path, followed from global time `from_t_s`, is clear of `discs`
+    again: (a, b, k) sample indices of setup.ahead (a: the first inside a disc, b: the first
+    clear again, at least _REJOIN_MARGIN_M outside, with none inside from there to the
+    corner after it) and that corner's index; None when nothing ahead is inside one; b None
+    when the path stays blocked to its end. `after_t_s`: b taken no sooner (a corner moved
+    past when no route reaches the first rejoin); `reach`: b only where it is true (a mask
+    of the samples from `from_t_s`: the route's part of the free space)."""
+    ts, P, _ = setup.ahead
+    corners = setup.corner_times
+    k0 = min(int(np.searchsorted(ts, from_t_s)), len(ts) - 1)
+    d = disc_clearance(P[k0:, :2], discs)
+    inside = np.flatnonzero(d < 0.0)
+    if not len(inside):
+        return None
+    a = int(inside[0]) + k0
+    b = a if after_t_s is None else max(a, int(np.searchsorted(ts, after_t_s)))
+    ok = d >= _REJOIN_MARGIN_M
+    if reach is not None:
+        ok &= reach
+    while True:
+        clear = np.flatnonzero(ok[b - k0 :])
+        if not len(clear):
+            return a, None, None
+        b += int(clear[0])
+        k = int(np.searchsorted(corners, ts[b] - 1e-9))
+        if k >= len(corners):
+            return a, None, None
+        kb = min(int(np.searchsorted(ts, corners[k])), len(ts) - 1)
+        later = np.flatnonzero(d[b - k0 : kb - k0 + 1] < 0.0)
+        if not len(later):
+            return a, b, k
+        b += int(later[-1]) + 1
+
+
+def _goal(setup, xy, t_global=-1.0):
+    """A route's point as a goal at the flight's height over the ground there."""
+    z = float(setup.field.terrain.height(xy[0], xy[1])) + setup.altitude_agl_m
+    return (float(xy[0]), float(xy[1]), z, t_global)
+
+
+def _search(setup, s, t, why):
+    """A route from the carrot to where the coverage path is clear again (`_rejoin`), by
+    the search (planning.detour): first along the path up to the blocked stretch, then round
+    or back; a corner at a time further when none reaches. Its goals replace the APF's
+    target, the stretch it leaves out is recorded; with none, the flight ends (BLOCKED)."""
+    i = s.obstacle
+    c = s.obstacles[i]
+    p = np.asarray(s.carrot_end, float)
+    discs, owners = blocking_discs(s.obstacles, setup.barrier, setup.altitude_agl_m)
+    s, p = _out_of_discs(setup, s, p, discs)
+    ts, P, S = setup.ahead
+    k0 = min(int(np.searchsorted(ts, s.from_t_s)), len(ts) - 1)
+    reach = reachable(setup.detour, discs, p[:2], P[k0:, :2])
+    after = None
+    for _ in range(_REJOIN_TRIES):
+        joined = _rejoin(setup, discs, s.from_t_s, after, reach)
+        if joined is None:  # stuck with nothing on the path blocked: the target as it is
+            k = int(np.searchsorted(setup.corner_times, s.target_time_s - 1e-9))
+            joined = (None, None, min(k, len(setup.corner_times) - 1))
+            end, stops = np.asarray(s.target[:2]), []
+        else:
+            a, b, k = joined
+            if b is None:
+                break
+            end = P[b, :2]
+            stops = _path_stops(setup, s, a)
+        route = _route_via(setup, p[:2], stops, end, discs)
+        if route is not None:
+            return _follow(setup, s, t, why, route, joined, discs, owners)
+        if joined[0] is None or joined[2] is None:
+            break
+        after = float(setup.corner_times[joined[2]]) + _AHEAD_DT_S
+    reason = (
+        f"obstacle {i} at ({c.x:.2f}, {c.y:.2f}) m blocks the way ({why}), and no route "
+        f"round it or back reaches the rest of the coverage path, which it cuts off; the "
+        f"vehicle at ({p[0]:.2f}, {p[1]:.2f}, {p[2]:.2f}) m at t = {t:.2f} s"
+    )
+    s = dataclasses.replace(
+        s, mode=Mode.BLOCKED, carrot_end=tuple(p.tolist()), blocked_reason=reason
+    )
+    return _note(s, t, "blocked", reason)
+
+
+def _out_of_discs(setup, s, p, discs):
+    """Where a search starts when the carrot stands inside a disc (an obstacle's estimate
+    grew round it, or it was sensed late): the carrot's place moved straight away from the
+    disc's centre to just outside every disc, if that piece keeps the canopy's clearance,
+    the reference first brought to rest there. Returns (state, start)."""
+    if not len(discs) or disc_clearance(p[None, :2], discs)[0] >= 0.0:
+        return s, p
+    k = int(np.argmin(np.hypot(discs[:, 0] - p[0], discs[:, 1] - p[1]) - discs[:, 2]))
+    away = p[:2] - discs[k, :2]
+    away = away / max(float(np.linalg.norm(away)), 1e-9)
+    for step in np.arange(0.05, 2.0, 0.05):
+        q = p[:2] + away * step
+        if disc_clearance(q[None], discs)[0] >= _REJOIN_MARGIN_M:
+            if piece_is_clear(setup.detour, np.zeros((0, 3)), p[:2], q):
+                return dataclasses.replace(s, carrot_t_s=-1.0), np.array([*q, p[2]])
+            break
+    return s, p
+
+
+def _route_via(setup, start, stops, end, discs):
+    """The route from start through `stops` (reached by a clear straight piece, or skipped)
+    to end, or None."""
+    pts = [np.asarray(start, float)]
+    for q in stops:
+        if math.dist(pts[-1], q) > setup.cfg.reach_m and piece_is_clear(
+            setup.detour, discs, pts[-1], q
+        ):
+            pts.append(np.asarray(q, float))
+    route = find_route(setup.detour, pts[-1], end, discs)
+    if route is None and len(pts) > 1:
+        pts = pts[:1]
+        route = find_route(setup.detour, pts[0], end, discs)
+    if route is None:
+        return None
+    return np.vstack([np.array(pts), route[1:]])
+
+
+def _follow(setup, s, t, why, route, joined, discs, owners):
+    """The state that flies `route` (its points after the first) a goal at a time, then the
+    coverage path from the rejoin to the corner after it, recording the stretch left out."""
+    a, b, k = joined
+    ts, P, S = setup.ahead
+    goals = _rest_here(s)
+    if math.dist(route[0], s.carrot_end[:2]) > 1e-6:  # backed out of a disc first
+        goals.append(_goal(setup, route[0]))
+    goals += [_goal(setup, q) for q in route[1:-1]]
+    lost = s.lost[: s.lost_from]  # a re-plan's stretch replaces the episode's last one
+    if b is not None:
+        goals.append((*P[b].tolist(), float(ts[b])))
+        first = max(a - 1, 0)
+        near = int(np.argmin(np.hypot(discs[:, 0] - P[a, 0], discs[:, 1] - P[a, 1]) - discs[:, 2]))
+        lost = lost + (
+            LostStretch(
+                tuple(P[first, :2].tolist()),
+                tuple(P[b, :2].tolist()),
+                float(S[b] - S[first]),
+                int(owners[near]),
+                _where(s.obstacles[int(owners[near])]),
+                why,
+            ),
+        )
+    else:
+        goals.append(_goal(setup, route[-1]))
+    corner = _corner(setup, k)
+    if math.dist(goals[-1][:3], corner[:3]) > 1e-6:
+        goals.append(corner)
+    length = float(np.linalg.norm(np.diff(route, axis=0), axis=1).sum())
+    s = dataclasses.replace(
+        s,
+        mode=Mode.AVOIDING,
+        episode=_route_episode(setup),
+        target=tuple(goals[0][:3]),
+        goals=tuple(goals[1:]),
+        settle=True,
+        target_time_s=float(setup.corner_times[k]),
+        best=(math.inf, t),
+        route_obstacles=s.obstacles,
+        lost=lost,
+        blocked_reason="",
+    )
+    left = f", {lost[-1].length_m:.2f} m of the path left out" if b is not None else ""
+    return _note(s, t, "route", f"a route of {length:.1f} m, {len(goals)} goals{left} ({why})")
+
+
+def _where(c):
+    return (float(c.x), float(c.y), float(c.radius), float(c.height))
+
+
+def _note(s, t, action, detail):
+    return dataclasses.replace(
+        s, notes=s.notes + (DetourNote(float(t), s.obstacle, action, detail),)
+    )
+
+
+def _monitor(setup, s, t):
+    """An episode under the search: the next goal once the target is reached (and, on a
+    route, the reference has come to it), the look at an unseen top ended when the top is
+    seen or the time is up, a new search when an obstacle sensed since threatens the route
+    or the carrot has stopped coming nearer its target."""
+    if s.look_until_s >= 0.0:
+        c = s.obstacles[s.obstacle]
+        if c.height < UNSEEN_TOP_HEIGHT_M or t >= s.look_until_s:
+            s = dataclasses.replace(s, look_until_s=-2.0)
+            seen = c.height < UNSEEN_TOP_HEIGHT_M
+            return _take_over(setup, s, t, "its top seen" if seen else "its top unseen")
+        return s
+    s = _advance(setup, s, t)
+    if s.obstacles != s.route_obstacles and s.episode.way is Way.ROUTE:
+        if not _route_clear(setup, s):
+            return _replan(setup, s, t, "an obstacle sensed since stands on the route", True)
+        s = dataclasses.replace(s, route_obstacles=s.obstacles)
+    d = math.dist(s.carrot_end, s.target)
+    if d < s.best[0] - _PROGRESS_M:
+        return dataclasses.replace(s, best=(d, t))
+    if t - s.best[1] > setup.cfg.no_progress_s and not _settling(s, d):
+        return _replan(setup, s, t, f"no progress for {setup.cfg.no_progress_s:g} s")
+    return s
+
+
+def _settling(s, d):
+    """Whether the carrot is at its target, the reference coming to it by the filter's own
+    dynamics (progress, not a stall)."""
+    return d < 1e-3
+
+
+def _advance(setup, s, t):
+    """The next goal, once the target is reached."""
+    if not s.goals:
+        return s
+    z = s.chain_end
+    if s.settle:
+        reached = (
+            math.dist(s.carrot_end, s.target) < 1e-3
+            and math.dist(z[0:3], s.target) <= SETTLE_M
+            and math.sqrt(z[3] ** 2 + z[4] ** 2 + z[5] ** 2) <= _SETTLE_SPEED_M_S
+        )
+    else:
+        reached = math.dist(s.carrot_end, s.target) <= setup.cfg.reach_m
+    if not reached:
+        return s
+    goal, rest = s.goals[0], s.goals[1:]
+    from_t = goal[3] if goal[3] >= 0.0 else s.from_t_s
+    return dataclasses.replace(
+        s,
+        episode=_route_episode(setup),
+        target=tuple(goal[:3]),
+        goals=rest,
+        settle=True,
+        best=(math.inf, t),
+        from_t_s=from_t,
+    )
+
+
+def _route_clear(setup, s):
+    """Whether the route left (carrot, target, goals) keeps out of the barriers of the
+    obstacles as now sensed."""
+    discs, _ = blocking_discs(s.obstacles, setup.barrier, setup.altitude_agl_m)
+    if not len(discs):
+        return True
+    pts = [s.carrot_end[:2], s.target[:2], *(g[:2] for g in s.goals)]
+    for a, b in zip(pts[:-1], pts[1:], strict=True):
+        if _segment_disc_clearance(a, b, discs) < -_THREAT_M:
+            return False
+    return True
+
+
+def _segment_disc_clearance(a, b, discs):
+    """The least distance (m) of the segment a-b outside the discs (negative inside)."""
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    ab = b - a
+    L2 = float(ab @ ab)
+    c = discs[:, :2]
+    u = np.clip(((c - a) @ ab) / L2, 0.0, 1.0) if L2 > 0 else np.zeros(len(c))
+    foot = a + u[:, None] * ab
+    return float((np.hypot(*(c - foot).T) - discs[:, 2]).min())
+
+
+def _replan(setup, s, t, why, threat=False):
+    """A new search from where the carrot is, the reference first brought to rest there.
+    `threat`: for an obstacle sensed since on the route (else for want of progress)."""
+    if s.stalls >= _MAX_REPLANS or s.threats >= _MAX_THREATS:
+        count = s.threats if s.threats >= _MAX_THREATS else s.stalls
+        reason = (
+            f"every re-plan failed: {count} searches since obstacle {s.obstacle} was "
+            f"sensed at t = {s.episode_start_s:.2f} s, the last because {why}; the vehicle "
+            f"near ({s.chain_end[0]:.2f}, {s.chain_end[1]:.2f}) m"
+        )
+        s = dataclasses.replace(s, mode=Mode.BLOCKED, blocked_reason=reason)
+        return _note(s, t, "blocked", reason)
+    s = dataclasses.replace(
+        s, stalls=s.stalls + (not threat), threats=s.threats + threat, carrot_t_s=-1.0
+    )
+    return _take_over(setup, s, t, why)

@@ -31,6 +31,9 @@ class Outcome:
     wall_s: float
     failure: str | None
     surroundings: object
+    # The re-planner's records, every sortie's (planning.replanner LostStretch, DetourNote).
+    coverage_lost: list = dataclasses.field(default_factory=list)
+    detours: list = dataclasses.field(default_factory=list)
 
 
 def simulate_mission(mission, plan=None, loop=None, progress=None, t_final=None,
@@ -44,6 +47,7 @@ def simulate_mission(mission, plan=None, loop=None, progress=None, t_final=None,
     checks = FlightChecks.for_flight(plan, loop.mixer, surroundings(plan))
     sink = MemoryLog() if sink is None else sink
     failure, wall, log = None, 0.0, {}
+    lost, notes = [], []
     flown_before = 0.0
     total = sum(s.flight_time_s for s in plan.sorties)
     for s in plan.sorties:
@@ -61,6 +65,10 @@ def simulate_mission(mission, plan=None, loop=None, progress=None, t_final=None,
             if e.log is None:
                 raise
             failure, log, w = str(e), e.log, e.wall_s
+        state = flight.planner_state()
+        if state is not None:
+            lost.extend(state.lost)
+            notes.extend(state.notes)
         wall += w
         n = length(log) if log else 0
         flown = float(read_rows(log, "t", n - 1, n)[0]) - s.t_takeoff_s if n else 0.0
@@ -68,7 +76,7 @@ def simulate_mission(mission, plan=None, loop=None, progress=None, t_final=None,
         failure = failure or battery_failure(s.index, flown, mission.endurance_s)
         if failure is not None:
             break
-    return Outcome(plan, loop, log, wall, failure, checks.surroundings)
+    return Outcome(plan, loop, log, wall, failure, checks.surroundings, lost, notes)
 
 
 def _sortie_progress(progress, sortie, flown_before, total_s, wall_before):

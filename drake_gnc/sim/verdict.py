@@ -230,6 +230,55 @@ def surroundings(plan):
     return Surroundings(plan.field, plan.obstacles(), m.vehicle.radius_m)
 
 
+def truly_blocked(plan):
+    """Where no flight can take the airframe's centre, as a test of points (K, 2) -> bool:
+    within the barrier of an obstacle too tall to fly over (its top plus the re-planner's
+    barrier above the ceiling, altitude_agl + replanner.max_climb over its ground, and the
+    barrier reaching the flight's height), or in a part of the free space those obstacles
+    cut off from where the coverage path starts (a corridor's stretch between two such posts).
+    The corridors' share there is not counted against a flight (verdict.min_coverage,
+    docs/replanner.md [lost]). None when nothing is blocked."""
+    m = plan.mission
+    barrier = plan.field.inflation_m + m.replanner.clearance_m
+    discs = [
+        (c.x, c.y, c.radius + barrier)
+        for c in plan.obstacles()
+        if c.height + barrier > m.altitude_agl_m + m.replanner.max_climb_m
+    ]
+    if not discs:
+        return None
+    discs = np.array(discs, float)
+    room = plan.field.clearance.inflated(plan.field.inflation_m)
+    free = room.free.copy()
+    for x, y, r in discs:  # the cells of each disc's bounding box whose centre it holds
+        (i0, i1), (j0, j1) = room.to_cell(np.array([x - r, x + r]), np.array([y - r, y + r]))
+        i0, j0 = max(int(i0), 0), max(int(j0), 0)
+        i1, j1 = min(int(i1) + 1, free.shape[0]), min(int(j1) + 1, free.shape[1])
+        if i0 < i1 and j0 < j1:
+            cx, cy = room.cell_centres(np.arange(i0, i1)[:, None], np.arange(j0, j1)[None, :])
+            free[i0:i1, j0:j1] &= np.hypot(cx - x, cy - y) >= r
+    parts, _ = ndimage.label(free, structure=np.ones((3, 3), bool))
+    start = plan.path.vertices[0]
+    i, j = room.to_cell(start[0], start[1])
+    main = parts[i, j]
+
+    def blocked(points):
+        points = np.atleast_2d(np.asarray(points, float))
+        inside = np.zeros(len(points), bool)
+        for x, y, r in discs:
+            inside |= np.hypot(points[:, 0] - x, points[:, 1] - y) < r
+        if main == 0:
+            return inside
+        pi, pj = room.to_cell(points[:, 0], points[:, 1])
+        ok = (pi >= 0) & (pi < free.shape[0]) & (pj >= 0) & (pj < free.shape[1])
+        label = np.zeros(len(points), int)
+        label[ok] = parts[pi[ok], pj[ok]]
+        # A point on a cell the room does not hold (a corridor's edge) counts by its discs.
+        return inside | ((label != main) & (label != 0))
+
+    return blocked
+
+
 def replanner_failure(state):
     """The re-planner's giving up (its `PlannerState` blocked), as a FlightError to end the
     flight with; None while it flies on."""

@@ -275,8 +275,9 @@ class Lidar(SeededSystem):
 class Track:
     """An obstacle seen over the scans: its returns so far (map frame, local, m; at most
     _TRACK_POINTS, the newest), where the sensor was for each (x, y), whether the highest
-    channel ever returned from it (then its top is unseen), and the vertical gap between
-    channels at its range (m)."""
+    channel returned from it in the latest scan that saw it (then its top is unseen: from
+    higher up, a scan whose highest channel passes over it sees it), and the vertical gap
+    between channels at its range (m)."""
 
     points: np.ndarray
     viewpoints: np.ndarray
@@ -411,7 +412,7 @@ def update_tracks(tracks, points, channels, top_channel, gap_per_m, origin_xy, g
             tracks[joined] = Track(
                 np.vstack([t.points, pts])[-_TRACK_POINTS:],
                 np.vstack([t.viewpoints, views])[-_TRACK_POINTS:],
-                t.top_unseen or seen_top,
+                seen_top,  # the latest scan's: its top seen once a scan passes over it
                 min(t.top_gap_m, gap_per_m * dist),
             )
     return tuple(tracks)
