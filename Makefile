@@ -28,8 +28,9 @@ sysdeps:
 	@if ! command -v chromium >/dev/null || ! command -v dot >/dev/null; then \
 	  $(APT) update -qq && $(APT) install -y -qq $(SYSDEPS) >/dev/null; fi
 
+# A module's tests on one worker (their module fixtures fly once), the modules over the cores.
 test: $(STAMP) sysdeps
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -n auto --dist loadfile
 
 bench: $(STAMP)
 	$(PY) bench/run_all.py

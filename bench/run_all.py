@@ -335,6 +335,66 @@ def bench_replanner():
     )
 
 
+def bench_detour(posts=60):
+    """One re-plan of the search (replanner.detour: search) on maps/hectare_sorties (a
+    hectare, 0.05 m cells): a 3 m post dropped on the coverage path at random, too tall to
+    fly over, and the search from the carrot's place before it to the path beyond (the
+    connectivity, the A*, the shortening), timed as the re-planner runs it, by kind of
+    route; the search grid's build once per diagram."""
+    import dataclasses as dc
+
+    from drake_gnc.config import load_mission
+    from drake_gnc.planning import replanner as rp
+    from drake_gnc.planning.plan import plan_mission
+    from drake_gnc.world.obstacles import Obstacle
+
+    mission = load_mission(ROOT / "maps" / "hectare_sorties" / "mission.yaml")
+    plan = plan_mission(mission)
+    w = plan.waypoints
+    barrier = plan.field.inflation_m + mission.replanner.clearance_m
+    t0 = time.perf_counter()
+    setup = rp.ReplannerSetup.build(
+        plan.field, plan.trajectory, w.t[w.corner.astype(bool)], mission.altitude_agl_m,
+        barrier, mission.replanner, 0.02,
+    )  # fmt: skip
+    build_s = time.perf_counter() - t0
+    ts, P, _ = setup.ahead
+    rng = np.random.default_rng(0)
+    airborne = np.flatnonzero(np.abs(P[:, 2] - P[:, 2].max()) < 1.0)
+    times = {"round or back": [], "blocked": []}
+    lengths = []
+    for k in rng.choice(airborne[200:-200], posts, replace=False):
+        post = Obstacle(float(P[k, 0]), float(P[k, 1]), 0.25, 3.0)
+        # The vehicle on the path 2.5 m before it, as the range sensor first sees it.
+        j = k - int(2.5 / (mission.cruise_speed_m_s * rp._AHEAD_DT_S))
+        s = dc.replace(
+            rp.PlannerState(), mode=rp.Mode.AVOIDING, obstacles=(post,), obstacle=0,
+            carrot_end=tuple(P[j].tolist()), carrot_t_s=float(ts[j]), from_t_s=float(ts[j]),
+            target_time_s=float(setup.corner_times[min(np.searchsorted(setup.corner_times, ts[j]),
+                                                       len(setup.corner_times) - 1)]),
+        )  # fmt: skip
+        rp._search(setup, s, 0.0, "bench")  # the first call compiles
+        t1 = time.perf_counter()
+        new = rp._search(setup, s, 0.0, "bench")
+        dt = time.perf_counter() - t1
+        times["blocked" if new.mode == rp.Mode.BLOCKED else "round or back"].append(dt)
+        if new.mode != rp.Mode.BLOCKED:
+            pts = [new.carrot_end, new.target, *(g[:3] for g in new.goals)]
+            lengths.append(float(np.linalg.norm(np.diff(np.array(pts), axis=0), axis=1).sum()))
+    print(f"\nDetour search, maps/hectare_sorties (1 ha, 0.05 m cells), {posts} posts on the path")
+    print(f"{'search grid build (once a diagram)':>36} {build_s * 1e3:>9.1f} ms")
+    print(f"{'re-plan':>36} {'count':>6} {'median ms':>10} {'99 % ms':>8} {'max ms':>8}")
+    for name, dts in times.items():
+        if dts:
+            ms = np.array(dts) * 1e3
+            print(f"{name:>36} {len(ms):>6} {np.median(ms):>10.1f} {np.percentile(ms, 99):>8.1f}"
+                  f" {ms.max():>8.1f}")  # fmt: skip
+    if lengths:
+        print(
+            f"{'route length m (median, max)':>36} {np.median(lengths):>10.1f} {max(lengths):>8.1f}"
+        )
+
+
 def bench_campaign(runs=16):
     """Flights per minute of a seeds-only campaign of flat_rectangle on 1 and 2 workers."""
     import tempfile
@@ -534,7 +594,8 @@ def bench_scale():
 
 if __name__ == "__main__":
     which = sys.argv[1:] or [
-        "riccati", "coverage", "scale", "flight", "replanner", "sweep", "realistic", "campaign"
+        "riccati", "coverage", "scale", "flight", "replanner", "detour", "sweep", "realistic",
+        "campaign",
     ]  # fmt: skip
     if "riccati" in which:
         bench_riccati()
@@ -546,6 +607,8 @@ if __name__ == "__main__":
         bench_flight()
     if "replanner" in which:
         bench_replanner()
+    if "detour" in which:
+        bench_detour()
     if "sweep" in which:
         bench_attitude_sweep()
     if "realistic" in which:

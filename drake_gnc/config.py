@@ -196,7 +196,7 @@ class ReplannerConfig:
     # when the APF is blocked; `none` is the paper's APF alone.
     detour: str = field(default="search", metadata={"choices": ("search", "none")})
     reach_m: float = _f(
-        0.1, "reach", lo=0.0, lo_open=True, doc="m from a detour's goal that reaches it"
+        0.2, "reach", lo=0.0, lo_open=True, doc="m from its goal at which the APF has reached it"
     )
     no_progress_s: float = _f(
         10.0, "no_progress", lo=0.0, lo_open=True,

@@ -15,6 +15,7 @@ from drake_gnc.sim.flight_log import blocks, length, read_rows
 from drake_gnc.sim.verdict import (
     KINDS,
     TRANSIENT_S,
+    held_end,
     mission_failure,
     surroundings,
     truly_blocked,
@@ -241,8 +242,8 @@ class _Sorties:
 
 class _CorridorCoverage:
     """Which of the corridors' measured centre points the flown path passed within their half
-    width of, fed a block at a time (every sample the flown path's points are at most half a
-    cell apart at the cruise speed: each centre point is then some flown point's nearest)."""
+    width of, fed a block at a time (the flown points taken half a cell apart at the cruise
+    speed: a pass within the half width is seen to that half cell)."""
 
     def __init__(self, plan, period_s):
         self.corridors = plan.path.corridors
@@ -253,6 +254,7 @@ class _CorridorCoverage:
         blocked = truly_blocked(plan) if self.bands.count else None
         if blocked is not None:
             self.excluded = blocked(self.bands.samples)
+        self.reach_m = float(self.bands.half.max()) if self.bands.count else 0.0
         speed = max(plan.mission.cruise_speed_m_s, 1e-3)
         self.stride = max(int(0.5 * plan.field.grid.resolution / (speed * period_s)), 1)
 
@@ -260,8 +262,14 @@ class _CorridorCoverage:
         if not self.bands.count:
             return
         p = r["position"][(-a) % self.stride :: self.stride, :2]
-        dist, k = self.bands.tree.query(p)
-        near = dist <= self.bands.half[k]
+        # Every centre point within the widest half width, kept where within its own.
+        balls = self.bands.tree.query_ball_point(p, r=self.reach_m)
+        counts = np.fromiter((len(b) for b in balls), int, len(balls))
+        if not counts.sum():
+            return
+        k = np.concatenate([np.asarray(b, int) for b in balls])
+        q = np.repeat(p, counts, axis=0)
+        near = np.hypot(*(self.bands.samples[k] - q).T) <= self.bands.half[k]
         self.covered[k[near]] = True
 
     def shares(self):
@@ -285,9 +293,9 @@ def flight_metrics(plan, log, wall_s, seed, failure=None, around=None, lost=(), 
     (`failure`: simulate checked them as it flew), and on the whole log."""
     n = length(log)
     t_end = float(read_rows(log, "t", n - 1, n)[0])
-    final_err = float(
-        np.linalg.norm(read_rows(log, "position", n - 1, n)[0] - plan.waypoints.position[-1])
-    )
+    held = held_end(plan)
+    end = plan.waypoints.position[-1] if held is None else held
+    final_err = float(np.linalg.norm(read_rows(log, "position", n - 1, n)[0] - end))
     around = surroundings(plan) if around is None else around
     step = max(n // 20000, 1)  # the flown points the coverage is measured on
     clearance, peaks, per_sortie = _Clearance(around), _Peaks(plan.field), _Sorties()
@@ -312,7 +320,7 @@ def flight_metrics(plan, log, wall_s, seed, failure=None, around=None, lost=(), 
     covered = corridor_coverage(plan.path.corridors, shares, blocked)
     failure = mission_failure(failure, clearance.closest, final_err, t_end, plan.trajectory.t_final,
                               covered, plan.mission.verdict.min_coverage,
-                              _missed(plan.path.corridors, shares))  # fmt: skip
+                              _missed(plan.path.corridors, shares), held is not None)  # fmt: skip
     m = {"mission_completed": failure is None, "failure": failure}
     tracking = track.figures()
     m.update(_accuracy_figures(plan, around, clearance, peaks, tracking, np.concatenate(flown_xy)))

@@ -35,6 +35,7 @@ _WINDOW_PAD_M = 20.0  # the first search's window round its ends; then the whole
 # A straight piece between two cell centres outside a disc dips into it by a millimetre at
 # most (its chord's sagitta): the discs hold SETTLE_M beyond the barrier for it.
 _DISC_TOLERANCE_M = 0.005
+_SAMPLE_M = 0.02  # a route's pieces are checked this often
 
 
 @dataclass(frozen=True)
@@ -53,17 +54,27 @@ class DetourMap:
     def build(cls, field, least_m):
         """The search grid of `field` (world.field.Field) whose cells' centres keep at least
         `least_m` from the canopy (and the map's edge)."""
-        g = field.grid
+        g, clearance = field.grid, field.clearance
         cell = max(SEARCH_CELL_M, g.resolution)
         x0, x1, y0, y1 = g.extent
         cols, rows = int((x1 - x0) // cell), int((y1 - y0) // cell)
         xs = x0 + (np.arange(cols) + 0.5) * cell
         ys = y0 + (np.arange(rows) + 0.5) * cell
+        # The map cell holding each centre bounds its clearance (a distance moves by at most
+        # the way between the two centres); the exact one only where the bounds straddle.
+        fj = np.minimum(((xs - x0) // g.resolution).astype(int), g.shape[1] - 1)
+        fi = np.minimum(((ys - y0) // g.resolution).astype(int), g.shape[0] - 1)
+        cx, cy = g.cell_centres(fi, fj)
         free = np.zeros((rows, cols), bool)
         for i in range(rows):  # a row at a time: a 10 ha field has 10^7 cells
-            pts = np.column_stack([xs, np.full(cols, ys[i])])
-            free[i] = field.clearance.at(pts) >= least_m
-        return cls(free, np.array([x0, y0]), cell, field.clearance, float(least_m))
+            own = clearance.centre_m[fi[i], fj].astype(float) - 0.5 * g.resolution
+            off = np.hypot(xs - cx, ys[i] - cy[i])
+            free[i] = own - off >= least_m
+            unsure = np.flatnonzero(~free[i] & (own + off >= least_m))
+            if len(unsure):
+                pts = np.column_stack([xs[unsure], np.full(len(unsure), ys[i])])
+                free[i, unsure] = clearance.at(pts) >= least_m
+        return cls(free, np.array([x0, y0]), cell, clearance, float(least_m))
 
 
 def route_least_m(field, barrier_extra_m=0.0):
@@ -97,11 +108,12 @@ def disc_clearance(points, discs):
 
 
 def piece_is_clear(dmap: DetourMap, discs, a, b):
-    """Whether the straight piece a-b keeps the route's clearance from the canopy and stays
-    out of the discs, sampled every quarter of a map cell (the clearance changes by at most
-    that between samples, and `least_m` holds SETTLE_M of room)."""
+    """Whether the straight piece a-b keeps the route's clearance from the canopy, less half
+    of SETTLE_M, and stays out of the discs, sampled every _SAMPLE_M (a distance dips by at
+    most half that between two samples: the route keeps least_m less 2.5 cm, which holds
+    SETTLE_M of room over the planned trajectory's clearance)."""
     a, b = np.asarray(a, float), np.asarray(b, float)
-    n = max(int(math.ceil(np.hypot(*(b - a)) / (0.25 * dmap.clearance.resolution))), 1)
+    n = max(int(math.ceil(np.hypot(*(b - a)) / _SAMPLE_M)), 1)
     pts = a + (b - a) * (np.arange(n + 1)[:, None] / n)
     if (dmap.clearance.at(pts) < dmap.least_m - 0.5 * SETTLE_M).any():
         return False

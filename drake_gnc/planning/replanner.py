@@ -68,6 +68,7 @@ class Mode(enum.IntEnum):
     RESUMED = 2  # the global trajectory, delayed by the detours
     BLOCKED = 3  # stopped: no way past the obstacle, or the escape did not reach the corner
     MERGING = 4  # the chain's error from the delayed global trajectory decays
+    ENDED = 5  # at rest where the path ahead is out of reach to its end: the flight ends
 
 
 class Way(enum.Enum):
@@ -438,6 +439,7 @@ class PlannerState:
     threats: int = 0  # and for obstacles sensed since on its route
     route_obstacles: tuple = ()  # the obstacles the goals were planned round
     look_until_s: float = -1.0  # holding at the ceiling to see an obstacle's top till then
+    ends: bool = False  # the goals end the flight: nothing of the path after them is reachable
     from_t_s: float = 0.0  # global time from which the path ahead is searched for a rejoin
     carrot_t_s: float = -1.0  # the global time of the carrot's place on the path (-1: off it)
     lost_from: int = 0  # the running episode's first entry of `lost`
@@ -486,7 +488,7 @@ def step(setup: ReplannerSetup, s: PlannerState, sensed: Sensed, t) -> PlannerSt
     s = _watch(setup, s, list(sensed.ranges), t)
     if setup.detour is not None and s.mode == Mode.AVOIDING:
         s = _monitor(setup, s, t)
-    if s.mode in (Mode.AVOIDING, Mode.BLOCKED, Mode.MERGING):
+    if s.mode in (Mode.AVOIDING, Mode.BLOCKED, Mode.MERGING, Mode.ENDED):
         s = _next_segment(setup, s, t)
     return s
 
@@ -503,7 +505,7 @@ def _watch(setup, s, ranges, t):
     n, d_det = len(s.obstacles), setup.cfg.d_det_m
     armed = list(s.armed) if s.mode == Mode.AVOIDING else [True] * n
     hits = [i for i in range(n) if armed[i] and ranges[i] <= d_det]
-    if hits and s.mode not in (Mode.AVOIDING, Mode.BLOCKED):
+    if hits and s.mode not in (Mode.AVOIDING, Mode.BLOCKED, Mode.ENDED):
         ahead = _path_ahead(setup, t - s.shift_s, 2.0 * d_det)
         hits = [i for i in hits if _threatens(setup, s.obstacles[i], ahead)]
     if hits:  # one behind a vine row, in the next corridor, is no threat
@@ -516,7 +518,7 @@ def _watch(setup, s, ranges, t):
         return dataclasses.replace(s, armed=tuple(armed), in_corridor=tuple(joined))
     if tuple(armed) != s.armed:
         s = dataclasses.replace(s, armed=tuple(armed))
-    if hits and s.mode != Mode.BLOCKED:
+    if hits and s.mode not in (Mode.BLOCKED, Mode.ENDED):
         i = min(hits, key=lambda k: ranges[k])
         return _start(setup, s, i, now, t)
     return s
@@ -621,9 +623,13 @@ def _next_segment(setup, s, t):
     ):
         # The chain has come (nearly) to rest at the corner, where the global trajectory
         # stops too: merge from there, so the error to take out is small. From here the chain
-        # is kept as its error from the delayed global trajectory.
-        mode, shift = Mode.MERGING, t - s.target_time_s
-        z = z - g.values(s.target_time_s)
+        # is kept as its error from the delayed global trajectory. At the end of a route
+        # that `ends`, the flight ends here instead.
+        if s.ends:
+            mode = Mode.ENDED
+        else:
+            mode, shift = Mode.MERGING, t - s.target_time_s
+            z = z - g.values(s.target_time_s)
     if (
         mode in (Mode.AVOIDING, Mode.MERGING)
         and setup.detour is None
@@ -700,6 +706,7 @@ _THREAT_M = 0.02  # a route's piece this far inside a disc is threatened (it hol
 _PROGRESS_M = 0.05  # the carrot is progressing while it comes this much nearer its target
 _REJOIN_MARGIN_M = 0.05  # the path rejoined this far outside the discs
 _SETTLE_SPEED_M_S = 0.05  # the reference is at rest at a goal below this
+_PIECE_M = 0.02  # a raised route's pieces sampled this often for the discs they cross
 _REJOIN_TRIES = 3  # corners moved past, one at a time, when no route reaches the rejoin
 
 
@@ -853,6 +860,7 @@ def _over(setup, s, t, why):
         target_time_s=float(setup.corner_times[k]),
         best=(math.inf, t),
         route_obstacles=s.obstacles,
+        ends=False,
         blocked_reason="",
     )
     detail = f"over it at {z:.2f} m along the path to ({P[b][0]:.2f}, {P[b][1]:.2f}) m ({why})"
@@ -929,7 +937,10 @@ def _search(setup, s, t, why):
         else:
             a, b, k = joined
             if b is None:
-                break
+                raised = _raised(setup, s, t, why, p, discs, owners)
+                if raised is not None:
+                    return raised
+                return _end_short(setup, s, t, why, p, a, discs, owners)
             end = P[b, :2]
             stops = _path_stops(setup, s, a)
         route = _route_via(setup, p[:2], stops, end, discs)
@@ -938,6 +949,9 @@ def _search(setup, s, t, why):
         if joined[0] is None or joined[2] is None:
             break
         after = float(setup.corner_times[joined[2]]) + _AHEAD_DT_S
+    raised = _raised(setup, s, t, why, p, discs, owners)
+    if raised is not None:
+        return raised
     reason = (
         f"obstacle {i} at ({c.x:.2f}, {c.y:.2f}) m blocks the way ({why}), and no route "
         f"round it or back reaches the rest of the coverage path, which it cuts off; the "
@@ -947,6 +961,114 @@ def _search(setup, s, t, why):
         s, mode=Mode.BLOCKED, carrot_end=tuple(p.tolist()), blocked_reason=reason
     )
     return _note(s, t, "blocked", reason)
+
+
+def _over_height(setup, obstacles):
+    """The height (m) that clears the tops of `obstacles` by the barrier (and the settling's
+    and the rejoin's room), or None when it is over the ceiling or a top is unseen."""
+    if any(c.height >= UNSEEN_TOP_HEIGHT_M for c in obstacles):
+        return None
+    z = max(c.top for c in obstacles) + setup.barrier + SETTLE_M + _REJOIN_MARGIN_M
+    ceiling = min(c.base for c in obstacles) + setup.altitude_agl_m + setup.cfg.max_climb_m
+    return z if z <= ceiling else None
+
+
+def _raised(setup, s, t, why, p, discs, owners):
+    """A route at height past the obstacles it can fly over, when none at the flight's
+    height reaches the rest of the coverage path (two posts that close the field between
+    them, one of them low): searched round only the ones it cannot fly over, flown at the
+    height that clears the tops of those it crosses (up at the carrot, down at the rejoin,
+    both outside every barrier). None when there is no such route [search]."""
+    low = [q for q, k in enumerate(owners) if _over_height(setup, [s.obstacles[k]]) is not None]
+    if not low:
+        return None
+    high = np.setdiff1d(np.arange(len(owners)), low)
+    ts, P, _ = setup.ahead
+    k0 = min(int(np.searchsorted(ts, s.from_t_s)), len(ts) - 1)
+    reach = reachable(setup.detour, discs[high], p[:2], P[k0:, :2])
+    joined = _rejoin(setup, discs, s.from_t_s, None, reach)
+    if joined is None or joined[1] is None:
+        return None
+    a, b, k = joined
+    stops = _path_stops(setup, s, a)[:-1]
+    route = _route_via(setup, p[:2], stops, P[b, :2], discs[high])
+    if route is None:
+        return None
+    pts = np.concatenate([_pieces(u, v) for u, v in zip(route[:-1], route[1:], strict=True)])
+    crossed = [owners[q] for q in low if (disc_clearance(pts, discs[[q]]) < 0.0).any()]
+    z = _over_height(setup, [s.obstacles[j] for j in crossed]) if crossed else p[2]
+    if z is None:
+        return None
+    s = _follow(setup, s, t, why, route, joined, discs, owners)
+    up = float(max(z, p[2]))
+    goals = [(*s.target, -1.0), *s.goals]
+    down = max(q for q, g in enumerate(goals) if math.dist(g[:2], P[b, :2]) < 1e-9)
+    goals = [
+        (*s.carrot_end[:2], up, -1.0),
+        *((g[0], g[1], max(g[2], up), -1.0) for g in goals[:down]),
+        (*P[b, :2].tolist(), up, -1.0),
+        *goals[down:],
+    ]
+    s = dataclasses.replace(s, target=tuple(goals[0][:3]), goals=tuple(goals[1:]))
+    over = ", ".join(str(j) for j in crossed)
+    return _note(s, t, "over", f"the route at {up:.2f} m over obstacle(s) {over} ({why})")
+
+
+def _pieces(a, b):
+    """Points every _PIECE_M along the segment a-b (2-D)."""
+    n = max(int(math.ceil(math.dist(a, b) / _PIECE_M)), 1)
+    return np.asarray(a) + (np.asarray(b) - np.asarray(a)) * (np.arange(n + 1)[:, None] / n)
+
+
+def _end_short(setup, s, t, why, p, a, discs, owners):
+    """Nothing of the coverage path from sample a on is reachable: fly along it to the sample
+    before a (or stay at the carrot when no route reaches that), record the rest as left out,
+    and end the flight there (Mode.ENDED once the reference is at rest) [end]."""
+    ts, P, S = setup.ahead
+    first = max(a - 1, 0)
+    stops = _path_stops(setup, s, a)
+    route = _route_via(setup, p[:2], stops[:-1], stops[-1], discs) if stops else None
+    goals = _rest_here(s)
+    if route is None:
+        goals = [(*p.tolist(), -1.0)]
+    else:
+        if math.dist(route[0], s.carrot_end[:2]) > 1e-6:  # backed out of a disc first
+            goals.append(_goal(setup, route[0]))
+        goals += [_goal(setup, q) for q in route[1:-1]]
+        goals.append((*P[first].tolist(), float(ts[first])))
+    near = int(np.argmin(np.hypot(discs[:, 0] - P[a, 0], discs[:, 1] - P[a, 1]) - discs[:, 2]))
+    c = s.obstacles[int(owners[near])]
+    reason = f"{why}; no route round it or back reaches the rest of the coverage path"
+    lost = s.lost[: s.lost_from] + (
+        LostStretch(
+            tuple(P[first, :2].tolist()),
+            tuple(P[-1, :2].tolist()),
+            float(S[-1] - S[first]),
+            int(owners[near]),
+            _where(c),
+            reason,
+        ),
+    )
+    s = dataclasses.replace(
+        s,
+        mode=Mode.AVOIDING,
+        episode=_route_episode(setup),
+        target=tuple(goals[0][:3]),
+        goals=tuple(goals[1:]),
+        settle=True,
+        best=(math.inf, t),
+        route_obstacles=s.obstacles,
+        lost=lost,
+        ends=True,
+        blocked_reason="",
+    )
+    x, y = goals[-1][:2]
+    detail = (
+        f"the rest of the coverage path ({lost[-1].length_m:.2f} m) is out of reach past "
+        f"obstacle {int(owners[near])} at ({c.x:.2f}, {c.y:.2f}) m: the flight ends at "
+        f"({x:.2f}, {y:.2f}) m ({reason})"
+    )
+    return _note(s, t, "end", detail)
 
 
 def _out_of_discs(setup, s, p, discs):
@@ -1027,6 +1149,7 @@ def _follow(setup, s, t, why, route, joined, discs, owners):
         best=(math.inf, t),
         route_obstacles=s.obstacles,
         lost=lost,
+        ends=False,
         blocked_reason="",
     )
     left = f", {lost[-1].length_m:.2f} m of the path left out" if b is not None else ""
@@ -1056,6 +1179,10 @@ def _monitor(setup, s, t):
             return _take_over(setup, s, t, "its top seen" if seen else "its top unseen")
         return s
     s = _advance(setup, s, t)
+    if s.episode.way is not Way.ROUTE and _within_reach(setup, s):
+        # The APF's carrot within `reach` of its goal: the rest straight (an equilibrium
+        # with a repulsion short of the goal holds it there otherwise).
+        s = dataclasses.replace(s, episode=_route_episode(setup), settle=True, best=(math.inf, t))
     if s.obstacles != s.route_obstacles and s.episode.way is Way.ROUTE:
         if not _route_clear(setup, s):
             return _replan(setup, s, t, "an obstacle sensed since stands on the route", True)
@@ -1066,6 +1193,15 @@ def _monitor(setup, s, t):
     if t - s.best[1] > setup.cfg.no_progress_s and not _settling(s, d):
         return _replan(setup, s, t, f"no progress for {setup.cfg.no_progress_s:g} s")
     return s
+
+
+def _within_reach(setup, s):
+    """Whether the carrot is within `replanner.reach` of its target, with a clear straight
+    piece to it."""
+    if math.dist(s.carrot_end, s.target) > setup.cfg.reach_m:
+        return False
+    discs, _ = blocking_discs(s.obstacles, setup.barrier, setup.altitude_agl_m)
+    return not len(discs) or _segment_disc_clearance(s.carrot_end[:2], s.target[:2], discs) >= 0.0
 
 
 def _settling(s, d):
@@ -1104,13 +1240,17 @@ def _advance(setup, s, t):
 
 def _route_clear(setup, s):
     """Whether the route left (carrot, target, goals) keeps out of the barriers of the
-    obstacles as now sensed."""
-    discs, _ = blocking_discs(s.obstacles, setup.barrier, setup.altitude_agl_m)
+    obstacles as now sensed (of those whose top plus the barrier reaches each piece's
+    height)."""
+    discs, owners = blocking_discs(s.obstacles, setup.barrier, setup.altitude_agl_m)
     if not len(discs):
         return True
-    pts = [s.carrot_end[:2], s.target[:2], *(g[:2] for g in s.goals)]
+    # A piece flown at height keeps out of only the barriers that reach that height.
+    tops = np.array([s.obstacles[k].top for k in owners]) + setup.barrier
+    pts = [s.carrot_end, s.target, *(g[:3] for g in s.goals)]
     for a, b in zip(pts[:-1], pts[1:], strict=True):
-        if _segment_disc_clearance(a, b, discs) < -_THREAT_M:
+        up = tops > min(a[2], b[2]) - _THREAT_M
+        if up.any() and _segment_disc_clearance(a[:2], b[:2], discs[up]) < -_THREAT_M:
             return False
     return True
 

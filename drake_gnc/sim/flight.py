@@ -153,6 +153,8 @@ class Flight:
                     gave_up = replanner_failure(state)
                     if gave_up is not None:
                         raise gave_up
+                    if state is not None and state.mode == Mode.ENDED:
+                        break  # the rest of the path out of reach: the flight ends here
                     if state is not None:
                         if t_final is None:  # the detours' delay lengthens the flight
                             t_end = landing + state.shift_s

@@ -10,7 +10,8 @@ A flight is never "completed" when (docs/verdict.md):
 - the state holds NaN, or the vehicle diverges from its reference;
 - the re-planner gives up (`replanner_failure`, read by `Flight.run` at each chunk);
 - a sortie flies longer than the battery's endurance (`battery_failure`);
-- the flight ends away from the last way-point or before the mission's end, or has flown
+- the flight ends away from the last way-point (or, when the path's end is out of reach,
+  from where that begins: `held_end`) or before the mission's end, or has flown
   less of the flyable corridors than `verdict.min_coverage` (`mission_failure`, on the whole
   log).
 
@@ -37,6 +38,10 @@ DIVERGENCE_M = 2.0  # a position error past this is a divergence, whatever the m
 ROTOR_LIMIT_TOLERANCE_N = 1e-9
 FINAL_WAYPOINT_TOLERANCE_M = 0.1  # a completed flight ends this near its last way-point
 END_TIME_TOLERANCE_S = 0.01  # and no earlier than this before the trajectory's end
+# A path whose end is out of reach (`held_end`) ends at most this short of where that begins:
+# the re-planner stops at the barrier as sensed, a few centimetres wider than the true one.
+HELD_END_SHORT_M = 0.3
+_HELD_DT_S = 0.02  # the global path sampled this often for `held_end`
 _NEAREST = 8  # occupied cells whose squares are measured exactly, nearest centres first
 _BLOCK = 100_000  # points measured at a time
 
@@ -279,6 +284,35 @@ def truly_blocked(plan):
     return blocked
 
 
+def held_end(plan):
+    """Where the coverage path's final stretch out of reach begins, when its last way-point
+    lies in it: within the barrier of an obstacle whose top comes within the barrier of the
+    flight's height (the path flies its height there), or in a part of the free space cut off
+    (`truly_blocked`). The last point of the global path before it (3,), or None when the
+    last way-point is reachable."""
+    m = plan.mission
+    barrier = plan.field.inflation_m + m.replanner.clearance_m
+    discs = [
+        (c.x, c.y, c.radius + barrier)
+        for c in plan.obstacles()
+        if c.height + barrier > m.altitude_agl_m
+    ]
+    if not discs:
+        return None
+    ts = np.arange(0.0, plan.trajectory.t_final + _HELD_DT_S, _HELD_DT_S)
+    p = plan.trajectory.derivatives(np.minimum(ts, plan.trajectory.t_final))[:, :3]
+    held = np.zeros(len(p), bool)
+    for x, y, r in discs:
+        held |= np.hypot(p[:, 0] - x, p[:, 1] - y) < r
+    cut_off = truly_blocked(plan)
+    if cut_off is not None:
+        held |= cut_off(p[:, :2])
+    if not held[-1]:
+        return None
+    free = np.flatnonzero(~held)
+    return p[free[-1]] if len(free) else p[0]
+
+
 def replanner_failure(state):
     """The re-planner's giving up (its `PlannerState` blocked), as a FlightError to end the
     flight with; None while it flies on."""
@@ -298,17 +332,24 @@ def battery_failure(sortie, flown_s, endurance_s):
 
 
 def mission_failure(failure, closest, final_error_m, t_end_s, t_final_s, coverage=1.0,
-                    min_coverage=0.0, missed=""):  # fmt: skip
+                    min_coverage=0.0, missed="", held=False):  # fmt: skip
     """The verdict on the whole log: the first rule broken in flight (`failure`), else a
     contact the chunks' checks missed (`closest`: the airframe's least clearance (m), its
     time (s) and surface kind), an end away from the last way-point (m), or before the
     trajectory's end (s), or less of the flyable corridors flown (`coverage`, their share)
-    than verdict.min_coverage (`missed`: which). None: the mission is completed."""
+    than verdict.min_coverage (`missed`: which). `held`: the path's end is out of reach
+    (`held_end`), `final_error_m` measured from where that begins, and the flight may end
+    early. None: the mission is completed."""
     if failure is None and closest[0] < 0.0:  # the flight's checks should have said so
         failure = f"collision: the airframe touched {KINDS[closest[2]]} at t = {closest[1]:.3f} s"
-    if failure is None and final_error_m >= FINAL_WAYPOINT_TOLERANCE_M:
+    if held and failure is None and final_error_m >= FINAL_WAYPOINT_TOLERANCE_M + HELD_END_SHORT_M:
+        failure = (
+            f"ended {final_error_m:.3f} m from where the rest of the path is out of reach "
+            f"(more than {FINAL_WAYPOINT_TOLERANCE_M + HELD_END_SHORT_M:g} m)"
+        )
+    if not held and failure is None and final_error_m >= FINAL_WAYPOINT_TOLERANCE_M:
         failure = f"ended {final_error_m:.3f} m from the last way-point"
-    if failure is None and t_end_s < t_final_s - END_TIME_TOLERANCE_S:
+    if not held and failure is None and t_end_s < t_final_s - END_TIME_TOLERANCE_S:
         failure = f"ended at t = {t_end_s:.2f} s, before the mission's end"
     if failure is None and coverage < min_coverage:
         failure = (
