@@ -159,7 +159,7 @@ class ControllerConfig:
     )
     # Integral action on the position error (not in the paper: 0 keeps its controller):
     # docs/controller.md [integral].
-    k_i: float = _f(0.0, lo=0.0, doc="integral gain, N/(m s)")
+    k_i: float = _f(0.0, lo=0.0, doc="integral gain, N/(m s); unset: WINDY_K_I in air")
     max_integral_force_n: float = _f(8.0, "max_integral_force", lo=0.0, doc="its bound, N")
     # mahony: our complementary filter inside the controller [filter]; ekf: the estimator's
     # attitude (docs/estimator.md), which the realistic sensors need and default to.
@@ -395,9 +395,25 @@ def parse_mission(data: dict, path) -> Mission:
     values.update(_parse_flight(data, path))
     values.update(_parse_sections(data, path))
     mission = Mission(path=path.resolve(), **values)
+    mission = _integral_by_default(mission, data.get("controller"))
     _check_consistency(mission)
     georeference(mission)  # an unknown or unusable CRS is bad input now, not later
     return mission
+
+
+# controller.k_i when a mission leaves it unset and flies in air (a `wind` section: drag
+# acts) or in the realistic world (mass error, rotor lag): docs/controller.md [integral].
+WINDY_K_I_N_PER_M_S = 40.0
+
+
+def _integral_by_default(mission, controller_data):
+    """`mission` with integral action on when it flies in air or in the realistic world and
+    its `controller` section does not set `k_i` (the paper's world keeps the paper's 0)."""
+    given = isinstance(controller_data, dict) and "k_i" in controller_data
+    if given or (mission.wind is None and mission.sensors.model != "realistic"):
+        return mission
+    controller = dataclasses.replace(mission.controller, k_i=WINDY_K_I_N_PER_M_S)
+    return dataclasses.replace(mission, controller=controller)
 
 
 def _parse_paths(data, path):

@@ -163,3 +163,21 @@ def test_a_crosswind_offsets_the_track_by_drag_over_k_x_and_integral_action_remo
     log = out.log
     offset = (log["position"] - log["reference_position"])[sel].mean(axis=0)
     assert np.abs(offset).max() < 3e-3
+
+
+@pytest.mark.parametrize(
+    "extra, k_i",
+    [
+        ("", 0.0),  # the paper's world: the paper's controller
+        ("wind: {mean: [0.0, 0.0, 0.0]}\n", 40.0),  # in still air, drag acts
+        ("wind: {mean: [3.0, 0.0, 0.0]}\n", 40.0),
+        ("sensors: {model: realistic}\n", 40.0),
+        ("wind: {mean: [3.0, 0.0, 0.0]}\ncontroller: {k_i: 0.0}\n", 0.0),  # as the user says
+        ("sensors: {model: realistic}\ncontroller: {k_i: 12.5}\n", 12.5),
+    ],
+)
+def test_integral_action_is_on_by_default_in_air_and_in_the_realistic_world(tmp_path, extra, k_i):
+    from drake_gnc.config import load_mission
+
+    mission = load_mission(flat_rectangle_mission(tmp_path / "m", extra))
+    assert mission.controller.k_i == k_i
