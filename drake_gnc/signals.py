@@ -9,6 +9,7 @@ constants too.
 
 from __future__ import annotations
 
+import enum
 from collections import namedtuple
 
 
@@ -153,9 +154,21 @@ AIR_LOG = layout("AirLog", wind_velocity=3, generalized_force=GENERALIZED_FORCE.
 CYLINDER = layout("Cylinder", x=1, y=1, radius=1, base=1, top=1)
 DEM_GRID = layout("DemGrid", x0=1, y0=1, dx=1, dy=1, flat=1)
 
-# The re-planner's status: its mode (replanner.Mode), the obstacle of the last episode (-1:
+
+# The re-planner's status: its mode (Mode), the obstacle of the last episode (-1:
 # none), the time shift of the global trajectory (s), the episode count, the last episode's
 # start (s).
+class Mode(enum.IntEnum):
+    """The re-planner's mode: in its state, in an episode's plan, and on its status port."""
+
+    IDLE = 0  # watching: the global trajectory passes
+    AVOIDING = 1  # the carrot moves through the field toward the next corner
+    RESUMED = 2  # the global trajectory, delayed by the detours
+    BLOCKED = 3  # stopped: no way past the obstacle, or the escape did not reach the corner
+    MERGING = 4  # the chain's error from the delayed global trajectory decays
+    ENDED = 5  # at rest where the path ahead is out of reach to its end: the flight ends
+
+
 REPLANNER_STATUS = layout(
     "ReplannerStatus", mode=1, obstacle=1, time_shift_s=1, episodes=1, episode_start_s=1
 )

@@ -51,24 +51,13 @@ from drake_gnc.planning.detour import (
 )
 from drake_gnc.planning.isoa import segment_is_free
 from drake_gnc.planning.trajectory import PiecewiseReference, polynomial_values
-from drake_gnc.signals import REFERENCE, REPLANNER_STATUS
+from drake_gnc.signals import REFERENCE, REPLANNER_STATUS, Mode
 from drake_gnc.world.obstacles import (
     UNSEEN_TOP_HEIGHT_M,
     Obstacle,
     cylinder_distance,
     surface_distances,
 )
-
-
-class Mode(enum.IntEnum):
-    """The re-planner's mode: in its state, in an episode's plan, and on its status port."""
-
-    IDLE = 0  # watching: the global trajectory passes
-    AVOIDING = 1  # the carrot moves through the field toward the next corner
-    RESUMED = 2  # the global trajectory, delayed by the detours
-    BLOCKED = 3  # stopped: no way past the obstacle, or the escape did not reach the corner
-    MERGING = 4  # the chain's error from the delayed global trajectory decays
-    ENDED = 5  # at rest where the path ahead is out of reach to its end: the flight ends
 
 
 class Way(enum.Enum):

@@ -16,7 +16,6 @@ from pydrake.systems.analysis import InitializeParams, ResetIntegratorFromFlags,
 from drake_gnc.errors import FlightError
 from drake_gnc.interrupts import deferred_sigint
 from drake_gnc.math.rotations import rotations
-from drake_gnc.planning.replanner import Mode
 from drake_gnc.signals import (
     AIR_LOG,
     COMMAND,
@@ -33,6 +32,7 @@ from drake_gnc.signals import (
     POSITION_VELOCITY,
     REFERENCE,
     REPLANNER_STATUS,
+    Mode,
 )
 from drake_gnc.sim.diagram import ClosedLoop
 from drake_gnc.sim.flight_log import MemoryLog

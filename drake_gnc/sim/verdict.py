@@ -29,7 +29,7 @@ from scipy import ndimage
 from scipy.spatial import cKDTree
 
 from drake_gnc.errors import FlightError
-from drake_gnc.planning.replanner import Mode
+from drake_gnc.signals import Mode
 from drake_gnc.world.obstacles import obstacle_clearance_m
 
 TRANSIENT_S = 5.0  # the window of the accuracy figures starts after the take-over transient
