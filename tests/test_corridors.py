@@ -316,3 +316,30 @@ def test_a_headland_too_short_is_said_where_and_why(tmp_path, headland, expected
     with pytest.raises(InputError, match=expected) as e:
         plan_mission(load_mission(mission))
     assert "widen the headlands" in e.value.message
+
+
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 10**6), res=st.sampled_from([0.05, 0.1, 0.2]))
+def test_the_cheap_clearance_bound_never_exceeds_the_clearance(seed, res):
+    """Clearance.lower_bound (the planner's dense check trusts it to rule points out) is at
+    most the clearance, by brute force (distance to the nearest occupied cell's centre, the
+    ring round the map included, less half a cell), and within a cell's diagonal of it on
+    the map; off the map it rules nothing out."""
+    from drake_gnc.world.grid import OccupancyGrid
+
+    rng = np.random.default_rng(seed)
+    free = rng.random((40, 50)) > 0.08
+    grid = OccupancyGrid(free, res, np.array([rng.uniform(-5, 5), rng.uniform(-5, 5)]))
+    x0, y0 = grid.origin
+    pts = np.column_stack(
+        [x0 + rng.uniform(-1, 51, 4000) * res, y0 + rng.uniform(-1, 41, 4000) * res]
+    )
+    i, j = np.nonzero(np.pad(~free, 1, constant_values=True))
+    tree = cKDTree(np.column_stack([x0 + (j - 0.5) * res, y0 + (i - 0.5) * res]))
+    truth = tree.query(pts)[0] - 0.5 * res
+    bound = Clearance(grid).lower_bound(pts)
+    on = (pts[:, 0] >= x0) & (pts[:, 0] < x0 + 50 * res) & (pts[:, 1] >= y0)
+    on &= pts[:, 1] < y0 + 40 * res
+    assert (bound <= truth + 1e-6).all()
+    assert (truth[on] - bound[on] <= res * np.sqrt(2) + 1e-6).all()
+    assert np.isneginf(bound[~on]).all()

@@ -205,10 +205,13 @@ def _dense_check(reference, field, wps, t0, t1, rate_hz):
     for a in range(0, n, _CHECK_BLOCK):
         t = np.minimum(t0 + np.arange(a, min(a + _CHECK_BLOCK, n)) / rate_hz, t1)
         p = reference.evaluate(t, slice(0, 2))
-        c = field.clearance.at(p)
-        if (c < least).any():
-            k = int(np.argmax(c < least))
-            return (t[k], p[k, 0], p[k, 1], c[k]), None
+        unsure = np.flatnonzero(field.clearance.lower_bound(p) < least)  # the rest surely clear
+        if len(unsure):
+            c = field.clearance.at(p[unsure])
+            if (c < least).any():
+                q = int(np.argmax(c < least))
+                k = unsure[q]
+                return (t[k], p[k, 0], p[k, 1], c[q]), None
         k = np.clip(np.searchsorted(wps.t, t, side="right") - 1, 0, len(wps.t) - 2)
         piece = np.minimum(corner_count[k], len(vertices) - 2)
         worst = max(worst, corridor_deviation(p, vertices, piece)[0])

@@ -71,6 +71,22 @@ class Clearance:
         x0, y0 = (float(v) for v in g.origin)
         return _clearance_at(self.nearest, self._width, xy, x0, y0, float(g.resolution), RING)
 
+    def lower_bound(self, xy):
+        """A lower bound (m) of each point's (K, 2) clearance, from its cell's alone: the
+        distance moves by at most the way from the cell's centre (-inf off the map). Cheap,
+        for ruling out most points before `at`."""
+        xy = np.asarray(xy, float).reshape(-1, 2)
+        g = self.grid
+        res = float(g.resolution)
+        j = np.floor((xy[:, 0] - g.origin[0]) / res).astype(np.int64)
+        i = np.floor((xy[:, 1] - g.origin[1]) / res).astype(np.int64)
+        on = (i >= 0) & (i < g.shape[0]) & (j >= 0) & (j < g.shape[1])
+        i, j = np.where(on, i, 0), np.where(on, j, 0)
+        off = np.hypot(xy[:, 0] - (g.origin[0] + (j + 0.5) * res),
+                       xy[:, 1] - (g.origin[1] + (i + 0.5) * res))  # fmt: skip
+        bound = self.centre_m[i, j] - 0.5 * res - off
+        return np.where(on, bound, -np.inf)
+
     def min_along(self, xy):
         """The least clearance (m) over points (K, 2), and the index of the point."""
         c = self.at(xy)
