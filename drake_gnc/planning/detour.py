@@ -9,8 +9,9 @@ the coverage path is clear again. The route is shortened by line of sight and ev
 it is checked exactly against the canopy's clearance and the obstacles' barriers; the APF
 then takes it a goal at a time.
 
-Plain functions on numpy arrays, with the A* compiled (numba): one search on a hectare takes
-milliseconds (bench/run_all.py's `replan` section).
+Plain functions on numpy arrays, with the A* compiled (numba): a re-plan on a hectare takes
+tens of milliseconds, more for the longest routes (bench/run_all.py's `detour` section,
+docs/replanner.md [search]).
 """
 
 from __future__ import annotations
