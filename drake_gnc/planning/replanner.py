@@ -836,24 +836,33 @@ def _over(setup, s, t, why):
     goals = [*_rest_here(s), *(_goal(setup, q) for q in stops), (*P[a - 1].tolist(), -1.0)]
     goals += [(float(x), float(y), max(z, float(P[a - 1, 2])), -1.0) for x, y in up]
     goals.append((*P[b].tolist(), float(ts[b])))
-    corner = _corner(setup, k)
-    if math.dist(goals[-1][:3], corner[:3]) > 1e-6:
-        goals.append(corner)
-    s = dataclasses.replace(
+    s = _flying(setup, s, t, goals, k)
+    detail = f"over it at {z:.2f} m along the path to ({P[b][0]:.2f}, {P[b][1]:.2f}) m ({why})"
+    return _note(s, t, "over", detail)
+
+
+def _flying(setup, s, t, goals, k=None, **changes):
+    """The state that flies `goals` (each x, y, z m and its global time, -1 off the path) a
+    goal at a time on a route's legs, then, k given, to corner k of the path, where it
+    merges; `changes`: more of the state's fields."""
+    if k is not None:
+        corner = _corner(setup, k)
+        if math.dist(goals[-1][:3], corner[:3]) > 1e-6:
+            goals = [*goals, corner]
+        changes.setdefault("target_time_s", float(setup.corner_times[k]))
+    changes.setdefault("ends", False)
+    return dataclasses.replace(
         s,
         mode=Mode.AVOIDING,
         episode=_route_episode(setup),
         target=tuple(goals[0][:3]),
         goals=tuple(goals[1:]),
         settle=True,
-        target_time_s=float(setup.corner_times[k]),
         best=(math.inf, t),
         route_obstacles=s.obstacles,
-        ends=False,
         blocked_reason="",
+        **changes,
     )
-    detail = f"over it at {z:.2f} m along the path to ({P[b][0]:.2f}, {P[b][1]:.2f}) m ({why})"
-    return _note(s, t, "over", detail)
 
 
 def _corner(setup, k):
@@ -1038,19 +1047,7 @@ def _end_short(setup, s, t, why, p, a, discs, owners):
             reason,
         ),
     )
-    s = dataclasses.replace(
-        s,
-        mode=Mode.AVOIDING,
-        episode=_route_episode(setup),
-        target=tuple(goals[0][:3]),
-        goals=tuple(goals[1:]),
-        settle=True,
-        best=(math.inf, t),
-        route_obstacles=s.obstacles,
-        lost=lost,
-        ends=True,
-        blocked_reason="",
-    )
+    s = _flying(setup, s, t, goals, lost=lost, ends=True)
     x, y = goals[-1][:2]
     detail = (
         f"the rest of the coverage path ({lost[-1].length_m:.2f} m) is out of reach past "
@@ -1123,24 +1120,8 @@ def _follow(setup, s, t, why, route, joined, discs, owners):
         )
     else:
         goals.append(_goal(setup, route[-1]))
-    corner = _corner(setup, k)
-    if math.dist(goals[-1][:3], corner[:3]) > 1e-6:
-        goals.append(corner)
     length = float(np.linalg.norm(np.diff(route, axis=0), axis=1).sum())
-    s = dataclasses.replace(
-        s,
-        mode=Mode.AVOIDING,
-        episode=_route_episode(setup),
-        target=tuple(goals[0][:3]),
-        goals=tuple(goals[1:]),
-        settle=True,
-        target_time_s=float(setup.corner_times[k]),
-        best=(math.inf, t),
-        route_obstacles=s.obstacles,
-        lost=lost,
-        ends=False,
-        blocked_reason="",
-    )
+    s = _flying(setup, s, t, goals, k, lost=lost)
     left = f", {lost[-1].length_m:.2f} m of the path left out" if b is not None else ""
     return _note(s, t, "route", f"a route of {length:.1f} m, {len(goals)} goals{left} ({why})")
 
