@@ -273,6 +273,9 @@ CASES = {
     "a tall post and a low one close the field between them: over the low one": (
         [{"x": 19.125, "y": 3.125, "radius": 0.34, "height": 2.93},
          {"x": 1.075, "y": 6.775, "radius": 0.21, "height": 1.58}], "over", None),
+    "a corridor closed by a tall post and a low one at its ends: over the low one": (
+        [{"x": 4.675, "y": 1.075, "radius": 0.31, "height": 2.83},
+         {"x": 18.625, "y": 1.525, "radius": 0.28, "height": 1.95}], "over", None),
     "two posts in one corridor: the stretch between them out of reach": (
         [{"x": 6.0, "y": 3.74, "radius": 0.2, "height": 3.0},
          {"x": 12.0, "y": 3.74, "radius": 0.2, "height": 3.0}], "route", None),

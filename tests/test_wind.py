@@ -181,3 +181,31 @@ def test_integral_action_is_on_by_default_in_air_and_in_the_realistic_world(tmp_
 
     mission = load_mission(flat_rectangle_mission(tmp_path / "m", extra))
     assert mission.controller.k_i == k_i
+
+
+@pytest.mark.parametrize(
+    "wind, seeds",
+    [((0.0068, -3.735), (229466, *range(6))), ((-4.479, 0.846), (989728, *range(6)))],
+)
+def test_the_start_in_a_wind_asks_no_rotor_for_negative_thrust(tmp_path, wind, seeds):
+    """Started at rest in the air in a 4 m/s wind (the paper's noisy vector IMU, whose first
+    sample starts the attitude filter a few degrees off): over noise seeds, two of them once
+    asking for -2.2 and -0.3 N at t = 0.002 s, no rotor is asked for less than 0 N or more
+    than its limit in the first half second."""
+    import dataclasses
+
+    from drake_gnc.config import load_mission
+    from drake_gnc.planning.plan import plan_mission
+    from drake_gnc.sim.diagram import build_closed_loop
+    from drake_gnc.sim.mission import simulate_mission
+
+    extra = f"wind: {{mean: [{wind[0]}, {wind[1]}, 0.0]}}\n"
+    mission = load_mission(flat_rectangle_mission(tmp_path / "m", extra))
+    plan = plan_mission(mission)
+    loop = build_closed_loop(plan)
+    top = mission.vehicle.rotor_max_thrust_n
+    for seed in seeds:
+        out = simulate_mission(dataclasses.replace(mission, seed=seed), plan, loop, t_final=0.5)
+        assert out.failure is None, (seed, out.failure)
+        demand = out.log["rotor_thrust_demand"]
+        assert demand.min() >= 0.0 and demand.max() <= top, seed

@@ -429,6 +429,7 @@ class PlannerState:
     route_obstacles: tuple = ()  # the obstacles the goals were planned round
     look_until_s: float = -1.0  # holding at the ceiling to see an obstacle's top till then
     ends: bool = False  # the goals end the flight: nothing of the path after them is reachable
+    resume: bool = False  # the goals end before the next blocked stretch: search again there
     from_t_s: float = 0.0  # global time from which the path ahead is searched for a rejoin
     carrot_t_s: float = -1.0  # the global time of the carrot's place on the path (-1: off it)
     lost_from: int = 0  # the running episode's first entry of `lost`
@@ -605,6 +606,7 @@ def _next_segment(setup, s, t):
     if (
         mode == Mode.AVOIDING
         and not s.goals
+        and not s.resume
         and s.look_until_s < 0.0
         and math.dist(carrot, target) < 1e-3
         and math.dist(z[0:3], target) < _MERGE_TOL
@@ -696,6 +698,7 @@ _PROGRESS_M = 0.05  # the carrot is progressing while it comes this much nearer 
 _REJOIN_MARGIN_M = 0.05  # the path rejoined this far outside the discs
 _SETTLE_SPEED_M_S = 0.05  # the reference is at rest at a goal below this
 _PIECE_M = 0.02  # a raised route's pieces sampled this often for the discs they cross
+_SPLIT_M = 0.5  # m of path at least between a rejoin and the next blocked stretch to fly it
 _REJOIN_TRIES = 3  # corners moved past, one at a time, when no route reaches the rejoin
 
 
@@ -851,6 +854,7 @@ def _flying(setup, s, t, goals, k=None, **changes):
             goals = [*goals, corner]
         changes.setdefault("target_time_s", float(setup.corner_times[k]))
     changes.setdefault("ends", False)
+    changes.setdefault("resume", False)
     return dataclasses.replace(
         s,
         mode=Mode.AVOIDING,
@@ -871,14 +875,16 @@ def _corner(setup, k):
     return (*setup.global_reference.values(t_k)[0:3].tolist(), t_k)
 
 
-def _rejoin(setup, discs, from_t_s, after_t_s=None, reach=None):
+def _rejoin(setup, discs, from_t_s, after_t_s=None, reach=None, split=False):
     """Where the coverage path, followed from global time `from_t_s`, is clear of `discs`
     again: (a, b, k) sample indices of setup.ahead (a: the first inside a disc, b: the first
     clear again, at least _REJOIN_MARGIN_M outside, with none inside from there to the
     corner after it) and that corner's index; None when nothing ahead is inside one; b None
     when the path stays blocked to its end. `after_t_s`: b taken no sooner (a corner moved
     past when no route reaches the first rejoin); `reach`: b only where it is true (a mask
-    of the samples from `from_t_s`: the route's part of the free space)."""
+    of the samples from `from_t_s`: the route's part of the free space); `split`: b may have
+    another blocked stretch before that corner, _SPLIT_M or more after it (the path flown
+    up to that one, then searched again: `_next_inside`)."""
     ts, P, _ = setup.ahead
     corners = setup.corner_times
     k0 = min(int(np.searchsorted(ts, from_t_s)), len(ts) - 1)
@@ -903,7 +909,17 @@ def _rejoin(setup, discs, from_t_s, after_t_s=None, reach=None):
         later = np.flatnonzero(d[b - k0 : kb - k0 + 1] < 0.0)
         if not len(later):
             return a, b, k
+        if split and setup.ahead[2][b + int(later[0])] - setup.ahead[2][b] >= _SPLIT_M:
+            return a, b, k
         b += int(later[-1]) + 1
+
+
+def _next_inside(setup, discs, b, k):
+    """The first sample after b, up to corner k, inside a disc; None when there is none."""
+    ts, P, _ = setup.ahead
+    kb = min(int(np.searchsorted(ts, setup.corner_times[k])), len(ts) - 1)
+    inside = np.flatnonzero(disc_clearance(P[b : kb + 1, :2], discs) < 0.0)
+    return b + int(inside[0]) if len(inside) else None
 
 
 def _goal(setup, xy, t_global=-1.0):
@@ -927,7 +943,7 @@ def _search(setup, s, t, why):
     reach = reachable(setup.detour, discs, p[:2], P[k0:, :2])
     after = None
     for _ in range(_REJOIN_TRIES):
-        joined = _rejoin(setup, discs, s.from_t_s, after, reach)
+        joined = _rejoin(setup, discs, s.from_t_s, after, reach, split=True)
         if joined is None:  # stuck with nothing on the path blocked: the target as it is
             k = int(np.searchsorted(setup.corner_times, s.target_time_s - 1e-9))
             joined = (None, None, min(k, len(setup.corner_times) - 1))
@@ -939,6 +955,10 @@ def _search(setup, s, t, why):
                 if raised is not None:
                     return raised
                 return _end_short(setup, s, t, why, p, a, discs, owners)
+            if after is None:  # over a low post, a stretch a route round would leave out
+                raised = _raised(setup, s, t, why, p, discs, owners, before=b)
+                if raised is not None:
+                    return raised
             end = P[b, :2]
             stops = _path_stops(setup, s, a)
         route = _route_via(setup, p[:2], stops, end, discs)
@@ -971,12 +991,14 @@ def _over_height(setup, obstacles):
     return z if z <= ceiling else None
 
 
-def _raised(setup, s, t, why, p, discs, owners):
+def _raised(setup, s, t, why, p, discs, owners, before=None):
     """A route at height past the obstacles it can fly over, when none at the flight's
     height reaches the rest of the coverage path (two posts that close the field between
     them, one of them low): searched round only the ones it cannot fly over, flown at the
     height that clears the tops of those it crosses (up at the carrot, down at the rejoin,
-    both outside every barrier). None when there is no such route [search]."""
+    both outside every barrier). `before`: only if it joins the path before that sample
+    (sooner than a route at the flight's height does). None when there is no such route
+    [search]."""
     low = [q for q, k in enumerate(owners) if _over_height(setup, [s.obstacles[k]]) is not None]
     if not low:
         return None
@@ -984,8 +1006,8 @@ def _raised(setup, s, t, why, p, discs, owners):
     ts, P, _ = setup.ahead
     k0 = min(int(np.searchsorted(ts, s.from_t_s)), len(ts) - 1)
     reach = reachable(setup.detour, discs[high], p[:2], P[k0:, :2])
-    joined = _rejoin(setup, discs, s.from_t_s, None, reach)
-    if joined is None or joined[1] is None:
+    joined = _rejoin(setup, discs, s.from_t_s, None, reach, split=True)
+    if joined is None or joined[1] is None or (before is not None and joined[1] >= before):
         return None
     a, b, k = joined
     stops = _path_stops(setup, s, a)[:-1]
@@ -1104,6 +1126,7 @@ def _follow(setup, s, t, why, route, joined, discs, owners):
         goals.append(_goal(setup, route[0]))
     goals += [_goal(setup, q) for q in route[1:-1]]
     lost = s.lost[: s.lost_from]  # a re-plan's stretch replaces the episode's last one
+    stop = _next_inside(setup, discs, b, k) if b is not None else None
     if b is not None:
         goals.append((*P[b].tolist(), float(ts[b])))
         first = max(a - 1, 0)
@@ -1121,7 +1144,11 @@ def _follow(setup, s, t, why, route, joined, discs, owners):
     else:
         goals.append(_goal(setup, route[-1]))
     length = float(np.linalg.norm(np.diff(route, axis=0), axis=1).sum())
-    s = _flying(setup, s, t, goals, k, lost=lost)
+    if stop is not None:  # along the path to the next blocked stretch, then a new search
+        goals.append((*P[stop - 1].tolist(), float(ts[stop - 1])))
+        s = _flying(setup, s, t, goals, lost=lost, resume=True)
+    else:
+        s = _flying(setup, s, t, goals, k, lost=lost)
     left = f", {lost[-1].length_m:.2f} m of the path left out" if b is not None else ""
     return _note(s, t, "route", f"a route of {length:.1f} m, {len(goals)} goals{left} ({why})")
 
@@ -1149,6 +1176,10 @@ def _monitor(setup, s, t):
             return _take_over(setup, s, t, "its top seen" if seen else "its top unseen")
         return s
     s = _advance(setup, s, t)
+    if s.resume and not s.goals and _settled(s):
+        # At the next blocked stretch of the path: search on from here.
+        s = dataclasses.replace(s, resume=False, carrot_t_s=s.from_t_s, lost_from=len(s.lost))
+        return _search(setup, s, t, "the path blocked again ahead")
     if s.episode.way is not Way.ROUTE and _within_reach(setup, s):
         # The APF's carrot within `reach` of its goal: the rest straight (an equilibrium
         # with a repulsion short of the goal holds it there otherwise).
@@ -1180,17 +1211,22 @@ def _settling(s, d):
     return d < 1e-3
 
 
+def _settled(s):
+    """Whether the carrot is at its target and the reference has come to rest there."""
+    z = s.chain_end
+    return (
+        math.dist(s.carrot_end, s.target) < 1e-3
+        and math.dist(z[0:3], s.target) <= SETTLE_M
+        and math.sqrt(z[3] ** 2 + z[4] ** 2 + z[5] ** 2) <= _SETTLE_SPEED_M_S
+    )
+
+
 def _advance(setup, s, t):
     """The next goal, once the target is reached."""
     if not s.goals:
         return s
-    z = s.chain_end
     if s.settle:
-        reached = (
-            math.dist(s.carrot_end, s.target) < 1e-3
-            and math.dist(z[0:3], s.target) <= SETTLE_M
-            and math.sqrt(z[3] ** 2 + z[4] ** 2 + z[5] ** 2) <= _SETTLE_SPEED_M_S
-        )
+        reached = _settled(s)
     else:
         reached = math.dist(s.carrot_end, s.target) <= setup.cfg.reach_m
     if not reached:

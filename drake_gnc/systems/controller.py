@@ -184,9 +184,10 @@ def desired_attitude(g, x, v, ref, heading, integral):
 
 
 @njit
-def control_law(g, v1_m, v2_m, gyro_m, x, v, ref, heading, integral):
+def control_law(g, v1_m, v2_m, gyro_m, x, v, ref, heading, integral, stiffness=1.0):
     """Eqs. 27-31: (f, tau, b2_d, b3_d) from the measurements, the reference, the commanded
-    heading and the position error's integral (see `desired_attitude`)."""
+    heading and the position error's integral (see `desired_attitude`); `stiffness` (0-1)
+    scales the attitude and rate feedback [soft-start]."""
     f_d, (b1_d, b2_d, b3_d), Omega_d, Omega_d_dot = desired_attitude(
         g, x, v, ref, heading, integral
     )
@@ -203,7 +204,9 @@ def control_law(g, v1_m, v2_m, gyro_m, x, v, ref, heading, integral):
     e_Omega = gyro_m - E_Omega_d
     J = as_vec3(g.inertia)
     angular_accel = (
-        mat_vec(E, Omega_d_dot) - np.cross(gyro_m, E_Omega_d) + z - as_vec3(g.k_omega) * e_Omega
+        mat_vec(E, Omega_d_dot)
+        - np.cross(gyro_m, E_Omega_d)
+        + stiffness * (z - as_vec3(g.k_omega) * e_Omega)
     )
     tau = np.cross(gyro_m, J * gyro_m) + J * angular_accel  # Eq. 27
     return f, tau, b2_d, b3_d
@@ -360,6 +363,9 @@ def mahony_step(g, k_p, dt, q, Omega_hat, v1_m, v2_m, gyro_m, tau):
 
 
 _STARTUP_S = 0.3  # s, time constant of the filter's start-up gain
+# s, time constant of the attitude feedback's start [soft-start]: the filter's first estimate
+# (a TRIAD of one noisy sample, 2-5 deg off) is not asked to be corrected at once.
+_SOFT_START_S = 0.1
 S = CONTROLLER_STATE
 NO_FIX = np.zeros(GNSS_FIX.size)  # what the paper's sensors give the estimator for a fix
 NO_PV = np.zeros(POSITION_VELOCITY.size)  # the realistic sensors' exact p, v: none
@@ -407,6 +413,7 @@ def controller_tick(gains, x, imu, pv, ref, t, dt):
         ref,
         (psi, psi_dot, psi_ddot),
         x[S.position_integral],
+        1.0 - math.exp(-t / _SOFT_START_S),
     )
     out[S.thrust], out[S.torque] = f, tau
     out[S.pointing_command], out[S.thrust_direction_command] = b2_d, b3_d
