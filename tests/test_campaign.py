@@ -413,3 +413,35 @@ def test_a_replay_written_on_a_workers_thread_does_not_end_the_process(tmp_path)
     )
     assert r.returncode == 0 and "alive" in r.stdout, r.stderr[-2000:]
     assert (tmp_path / "replay.html").stat().st_size > 1e6
+
+
+def test_the_page_counts_the_flights_by_outcome():
+    """Completed flights with and without stretches left out, and each kind of failure (the
+    verdict's by its rule, the re-planner's by what it says), counted once each, the most
+    frequent failure first."""
+    from drake_gnc.campaign.report import outcomes
+    from drake_gnc.sim.verdict import battery_failure, mission_failure
+
+    coverage = mission_failure(None, (1.0, 0.0, 0), 0.0, 10.0, 10.0, 0.5, 0.95, "corridor 1")
+    metrics = {
+        0: {"mission_completed": True, "coverage_lost": []},
+        1: {"mission_completed": True, "coverage_lost": [{"length_m": 2.0}]},
+        2: {"mission_completed": False, "failure": coverage},
+        3: {"mission_completed": False, "failure": battery_failure(1, 100.0, 50.0)},
+        4: {"mission_completed": False, "failure": coverage},
+        5: {
+            "mission_completed": False,
+            "failure": "obstacle 0 at (1.00, 2.00) m blocks the way (why), and no route round "
+            "it or back reaches the rest of the coverage path, which it cuts off; ...",
+        },
+        6: {"mission_completed": True},
+    }
+    rows = outcomes(metrics)
+    assert rows[0] == ("completed, the whole path", [0, 6])
+    assert rows[1] == ("completed, stretches left out (coverage_lost)", [1])
+    assert rows[2] == ("coverage", [2, 4])
+    assert {k: v for k, v in rows[3:]} == {
+        "battery": [3],
+        "blocked: no route reaches the rest": [5],
+    }
+    assert sum(len(v) for _, v in rows) == len(metrics)

@@ -13,6 +13,14 @@ import numpy as np
 from drake_gnc.outputs.report import figure_png, figures_html, html_page, plt
 
 WORST = 3  # completed flights with the largest tracking error also get their folders
+# A failure's kind, for the page's outcomes: the re-planner's sentences (planning.replanner)
+# by what they say, the verdict's (sim.verdict) by the words before their first colon.
+_REPLANNER_KINDS = (
+    ("blocked: no route reaches the rest", "no route round it or back reaches"),
+    ("blocked in its corridor", "blocks the corridor"),
+    ("blocked: every re-plan failed", "every re-plan failed"),
+    ("stuck short of a corner", "did not reach the corner"),
+)
 FIGURES = (
     ("max_position_error_m", "max tracking error (mm)", 1e3),
     ("min_airframe_clearance_m", "airframe clearance (m)", 1.0),
@@ -65,6 +73,32 @@ def summary(prepared, metrics: dict, wall_s, flown, fly_wall_s, workers) -> dict
         if workers:
             out["flights_per_core_hour"] = 3600.0 * flown / (fly_wall_s * workers)
     return out
+
+
+def failure_kind(failure):
+    """The kind of a flight's failure message (None: completed)."""
+    if failure is None:
+        return None
+    for kind, words in _REPLANNER_KINDS:
+        if words in failure:
+            return kind
+    head = failure.split(":", 1)[0]
+    return head if len(head) <= 40 else failure[:40]
+
+
+def outcomes(metrics: dict):
+    """The flights by outcome: (kind, runs) rows, completed first (those that left stretches
+    of the coverage path out apart), then each kind of failure, most frequent first."""
+    done = [r for r in sorted(metrics) if metrics[r].get("mission_completed")]
+    skipped = [r for r in done if metrics[r].get("coverage_lost")]
+    rows = [("completed, the whole path", [r for r in done if r not in skipped])]
+    rows.append(("completed, stretches left out (coverage_lost)", skipped))
+    kinds = {}
+    for r in sorted(metrics):
+        if not metrics[r].get("mission_completed"):
+            kinds.setdefault(failure_kind(metrics[r].get("failure")), []).append(r)
+    rows += sorted(kinds.items(), key=lambda kv: (-len(kv[1]), str(kv[0])))
+    return [(k, v) for k, v in rows if v]
 
 
 def _scalar(v):
@@ -165,6 +199,19 @@ def write_campaign_report(path, prepared, metrics: dict, s: dict):
         f"<td>{html.escape(json.dumps(prepared.values[r]))}</td></tr>"
         for r in worst
     )
+    outcome_rows = "\n".join(
+        f"<tr><td>{html.escape(str(kind))}</td><td>{len(runs)}</td>"
+        f"<td>{html.escape(', '.join(str(r) for r in runs[:40]))}"
+        f"{' ...' if len(runs) > 40 else ''}</td></tr>"
+        for kind, runs in outcomes(metrics)
+    )
+    covered = [
+        metrics[r].get("corridor_coverage_fraction")
+        for r in metrics
+        if metrics[r].get("mission_completed")
+        and metrics[r].get("corridor_coverage_fraction") is not None
+    ]
+    least = f"{min(covered):.3f}" if covered else "-"
     figs = figures_html(_figures(prepared, metrics))
     name = html.escape(prepared.campaign.path.name)
     body = f"""<h1>Campaign {name}: {s["completed"]} of {s["runs"]} flights completed</h1>
@@ -173,6 +220,11 @@ def write_campaign_report(path, prepared, metrics: dict, s: dict):
 <h2>Summary</h2>
 <table id="summary">
 {table}
+</table>
+<h2>Outcomes by reason</h2>
+<p>The least corridor coverage of a completed flight: {least}.</p>
+<table id="outcomes"><tr><td>outcome</td><td>flights</td><td>runs</td></tr>
+{outcome_rows}
 </table>
 <h2>Failures ({len(failed)})</h2>
 <table id="failures"><tr><td>run</td><td>reason</td><td>values</td></tr>
