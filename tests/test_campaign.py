@@ -435,12 +435,15 @@ def test_the_page_counts_the_flights_by_outcome():
             "it or back reaches the rest of the coverage path, which it cuts off; ...",
         },
         6: {"mission_completed": True},
+        7: {"mission_completed": False, "failure": "ended 11.399 m from the last way-point"},
+        8: {"mission_completed": False, "failure": "ended 0.151 m from the last way-point"},
     }
     rows = outcomes(metrics)
     assert rows[0] == ("completed, the whole path", [0, 6])
     assert rows[1] == ("completed, stretches left out (coverage_lost)", [1])
-    assert rows[2] == ("coverage", [2, 4])
-    assert {k: v for k, v in rows[3:]} == {
+    assert rows[2] == ("coverage", [2, 4])  # two each: then by name
+    assert rows[3] == ("ended # m from the last way-point", [7, 8])
+    assert {k: v for k, v in rows[4:]} == {
         "battery": [3],
         "blocked: no route reaches the rest": [5],
     }

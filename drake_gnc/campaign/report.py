@@ -7,6 +7,7 @@ from __future__ import annotations
 import html
 import json
 import math
+import re
 
 import numpy as np
 
@@ -76,14 +77,15 @@ def summary(prepared, metrics: dict, wall_s, flown, fly_wall_s, workers) -> dict
 
 
 def failure_kind(failure):
-    """The kind of a flight's failure message (None: completed)."""
+    """The kind of a flight's failure message, its numbers left out (None: completed)."""
     if failure is None:
         return None
     for kind, words in _REPLANNER_KINDS:
         if words in failure:
             return kind
     head = failure.split(":", 1)[0]
-    return head if len(head) <= 40 else failure[:40]
+    head = head if len(head) <= 40 else failure[:40]
+    return re.sub(r"[-+]?\d[\d.]*", "#", head)  # "ended # m from the last way-point"
 
 
 def outcomes(metrics: dict):
