@@ -245,14 +245,14 @@ class _CorridorCoverage:
     width of, fed a block at a time (the flown points taken half a cell apart at the cruise
     speed: a pass within the half width is seen to that half cell)."""
 
-    def __init__(self, plan, period_s):
+    def __init__(self, plan, period_s, blocked=None):
         self.corridors = plan.path.corridors
         self.bands = CorridorBands(self.corridors)
         self.covered = np.zeros(len(self.bands.half) if self.bands.count else 0, bool)
-        # The centre points no flight can reach (sim.verdict.truly_blocked) are not counted.
+        # The centre points no flight can reach (`blocked`: sim.verdict.truly_blocked's test)
+        # are not counted.
         self.excluded = np.zeros_like(self.covered)
-        blocked = truly_blocked(plan) if self.bands.count else None
-        if blocked is not None:
+        if blocked is not None and self.bands.count:
             self.excluded = blocked(self.bands.samples)
         self.reach_m = float(self.bands.half.max()) if self.bands.count else 0.0
         speed = max(plan.mission.cruise_speed_m_s, 1e-3)
@@ -293,7 +293,8 @@ def flight_metrics(plan, log, wall_s, seed, failure=None, around=None, lost=(), 
     (`failure`: simulate checked them as it flew), and on the whole log."""
     n = length(log)
     t_end = float(read_rows(log, "t", n - 1, n)[0])
-    held = held_end(plan)
+    cut_off = truly_blocked(plan)  # once: the end's rule and the coverage both need it
+    held = held_end(plan, cut_off)
     end = plan.waypoints.position[-1] if held is None else held
     final_err = float(np.linalg.norm(read_rows(log, "position", n - 1, n)[0] - end))
     around = surroundings(plan) if around is None else around
@@ -305,7 +306,7 @@ def flight_metrics(plan, log, wall_s, seed, failure=None, around=None, lost=(), 
     keys = tuple(sorted(keys | set(_Navigation.KEYS if nav else ())))
     flown_xy = []
     t = read_rows(log, "t", 0, min(n, 2))
-    corridors = _CorridorCoverage(plan, float(t[1] - t[0]) if len(t) > 1 else 1.0)
+    corridors = _CorridorCoverage(plan, float(t[1] - t[0]) if len(t) > 1 else 1.0, cut_off)
     for a, r, w in _settled_blocks(log, keys, [s.t_takeoff_s for s in plan.sorties]):
         airframe = clearance.add(r)
         peaks.add(r)

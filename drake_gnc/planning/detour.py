@@ -108,14 +108,19 @@ def disc_clearance(points, discs):
     return (d - discs[None, :, 2]).min(axis=1)
 
 
+def along(a, b, step=_SAMPLE_M):
+    """Points (K, 2) from a to b, its ends included, at most `step` apart."""
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    n = max(int(math.ceil(np.hypot(*(b - a)) / step)), 1)
+    return a + (b - a) * (np.arange(n + 1)[:, None] / n)
+
+
 def piece_is_clear(dmap: DetourMap, discs, a, b):
     """Whether the straight piece a-b keeps the route's clearance from the canopy, less half
     of SETTLE_M, and stays out of the discs, sampled every _SAMPLE_M (a distance dips by at
     most half that between two samples: the route keeps least_m less 2.5 cm, which holds
     SETTLE_M of room over the planned trajectory's clearance)."""
-    a, b = np.asarray(a, float), np.asarray(b, float)
-    n = max(int(math.ceil(np.hypot(*(b - a)) / _SAMPLE_M)), 1)
-    pts = a + (b - a) * (np.arange(n + 1)[:, None] / n)
+    pts = along(a, b)
     if (dmap.clearance.at(pts) < dmap.least_m - 0.5 * SETTLE_M).any():
         return False
     return bool((disc_clearance(pts, discs) >= -_DISC_TOLERANCE_M).all())

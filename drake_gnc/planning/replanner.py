@@ -42,6 +42,7 @@ from scipy.linalg import expm
 from drake_gnc.planning.detour import (
     SETTLE_M,
     DetourMap,
+    along,
     blocking_discs,
     disc_clearance,
     find_route,
@@ -697,7 +698,6 @@ _THREAT_M = 0.02  # a route's piece this far inside a disc is threatened (it hol
 _PROGRESS_M = 0.05  # the carrot is progressing while it comes this much nearer its target
 _REJOIN_MARGIN_M = 0.05  # the path rejoined this far outside the discs
 _SETTLE_SPEED_M_S = 0.05  # the reference is at rest at a goal below this
-_PIECE_M = 0.02  # a raised route's pieces sampled this often for the discs they cross
 _SPLIT_M = 0.5  # m of path at least between a rejoin and the next blocked stretch to fly it
 _REJOIN_TRIES = 3  # corners moved past, one at a time, when no route reaches the rejoin
 
@@ -1014,7 +1014,7 @@ def _raised(setup, s, t, why, p, discs, owners, before=None):
     route = _route_via(setup, p[:2], stops, P[b, :2], discs[high])
     if route is None:
         return None
-    pts = np.concatenate([_pieces(u, v) for u, v in zip(route[:-1], route[1:], strict=True)])
+    pts = np.concatenate([along(u, v) for u, v in zip(route[:-1], route[1:], strict=True)])
     crossed = [owners[q] for q in low if (disc_clearance(pts, discs[[q]]) < 0.0).any()]
     z = _over_height(setup, [s.obstacles[j] for j in crossed]) if crossed else p[2]
     if z is None:
@@ -1032,12 +1032,6 @@ def _raised(setup, s, t, why, p, discs, owners, before=None):
     s = dataclasses.replace(s, target=tuple(goals[0][:3]), goals=tuple(goals[1:]))
     over = ", ".join(str(j) for j in crossed)
     return _note(s, t, "over", f"the route at {up:.2f} m over obstacle(s) {over} ({why})")
-
-
-def _pieces(a, b):
-    """Points every _PIECE_M along the segment a-b (2-D)."""
-    n = max(int(math.ceil(math.dist(a, b) / _PIECE_M)), 1)
-    return np.asarray(a) + (np.asarray(b) - np.asarray(a)) * (np.arange(n + 1)[:, None] / n)
 
 
 def _end_short(setup, s, t, why, p, a, discs, owners):

@@ -235,6 +235,24 @@ def surroundings(plan):
     return Surroundings(plan.field, plan.obstacles(), m.vehicle.radius_m)
 
 
+def _barrier_discs(plan, above_m):
+    """The discs (K, 3: x, y, radius m) of the obstacles whose top plus the re-planner's
+    barrier (vehicle.radius + safety_radius + replanner.clearance) comes over `above_m` above
+    their ground, each its radius plus the barrier."""
+    barrier = plan.field.inflation_m + plan.mission.replanner.clearance_m
+    high = [c for c in plan.obstacles() if c.height + barrier > above_m]
+    discs = [(c.x, c.y, c.radius + barrier) for c in high]
+    return np.array(discs, float).reshape(-1, 3)
+
+
+def _in_discs(points, discs):
+    """Which points (K, >= 2) lie inside any of the discs."""
+    inside = np.zeros(len(points), bool)
+    for x, y, r in discs:
+        inside |= np.hypot(points[:, 0] - x, points[:, 1] - y) < r
+    return inside
+
+
 def truly_blocked(plan):
     """Where no flight can take the airframe's centre, as a test of points (K, 2) -> bool:
     within the barrier of an obstacle too tall to fly over (its top plus the re-planner's
@@ -244,15 +262,9 @@ def truly_blocked(plan):
     The corridors' share there is not counted against a flight (verdict.min_coverage,
     docs/replanner.md [lost]). None when nothing is blocked."""
     m = plan.mission
-    barrier = plan.field.inflation_m + m.replanner.clearance_m
-    discs = [
-        (c.x, c.y, c.radius + barrier)
-        for c in plan.obstacles()
-        if c.height + barrier > m.altitude_agl_m + m.replanner.max_climb_m
-    ]
-    if not discs:
+    discs = _barrier_discs(plan, m.altitude_agl_m + m.replanner.max_climb_m)
+    if not len(discs):
         return None
-    discs = np.array(discs, float)
     room = plan.field.clearance.inflated(plan.field.inflation_m)
     free = room.free.copy()
     for x, y, r in discs:  # the cells of each disc's bounding box whose centre it holds
@@ -269,9 +281,7 @@ def truly_blocked(plan):
 
     def blocked(points):
         points = np.atleast_2d(np.asarray(points, float))
-        inside = np.zeros(len(points), bool)
-        for x, y, r in discs:
-            inside |= np.hypot(points[:, 0] - x, points[:, 1] - y) < r
+        inside = _in_discs(points, discs)
         if main == 0:
             return inside
         pi, pj = room.to_cell(points[:, 0], points[:, 1])
@@ -284,27 +294,19 @@ def truly_blocked(plan):
     return blocked
 
 
-def held_end(plan):
+def held_end(plan, cut_off=None):
     """Where the coverage path's final stretch out of reach begins, when its last way-point
     lies in it: within the barrier of an obstacle whose top comes within the barrier of the
     flight's height (the path flies its height there), or in a part of the free space cut off
     (`truly_blocked`). The last point of the global path before it (3,), or None when the
-    last way-point is reachable."""
-    m = plan.mission
-    barrier = plan.field.inflation_m + m.replanner.clearance_m
-    discs = [
-        (c.x, c.y, c.radius + barrier)
-        for c in plan.obstacles()
-        if c.height + barrier > m.altitude_agl_m
-    ]
-    if not discs:
+    last way-point is reachable. `cut_off`: `truly_blocked(plan)` when it is at hand."""
+    discs = _barrier_discs(plan, plan.mission.altitude_agl_m)
+    if not len(discs):
         return None
     ts = np.arange(0.0, plan.trajectory.t_final + _HELD_DT_S, _HELD_DT_S)
     p = plan.trajectory.derivatives(np.minimum(ts, plan.trajectory.t_final))[:, :3]
-    held = np.zeros(len(p), bool)
-    for x, y, r in discs:
-        held |= np.hypot(p[:, 0] - x, p[:, 1] - y) < r
-    cut_off = truly_blocked(plan)
+    held = _in_discs(p, discs)
+    cut_off = truly_blocked(plan) if cut_off is None else cut_off
     if cut_off is not None:
         held |= cut_off(p[:, :2])
     if not held[-1]:
