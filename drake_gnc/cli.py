@@ -25,26 +25,33 @@ from drake_gnc.outputs.folders import atomic_folder
 def _plan(args):
     with deferred_sigint():  # Ctrl-C inside an extension's initialisation breaks the import
         from drake_gnc.config import load_mission
+        from drake_gnc.outputs.exports import export_line, plan_exports
         from drake_gnc.outputs.plan_files import corridor_line, write_plan
         from drake_gnc.planning.plan import plan_mission
 
     mission = load_mission(args.mission)
     with deferred_sigint():  # numba compiles the planner where it first calls it (interrupts)
         plan = plan_mission(mission)
+    missions = plan_exports(plan)
     with atomic_folder(args.out) as tmp:
-        write_plan(plan, tmp)
+        write_plan(plan, tmp, missions=missions)
     print(corridor_line(plan))
+    if missions:
+        print(export_line(missions))
     print(f"plan written to {Path(args.out) / 'plan.json'}")
     return 0
 
 
 def _fly(args):
     with deferred_sigint():
+        from drake_gnc.outputs.exports import export_line
         from drake_gnc.outputs.flight_folder import ProgressBar, fly
         from drake_gnc.outputs.plan_files import corridor_line
 
     res = fly(args.mission, args.out, seed=args.seed, progress=ProgressBar())
     print(corridor_line(res.plan))
+    if res.exports:
+        print(export_line(res.exports))
     m = res.metrics
     report = Path(args.out).resolve() / "report.html"
     if not m["mission_completed"]:

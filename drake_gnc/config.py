@@ -24,6 +24,12 @@ def _f(default, yaml_key=None, lo=None, hi=None, lo_open=False, doc=""):
     return field(default=default, metadata=meta)
 
 
+def _i(default, yaml_key=None, lo=None, hi=None, doc=""):
+    """An integer field with its YAML key and range (lo <= v <= hi)."""
+    meta = {"yaml": yaml_key, "lo": lo, "hi": hi, "integer": True, "doc": doc}
+    return field(default=default, metadata=meta)
+
+
 @dataclass(frozen=True)
 class TrajectoryConfig:
     """Weights of the Riccati generator (Sec. 2.3.2): S = diag(s_b, s_v, s_a) per axis, Q = q I,
@@ -221,6 +227,18 @@ class VerdictConfig:
 
 
 @dataclass(frozen=True)
+class ExportConfig:
+    """The autopilot mission files of a georeferenced mission (docs/flying.md)."""
+
+    # Items in one file: PX4's mission store and many ground stations hold a few hundred;
+    # a mission that needs more is refused (docs/flying.md [limits]).
+    max_items: int = _i(500, lo=10, hi=65535)
+    # home: heights relative to the take-off point (MAV_FRAME_GLOBAL_RELATIVE_ALT); terrain:
+    # heights over the DEM's ground (MAV_FRAME_GLOBAL_TERRAIN_ALT).
+    altitude_reference: str = field(default="home", metadata={"choices": ("home", "terrain")})
+
+
+@dataclass(frozen=True)
 class Mission:
     path: Path
     map: Path | None = None  # ROS occupancy map; or `field` (vector data), exactly one
@@ -246,6 +264,7 @@ class Mission:
     controller: ControllerConfig = ControllerConfig()
     replanner: ReplannerConfig = ReplannerConfig()
     verdict: VerdictConfig = VerdictConfig()
+    export: ExportConfig = ExportConfig()
     wind: WindConfig | None = None
     # Battery sorties (docs/sorties.md): seconds of flight per battery, take-off to landing
     # (None: one sortie, unlimited), the share of it kept in reserve, the pad's battery swap,
@@ -272,6 +291,7 @@ _SECTIONS = {
     "controller": ControllerConfig,
     "replanner": ReplannerConfig,
     "verdict": VerdictConfig,
+    "export": ExportConfig,
     "wind": WindConfig,
 }
 
@@ -323,6 +343,10 @@ def _parse_fields(cls, data, file, prefix, skip=()):
         value = data[key]
         if isinstance(f.default, float):
             value = _number(file, full, value)
+            _check_range(file, full, value, f.metadata)
+        elif f.metadata.get("integer"):
+            if isinstance(value, bool) or not isinstance(value, int):
+                raise InputError(file, full, f"expected a whole number, got {value!r}")
             _check_range(file, full, value, f.metadata)
         elif isinstance(f.default, tuple) and f.default:
             value = _vector(file, full, value, len(f.default))

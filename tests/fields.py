@@ -1,8 +1,17 @@
-"""Synthetic vineyards for the tests, built directly as occupancy grids (no files)."""
+"""Synthetic vineyards for the tests: occupancy grids built directly (no files), and the
+shipped hexagon moved into a CRS (files)."""
+
+import shutil
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
+import rasterio
+import yaml
 from matplotlib.path import Path as Polygon
 
+from drake_gnc.world.dem import write_dem
 from drake_gnc.world.grid import OccupancyGrid
 
 RES = 0.1
@@ -64,3 +73,40 @@ def flat_rectangle_mission(folder, text):
     path = Path(folder) / "mission.yaml"
     path.write_text("map: ogm.yaml\ndem: dem.tif\n" + text)
     return path
+
+
+HEXAGON = Path(__file__).resolve().parents[1] / "maps" / "tilted_hexagon"
+UTM32 = "EPSG:32632"
+E0, N0 = 421000.0, 4950000.0  # near Alba, Piedmont, in UTM zone 32N
+
+
+def run(*args):
+    """`python -m drake_gnc ARGS` as a user runs it (captured)."""
+    return subprocess.run(
+        [sys.executable, "-m", "drake_gnc", *map(str, args)], capture_output=True, text=True
+    )
+
+
+def shifted_hexagon(dst, offset, crs=None, extra="", dem=None):
+    """tilted_hexagon moved by `offset` (m): its map origin, DEM (or `dem(e, n)`, heights at
+    the DEM's posts in the moved frame) and an obstacle; returns its mission.yaml."""
+    dst.mkdir()
+    shutil.copy(HEXAGON / "ogm.png", dst)
+    ros = yaml.safe_load((HEXAGON / "ogm.yaml").read_text())
+    ros["origin"] = [ros["origin"][0] + offset[0], ros["origin"][1] + offset[1], 0.0]
+    (dst / "ogm.yaml").write_text(yaml.safe_dump(ros))
+    with rasterio.open(HEXAGON / "dem.tif") as ds:
+        z, t = ds.read(1), ds.transform
+    if dem is not None:
+        rows, cols = np.mgrid[0 : z.shape[0], 0 : z.shape[1]]
+        e = t.c + offset[0] + (cols + 0.5) * t.a
+        n = t.f + offset[1] + (rows + 0.5) * t.e
+        z = dem(e, n).astype(z.dtype)
+    write_dem(dst / "dem.tif", z, t.c + offset[0], t.f + offset[1], t.a, crs=crs)
+    text = (HEXAGON / "mission.yaml").read_text() + extra
+    text += f"obstacles: [{{x: {12.0 + offset[0]!r}, y: {3.0 + offset[1]!r}, radius: 0.3, "
+    text += "height: 3.0}]\n"
+    if crs:
+        text += f"crs: {crs}\n"
+    (dst / "mission.yaml").write_text(text)
+    return dst / "mission.yaml"

@@ -41,7 +41,8 @@ def screenshot(page, png, size="1000,800"):
         "--host-resolver-rules=MAP * ~NOTFOUND",  # offline: any network load would fail
         f"--user-data-dir={png.parent / 'chromium-profile'}",
         f"--window-size={size}",
-        "--virtual-time-budget=10000",
+        # No --virtual-time-budget: it renders every animation frame of the replay in software
+        # (41 s idle, 175 s with both cores busy); the shot after the load already shows the scene.
         f"--screenshot={png}",
         page.as_uri(),
     ]

@@ -4,15 +4,12 @@ independently of the code that wrote them."""
 
 import json
 import shutil
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
-import rasterio
 import shapely
-import yaml
+from fields import E0, N0, UTM32, run, shifted_hexagon
 from PIL import Image
 from pyproj import CRS, Geod, Transformer
 from shapely.geometry import LineString, Polygon
@@ -23,41 +20,13 @@ from drake_gnc.world.dem import write_dem
 from drake_gnc.world.field import load_field
 
 ROOT = Path(__file__).resolve().parents[1]
-HEXAGON = ROOT / "maps" / "tilted_hexagon"
-UTM32 = "EPSG:32632"
-E0, N0 = 421000.0, 4950000.0  # near Alba, Piedmont, in UTM zone 32N
-
-
-def run(*args):
-    return subprocess.run(
-        [sys.executable, "-m", "drake_gnc", *map(str, args)], capture_output=True, text=True
-    )
-
-
-def _shifted_copy(dst, offset, crs=None, extra=""):
-    """tilted_hexagon moved by `offset` (m): its map origin, DEM and an obstacle."""
-    dst.mkdir()
-    shutil.copy(HEXAGON / "ogm.png", dst)
-    ros = yaml.safe_load((HEXAGON / "ogm.yaml").read_text())
-    ros["origin"] = [ros["origin"][0] + offset[0], ros["origin"][1] + offset[1], 0.0]
-    (dst / "ogm.yaml").write_text(yaml.safe_dump(ros))
-    with rasterio.open(HEXAGON / "dem.tif") as ds:
-        z, t = ds.read(1), ds.transform
-    write_dem(dst / "dem.tif", z, t.c + offset[0], t.f + offset[1], t.a, crs=crs)
-    text = (HEXAGON / "mission.yaml").read_text() + extra
-    text += f"obstacles: [{{x: {12.0 + offset[0]!r}, y: {3.0 + offset[1]!r}, radius: 0.3, "
-    text += "height: 3.0}]\n"
-    if crs:
-        text += f"crs: {crs}\n"
-    (dst / "mission.yaml").write_text(text)
-    return dst / "mission.yaml"
 
 
 @pytest.fixture(scope="module")
 def utm_plan(tmp_path_factory):
     """`drake-gnc plan` of the hexagon placed at UTM coordinates (its DEM tagged UTM)."""
     tmp = tmp_path_factory.mktemp("utm")
-    mission = _shifted_copy(tmp / "sc", (E0, N0), UTM32)
+    mission = shifted_hexagon(tmp / "sc", (E0, N0), UTM32)
     out = tmp / "out"
     r = run("plan", mission, "--out", out)
     assert r.returncode == 0, r.stderr
@@ -72,7 +41,7 @@ def test_utm_offset_gives_the_local_frames_trajectory(tmp_path, utm_plan):
     """The same field at UTM coordinates plans the same trajectory, to 1e-6 m, as at the
     map frame's origin: the planner works in a local frame."""
     local = tmp_path / "local"
-    r = run("plan", _shifted_copy(tmp_path / "sc", (0.0, 0.0)), "--out", local)
+    r = run("plan", shifted_hexagon(tmp_path / "sc", (0.0, 0.0)), "--out", local)
     assert r.returncode == 0, r.stderr
     a, b = np.load(local / "trajectory.npz"), np.load(utm_plan[1] / "trajectory.npz")
     shift = np.array([E0, N0, 0.0])
@@ -84,104 +53,30 @@ def test_utm_offset_gives_the_local_frames_trajectory(tmp_path, utm_plan):
     np.testing.assert_allclose(wb, wa, rtol=0, atol=1e-6)
 
 
-def test_mission_plan_has_qgroundcontrols_fields(utm_plan):
-    """Every key QGroundControl's plan format documents as required, with its values."""
-    plan = json.loads((utm_plan[1] / "mission.plan").read_text())
-    assert plan["fileType"] == "Plan" and plan["version"] == 1
-    assert isinstance(plan["groundStation"], str)
-    m = plan["mission"]
-    for key in (
-        "version",
-        "firmwareType",
-        "vehicleType",
-        "cruiseSpeed",
-        "hoverSpeed",
-        "items",
-        "plannedHomePosition",
-        "globalPlanAltitudeMode",
-    ):
-        assert key in m, key
-    assert m["version"] == 2 and len(m["plannedHomePosition"]) == 3
-    for item in m["items"]:
-        assert item["type"] == "SimpleItem"
-        assert {"autoContinue", "command", "doJumpId", "frame", "params"} <= set(item)
-        assert len(item["params"]) == 7
-    assert [i["doJumpId"] for i in m["items"]] == list(range(1, len(m["items"]) + 1))
-    commands = [i["command"] for i in m["items"]]
-    assert commands[0] == 22 and commands[-2:] == [20, 21]  # take-off ... return, land
-    assert 178 in commands  # speed
-    fence = plan["geoFence"]
-    assert fence["version"] == 2 and fence["circles"] == []
-    (poly,) = fence["polygons"]
-    assert poly["inclusion"] is True and len(poly["polygon"]) >= 3
-    assert plan["rallyPoints"] == {"version": 2, "points": []}
-
-
-def test_exported_waypoints_back_in_the_map_frame(utm_plan):
-    """mission.plan's way-points, converted to UTM by pyproj here, lie within 1 cm of
-    waypoints.csv, at altitudes relative to home equal to the planned heights above home."""
-    plan = json.loads((utm_plan[1] / "mission.plan").read_text())
-    wps = np.array([i["params"][4:] for i in plan["mission"]["items"] if i["command"] == 16])
-    csv = _waypoints(utm_plan[1])
-    assert len(wps) == len(csv)
-    x, y = Transformer.from_crs("EPSG:4326", UTM32, always_xy=True).transform(wps[:, 1], wps[:, 0])
-    assert np.hypot(x - csv[:, 1], y - csv[:, 2]).max() < 0.01
-    home = plan["mission"]["plannedHomePosition"]
-    np.testing.assert_allclose(wps[:, 2] + home[2], csv[:, 3], atol=1e-6)
-    # Home is on the ground below the first way-point: 2 m (altitude_agl) under it.
-    assert abs(wps[0, 2] - 2.0) < 1e-6
-    fence = np.array(plan["geoFence"]["polygons"][0]["polygon"])
-    fx, fy = Transformer.from_crs("EPSG:4326", UTM32, always_xy=True).transform(
-        fence[:, 1], fence[:, 0]
-    )
-    assert (
-        Polygon(np.column_stack([fx, fy])).buffer(1e-6).contains(shapely.points(csv[:, 1:3])).all()
-    )
-
-
-def test_pymavlink_reads_the_waypoints_file(utm_plan):
-    """mavwp loads mission.waypoints: home, then the same items as mission.plan, with the
-    coordinates to the text format's 1e-6 deg."""
-    from pymavlink import mavwp
-
-    out = utm_plan[1]
-    assert (out / "mission.waypoints").read_text().startswith("QGC WPL 110\n")
-    loader = mavwp.MAVWPLoader()
-    n = loader.load(str(out / "mission.waypoints"))
-    items = json.loads((out / "mission.plan").read_text())["mission"]["items"]
-    assert n == len(items) + 1 == loader.count()
-    home = loader.wp(0)
-    plan_home = json.loads((out / "mission.plan").read_text())["mission"]["plannedHomePosition"]
-    assert home.frame == 0 and home.command == 16
-    np.testing.assert_allclose([home.x, home.y, home.z], plan_home, atol=5e-7)
-    for k, item in enumerate(items, start=1):
-        wp = loader.wp(k)
-        assert (wp.command, wp.frame) == (item["command"], item["frame"])
-        p = [0.0 if v is None else v for v in item["params"]]
-        np.testing.assert_allclose(
-            [wp.param1, wp.param2, wp.param3, wp.param4, wp.x, wp.y, wp.z], p, atol=5e-7
-        )
-
-
 def test_origin_lla_is_a_local_level_frame(tmp_path):
     """With `origin_lla`, map (x, y) is east and north of that point: the exported way-points'
     geodesic distance and azimuth from it (pyproj's Geod) are hypot(x, y) and atan2(x, y)."""
     lat0, lon0, alt0 = 44.7, 8.05, 250.0
-    mission = _shifted_copy(
+    mission = shifted_hexagon(
         tmp_path / "sc", (0.0, 0.0), extra=f"origin_lla: [{lat0}, {lon0}, {alt0}]\n"
     )
     out = tmp_path / "out"
     r = run("plan", mission, "--out", out)
     assert r.returncode == 0, r.stderr
     plan = json.loads((out / "mission.plan").read_text())
-    wps = np.array([i["params"][4:] for i in plan["mission"]["items"] if i["command"] == 16])
+    features = json.loads((out / "path.geojson").read_text())["features"]
+    wps = [f["geometry"]["coordinates"] for f in features if f["properties"]["name"] == "way-point"]
+    wps = np.array(wps)[:, [1, 0, 2]]  # (lat, lon, h)
     csv = _waypoints(out)
+    assert len(wps) == len(csv)
     az, _, dist = Geod(ellps="WGS84").inv(
         np.full(len(wps), lon0), np.full(len(wps), lat0), wps[:, 1], wps[:, 0]
     )
     np.testing.assert_allclose(dist, np.hypot(csv[:, 1], csv[:, 2]), atol=1e-3)
     bearing = np.degrees(np.arctan2(csv[:, 1], csv[:, 2]))
-    np.testing.assert_allclose(np.angle(np.exp(1j * np.radians(az - bearing))), 0, atol=1e-5)
+    # Across the bearing, to a millimetre (path.geojson keeps 1e-9 deg, about 0.1 mm).
+    across = dist * np.angle(np.exp(1j * np.radians(az - bearing)))
+    np.testing.assert_allclose(across, 0, atol=1e-3)
     # Heights: map z above alt0; plannedHomePosition is AMSL.
     home = plan["mission"]["plannedHomePosition"]
     np.testing.assert_allclose(home[2], alt0 + csv[0, 3] - 2.0, atol=1e-6)
@@ -195,7 +90,7 @@ def test_dem_in_wgs84_is_reprojected_to_the_missions_crs(tmp_path):
     """A plane sampled on a WGS84 grid (degrees) and the same plane on a UTM grid give the
     same ground under the map (the reprojection is bilinear, exact on a plane up to the
     projection's curvature over a pixel)."""
-    mission = _shifted_copy(tmp_path / "sc", (E0, N0), UTM32)
+    mission = shifted_hexagon(tmp_path / "sc", (E0, N0), UTM32)
     to_wgs = Transformer.from_crs(UTM32, "EPSG:4326", always_xy=True)
     to_utm = Transformer.from_crs("EPSG:4326", UTM32, always_xy=True)
     lon0, lat0 = to_wgs.transform(E0 - 10.0, N0 + 25.0)  # north-west corner, beyond the map
@@ -222,7 +117,7 @@ def test_dem_in_wgs84_is_reprojected_to_the_missions_crs(tmp_path):
 
 def test_geographic_dem_without_georeference_is_refused(tmp_path):
     d = tmp_path / "sc"
-    mission = _shifted_copy(d, (0.0, 0.0))
+    mission = shifted_hexagon(d, (0.0, 0.0))
     write_dem(d / "dem.tif", np.zeros((50, 50)), 7.9, 44.7, 1e-5, crs="EPSG:4326")
     r = run("plan", mission, "--out", tmp_path / "out")
     assert r.returncode == 2 and ": crs: the DEM is in degrees" in r.stderr, r.stderr
@@ -419,7 +314,7 @@ def test_bad_vector_features(tmp_path):
 
 def test_dem_that_misses_the_field_after_reprojection(tmp_path):
     d = tmp_path / "sc"
-    mission = _shifted_copy(d, (E0, N0), UTM32)
+    mission = shifted_hexagon(d, (E0, N0), UTM32)
     lon, lat = Transformer.from_crs(UTM32, "EPSG:4326", always_xy=True).transform(E0, N0)
     write_dem(d / "dem.tif", np.zeros((20, 20)), lon, lat, 1e-5, crs="EPSG:4326")  # too small
     r = run("plan", mission, "--out", tmp_path / "out")
@@ -443,34 +338,3 @@ def test_plan_mission_obstacle_in_crs_coordinates(utm_plan):
     (ob,) = plan.obstacles()
     origin = plan.field.frame_origin
     assert abs(ob.x + origin[0] - (E0 + 12.0)) < 1e-9 and abs(ob.y + origin[1] - (N0 + 3.0)) < 1e-9
-
-
-def test_sorties_export_one_autopilot_mission_a_battery(tmp_path):
-    """With `endurance`, each sortie is its own mission (mission_sortie_<k>.plan, mission.plan
-    the first's): take-off at home to the flight height, that sortie's airborne way-points of
-    waypoints.csv (pyproj back to UTM, within 1 cm), return and land at home."""
-    mission = _shifted_copy(tmp_path / "sc", (E0, N0), UTM32, extra="endurance: 150\n")
-    out = tmp_path / "out"
-    r = run("plan", mission, "--out", out)
-    assert r.returncode == 0, r.stderr
-    csv = _waypoints(out)
-    n = int(csv[:, 11].max())
-    assert n >= 2
-    assert (out / "mission.plan").read_text() == (out / "mission_sortie_1.plan").read_text()
-    to_utm = Transformer.from_crs("EPSG:4326", UTM32, always_xy=True)
-    home = csv[0, 1:3]
-    for k in range(1, n + 1):
-        items = json.loads((out / f"mission_sortie_{k}.plan").read_text())["mission"]["items"]
-        assert items[0]["command"] == 22 and abs(items[0]["params"][6] - 2.0) < 1e-6
-        assert [i["command"] for i in items[-2:]] == [20, 21]
-        wps = np.array([i["params"][4:] for i in items if i["command"] == 16])
-        x, y = to_utm.transform(wps[:, 1], wps[:, 0])
-        mine = csv[csv[:, 11] == k]
-        # The pad's rows (a 1.5 m climb takes one interval: no way-point inside it).
-        on_pad = (np.hypot(*(mine[:, 1:3] - home).T) < 1e-6) & (mine[:, 3] < mine[0, 3] + 1.0)
-        airborne = mine[~on_pad]
-        assert len(wps) == len(airborne)
-        assert np.hypot(x - airborne[:, 1], y - airborne[:, 2]).max() < 0.01
-        lat, lon = items[-1]["params"][4:6]
-        hx, hy = to_utm.transform(lon, lat)
-        assert np.hypot(hx - home[0], hy - home[1]) < 0.01

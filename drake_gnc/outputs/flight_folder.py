@@ -19,6 +19,7 @@ from pathlib import Path
 
 from drake_gnc.config import load_mission
 from drake_gnc.interrupts import deferred_sigint
+from drake_gnc.outputs.exports import plan_exports
 from drake_gnc.outputs.folders import atomic_folder
 from drake_gnc.outputs.metrics import outcome_metrics
 from drake_gnc.outputs.plan_files import write_plan
@@ -36,6 +37,7 @@ class FlightResult:
     replay_bytes: int
     report_time_s: float
     plan: object = None  # planning.plan.Plan
+    exports: list = dataclasses.field(default_factory=list)  # exports.AutopilotMission
 
 
 class ProgressBar:
@@ -74,7 +76,7 @@ def diagram_picture(diagram, folder):
     return svg.stdout[svg.stdout.find("<svg") :]
 
 
-def _write_folder(outcome: Outcome, tmp: Path, metrics=None):
+def _write_folder(outcome: Outcome, tmp: Path, metrics=None, missions=None):
     """The flight's files into the (temporary) folder `tmp`; returns (metrics, replay's
     size in bytes). A Ctrl-C is taken between the files: one inside matplotlib's or Meshcat's
     finalizers (weakref callbacks) would be printed and ignored, and the run go on."""
@@ -82,7 +84,7 @@ def _write_folder(outcome: Outcome, tmp: Path, metrics=None):
     with deferred_sigint() as interrupted:
         metrics = outcome_metrics(outcome) if metrics is None else dict(metrics)
         interrupted()
-        write_plan(plan, tmp, log)
+        write_plan(plan, tmp, log, missions)
         save_log(tmp / "log.npz", log, plan.field.frame_origin)
         interrupted()
         t0 = time.perf_counter()
@@ -115,12 +117,15 @@ def fly(mission_path, out, seed=None, progress=None, t_final=None) -> FlightResu
         mission = dataclasses.replace(mission, seed=int(seed))
     with deferred_sigint():  # numba compiles the planner where it first calls it (interrupts)
         plan = plan_mission(mission)
+    missions = plan_exports(plan)  # refused now (export.max_items), not after the flight
     with atomic_folder(out) as tmp:
         raw = tmp / "log.stream"
         outcome = simulate_mission(
             mission, plan, progress=progress, t_final=t_final, sink=StreamedLog(raw)
         )
-        metrics, replay_bytes = _write_folder(outcome, tmp)
+        metrics, replay_bytes = _write_folder(outcome, tmp, missions=missions)
         outcome.log = None
         shutil.rmtree(raw)
-    return FlightResult(Path(out), metrics, replay_bytes, metrics["report_build_time_s"], plan)
+    return FlightResult(
+        Path(out), metrics, replay_bytes, metrics["report_build_time_s"], plan, missions
+    )

@@ -152,10 +152,11 @@ def georeference_summary(field):
     }
 
 
-def write_plan(plan: Plan, folder, log=None):
+def write_plan(plan: Plan, folder, log=None, missions=None):
     """Write waypoints.csv, trajectory.npz, plan.json and plan.png into `folder`, positions in
     the map frame (the planner's local frame shifted back by `frame_origin`); a georeferenced
-    mission's autopilot and GIS files too (`exports`, with the flown path of `log`)."""
+    mission's autopilot and GIS files too (`exports`: `missions`, computed when None, with
+    the flown path of `log`)."""
     from drake_gnc.outputs.exports import write_exports
     from drake_gnc.outputs.report import plot_plan
 
@@ -195,4 +196,4 @@ def write_plan(plan: Plan, folder, log=None):
     (folder / "plan.json").write_text(json.dumps(plan_summary(plan), indent=2) + "\n")
     plot_plan(plan, folder / "plan.png")
     if plan.field.georef is not None:
-        write_exports(plan, folder, log)
+        write_exports(plan, folder, log, missions)

@@ -326,3 +326,11 @@ def _split(n, usable_s, climb_s, transit_s, coverage_s, file):
         cuts.append((int(choice[j]), j - 1))
         j = choice[j]
     return cuts[::-1]
+
+
+def way_home(path: CoveragePath, pad: OccupancyGrid, home_xy):
+    """The way back from the coverage path's end to home (K, 2), m, local frame, through the
+    free space the sorties' transits take (None when there is none): the paper's flight ends
+    at its last corner, and an autopilot mission flies home from there to land."""
+    leg = Transits(path.roomy, home_xy, pad).path_to(path.vertices[-1])
+    return None if leg is None else leg[::-1]
