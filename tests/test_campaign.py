@@ -188,10 +188,51 @@ def test_campaign_writes_its_page_and_folders(local_campaign):
     assert blue.sum() + red.sum() > 300, "the campaign's figures did not show"
 
 
+def _history_table(out):
+    """The page's history rows, read with the standard library's HTML parser."""
+    from html.parser import HTMLParser
+
+    class Rows(HTMLParser):
+        def __init__(self):
+            super().__init__()
+            self.rows, self.inside, self.cell = [], False, None
+
+        def handle_starttag(self, tag, attrs):
+            if tag == "table":
+                self.inside = dict(attrs).get("id") == "history"
+            elif self.inside and tag == "tr":
+                self.rows.append([])
+            elif self.inside and tag == "td":
+                self.cell = ""
+
+        def handle_endtag(self, tag):
+            if tag == "table":
+                self.inside = False
+            elif self.inside and tag == "td":
+                self.rows[-1].append(self.cell)
+                self.cell = None
+
+        def handle_data(self, data):
+            if self.cell is not None:
+                self.cell += data
+
+    parser = Rows()
+    parser.feed((out / "campaign.html").read_text())
+    return parser.rows[1:]  # after the header
+
+
 def test_resuming_flies_only_what_is_missing(local_campaign):
+    """A resume flies only the runs without metrics, and the page keeps every command's
+    runs, wall time and throughput (history.json), with the totals; runs.csv has each
+    column once."""
     tmp, path, out, _ = local_campaign
     before = {p: p.stat().st_mtime_ns for p in (out / "runs").glob("*/metrics.json")}
     rows = _rows(out)
+    with open(out / "runs.csv") as f:
+        header = next(csv.reader(f))
+    assert len(header) == len(set(header)) and "seed" in header
+    (first,) = json.loads((out / "history.json").read_text())
+    assert first["runs"] == [0, 1, 2] and first["flown"] == 3 and first["flights_per_minute"] > 0
     r = run("campaign", path, "--out", out, "--workers", 1, timeout=600)
     assert r.returncode == 0, r.stderr
     assert "0 flown" in r.stdout
@@ -203,6 +244,12 @@ def test_resuming_flies_only_what_is_missing(local_campaign):
     assert r.returncode == 0 and "1 flown" in r.stdout, r.stdout + r.stderr
     assert not list((out / "runs").glob(".*"))
     assert [_without_timings(x) for x in _rows(out)] == [_without_timings(x) for x in rows]
+    history = json.loads((out / "history.json").read_text())
+    assert history[0] == first and [h["runs"] for h in history] == [[0, 1, 2], [1]]
+    table = _history_table(out)
+    assert [row[3] for row in table] == ["3", "1", "4"]  # runs flown, then the total
+    assert table[0][2] == "LocalCluster of 2 workers" and table[1][2] == "LocalCluster of 1 workers"
+    assert float(table[0][4]) == pytest.approx(first["wall_s"], abs=0.05)
     for p, t in before.items():
         if p.parent.name != "1":
             assert p.stat().st_mtime_ns == t
@@ -215,8 +262,11 @@ def _free_port():
 
 
 def test_a_killed_worker_loses_no_run(tmp_path):
-    """A scheduler and two workers as separate processes; one worker is killed while it
-    flies: its run is flown by the other, and every run is in runs.csv once."""
+    """A scheduler and two workers as separate processes; one worker is killed once runs
+    have finished on both: its run in flight is flown by the other, the terminal says so,
+    every run is in runs.csv once, and no finished run's metrics.json is written again (a
+    result pinned on the lost worker would be recomputed, and the worst runs' folders are
+    added beside it)."""
     port = _free_port()
     address = f"tcp://127.0.0.1:{port}"
     dask = [sys.executable, "-m", "distributed.cli.dask_scheduler"]
@@ -251,7 +301,8 @@ def test_a_killed_worker_loses_no_run(tmp_path):
                     stderr=subprocess.STDOUT,
                 )
             )
-        path = _campaign(tmp_path, runs=4, vary={"seed": [11, 12, 13, 14]}, t_final=30.0)
+        seeds = [11, 12, 13, 14, 15, 16]
+        path = _campaign(tmp_path, runs=len(seeds), vary={"seed": seeds}, t_final=20.0)
         out = tmp_path / "out"
         camp = subprocess.Popen(
             [
@@ -270,12 +321,15 @@ def test_a_killed_worker_loses_no_run(tmp_path):
             text=True,
             env=env,
         )
-        # Kill worker 0 once the flights are under way (the first run has finished: every
-        # worker has started one).
+        # Kill worker 0 once two runs have finished (each worker has flown one, as a rule).
         deadline = time.time() + 300
-        while not list((out / "runs").glob("*/metrics.json")) and time.time() < deadline:
-            time.sleep(0.2)
+        while len(list((out / "runs").glob("*/metrics.json"))) < 2 and time.time() < deadline:
+            time.sleep(0.1)
         procs[1].send_signal(signal.SIGKILL)
+        written = {
+            f: (f.stat().st_ino, f.stat().st_mtime_ns)
+            for f in (out / "runs").glob("*/metrics.json")
+        }
         try:
             stdout, stderr = camp.communicate(timeout=600)
         except subprocess.TimeoutExpired:
@@ -283,12 +337,16 @@ def test_a_killed_worker_loses_no_run(tmp_path):
             w1 = (tmp_path / "w1.log").read_text()[-3000:]
             raise AssertionError(f"the campaign hung; the surviving worker's log:\n{w1}") from None
         assert camp.returncode == 0, stderr
+        assert "campaign: lost worker tcp://" in stderr
+        for f, stamp in written.items():
+            assert (f.stat().st_ino, f.stat().st_mtime_ns) == stamp, f"{f} written again"
+        assert len(written) >= 2 and any((f.parent / "report.html").is_file() for f in written)
         rows = _rows(out)
-        assert sorted(int(r["run"]) for r in rows) == [0, 1, 2, 3]
-        assert [int(r["seed"]) for r in rows] == [11, 12, 13, 14]
+        assert sorted(int(r["run"]) for r in rows) == list(range(len(seeds)))
+        assert [int(r["seed"]) for r in rows] == seeds
         for r in rows:
             m = json.loads((out / "runs" / r["run"] / "metrics.json").read_text())
-            assert m["seed"] == int(r["seed"]) and m["flight_time_s"] == pytest.approx(30.0)
+            assert m["seed"] == int(r["seed"]) and m["flight_time_s"] == pytest.approx(20.0)
     finally:
         for p in procs:
             p.kill()
@@ -377,6 +435,89 @@ def test_a_cluster_without_workers_stops_the_campaign_instead_of_hanging(tmp_pat
     finally:
         scheduler.kill()
         scheduler.wait()
+
+
+def _scheduler(port, log):
+    return subprocess.Popen(
+        [sys.executable, "-m", "distributed.cli.dask_scheduler", "--host", "127.0.0.1",
+         "--port", str(port), "--no-dashboard"],
+        stdout=log, stderr=subprocess.STDOUT,
+    )  # fmt: skip
+
+
+@pytest.mark.parametrize(
+    "address, reason",
+    [
+        ("bogus", "'bogus' is not an address such as tcp://host:8786"),
+        ("tcp://127.0.0.1", "'tcp://127.0.0.1' has no host:port"),
+        ("tcp://127.0.0.1:1", "no dask scheduler answers at tcp://127.0.0.1:1 within 5 s"),
+        ("tcp://no-such-host.invalid:8786", "no dask scheduler answers at tcp://no-such-host"),
+    ],
+)
+def test_a_bad_scheduler_address_is_bad_input(tmp_path, address, reason):
+    """Exit 2 within a few seconds, one line naming the option and why, nothing in --out."""
+    path = _campaign(tmp_path, runs=2, vary={"seed": [1, 2]}, t_final=2.0)
+    t0 = time.time()
+    r = run("campaign", path, "--out", tmp_path / "out", "--scheduler", address)
+    assert time.time() - t0 < 30
+    assert r.returncode == 2, r.stderr
+    (line,) = r.stderr.strip().splitlines()
+    assert line.startswith(f"error: (command line): --scheduler: {reason}")
+    assert not (tmp_path / "out").exists()
+
+
+def test_a_lost_scheduler_stops_the_campaign_and_the_same_command_resumes(tmp_path):
+    """The scheduler is killed mid-campaign: exit 1, one line saying so with the runs kept
+    and the command to run again; that command, with a new scheduler and worker, flies only
+    the runs missing and completes the campaign."""
+    port = _free_port()
+    address = f"tcp://127.0.0.1:{port}"
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    worker = [sys.executable, "-m", "distributed.cli.dask_worker", address, "--nthreads", "1",
+              "--no-nanny", "--no-dashboard"]  # fmt: skip
+    seeds = [21, 22, 23, 24]
+    path = _campaign(tmp_path, runs=len(seeds), vary={"seed": seeds}, t_final=15.0)
+    out = tmp_path / "out"
+    with open(tmp_path / "cluster.log", "w") as log:
+        procs = [_scheduler(port, log)]
+        try:
+            time.sleep(3)
+            procs.append(subprocess.Popen(worker, env=env, stdout=log, stderr=subprocess.STDOUT))
+            camp = subprocess.Popen(
+                [sys.executable, "-m", "drake_gnc", "campaign", str(path), "--out", str(out),
+                 "--scheduler", address],
+                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
+            )  # fmt: skip
+            deadline = time.time() + 300
+            while not list((out / "runs").glob("*/metrics.json")) and time.time() < deadline:
+                time.sleep(0.1)
+            for p in procs[::-1]:  # the worker too: nothing may finish after the stop
+                p.kill()
+                p.wait()
+            _, stderr = camp.communicate(timeout=180)
+            assert camp.returncode == 1, stderr
+            line = stderr.strip().splitlines()[-1]
+            assert line.startswith("campaign: stopped: lost the dask scheduler"), line
+            done = len(list((out / "runs").glob("*/metrics.json")))
+            assert f"{done} of {len(seeds)} runs are done and kept" in line
+            command = line.split("run `")[1].split("`")[0]
+            assert (
+                command == f"drake-gnc campaign {path} --out {out.resolve()} --scheduler {address}"
+            )
+            for p in procs:
+                p.kill()
+                p.wait()
+            procs = [_scheduler(port, log)]
+            time.sleep(3)
+            procs.append(subprocess.Popen(worker, env=env, stdout=log, stderr=subprocess.STDOUT))
+            r = run(*command.split()[1:], env=env)
+            assert r.returncode == 0, r.stderr
+            assert f"{len(seeds) - done} flown" in r.stdout
+            assert [int(row["seed"]) for row in _rows(out)] == seeds
+        finally:
+            for p in procs:
+                p.kill()
+                p.wait()
 
 
 REPLAY_ON_A_THREAD = """

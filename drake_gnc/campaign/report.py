@@ -69,6 +69,8 @@ def summary(prepared, metrics: dict, wall_s, flown, fly_wall_s, workers) -> dict
         "flying_wall_s": fly_wall_s,
         "simulated_s": sim,
     }
+    if workers:
+        out["workers"] = workers
     if flown and fly_wall_s > 0:
         out["flights_per_minute"] = 60.0 * flown / fly_wall_s
         if workers:
@@ -163,7 +165,28 @@ def _figures(prepared, metrics):
     return figs
 
 
-def write_campaign_report(path, prepared, metrics: dict, s: dict):
+def _history_rows(history):
+    """The page's table of the commands that flew runs, and their totals."""
+    rows = []
+    for k, h in enumerate(history, start=1):
+        per_core = h.get("flights_per_core_hour")
+        rows.append(
+            (k, h["ended_utc"], h["cluster"], h["flown"], f"{h['wall_s']:.1f}",
+             f"{h['flying_wall_s']:.1f}",
+             "-" if h.get("flights_per_minute") is None else f"{h['flights_per_minute']:.2f}",
+             "-" if per_core is None else f"{per_core:.0f}")
+        )  # fmt: skip
+    flown = sum(h["flown"] for h in history)
+    wall = sum(h["wall_s"] for h in history)
+    flying = sum(h["flying_wall_s"] for h in history)
+    rate = f"{60.0 * flown / flying:.2f}" if flying > 0 else "-"
+    rows.append(("all", "", "", flown, f"{wall:.1f}", f"{flying:.1f}", rate, ""))
+    return "\n".join(
+        "<tr>" + "".join(f"<td>{html.escape(str(v))}</td>" for v in row) + "</tr>" for row in rows
+    )
+
+
+def write_campaign_report(path, prepared, metrics: dict, s: dict, history=()):
     lo, hi = s["success_rate_95ci"]
     pct = s["max_position_error_mm_percentiles"]
     rows = [
@@ -174,13 +197,7 @@ def write_campaign_report(path, prepared, metrics: dict, s: dict):
             f"{100 * s['success_rate']:.1f} % (95 % CI {100 * lo:.1f}-{100 * hi:.1f} %)",
         ),
         *((f"max tracking error {k} (mm)", f"{v:.2f}") for k, v in pct.items()),
-        ("flown in this command", s["flown_now"]),
-        ("wall time (s)", f"{s['wall_s']:.1f}"),
     ]
-    if "flights_per_minute" in s:
-        rows.append(("flights per minute", f"{s['flights_per_minute']:.2f}"))
-    if "flights_per_core_hour" in s:
-        rows.append(("flights per core-hour", f"{s['flights_per_core_hour']:.0f}"))
     table = "\n".join(
         f"<tr><td>{html.escape(str(k))}</td><td>{html.escape(str(v))}</td></tr>" for k, v in rows
     )
@@ -222,6 +239,14 @@ def write_campaign_report(path, prepared, metrics: dict, s: dict):
 <h2>Summary</h2>
 <table id="summary">
 {table}
+</table>
+<h2>Commands that flew runs</h2>
+<p>Each command that flew runs of this campaign (a resumed campaign adds one), from
+<code>history.json</code>; the flying time is from the runs' submission to the last one's end.</p>
+<table id="history"><tr><td>command</td><td>ended (UTC)</td><td>cluster</td><td>runs flown</td>
+<td>wall time (s)</td><td>flying time (s)</td><td>flights per minute</td>
+<td>flights per core-hour</td></tr>
+{_history_rows(history)}
 </table>
 <h2>Outcomes by reason</h2>
 <p>The least corridor coverage of a completed flight: {least}.</p>

@@ -84,12 +84,19 @@ def _plan_and_loop(mission):
 
 
 def fly_run(mission_data, mission_path, run_dir, t_final=None, folder=False):
-    """One campaign flight; writes `run_dir` atomically (metrics.json, and with `folder` or
-    when the flight fails, everything `fly` writes); returns its metrics. A run that fails
-    with our bug records it as its failure instead of losing the run."""
+    """One campaign flight; writes `run_dir` atomically (metrics.json, and when the flight
+    fails, everything `fly` writes); returns its metrics. With `folder`, a run already flown
+    gets the rest of its flight folder beside its metrics.json, which is never written twice.
+    A run whose files are there already is not flown again (a task the scheduler runs a
+    second time). A run that fails with our bug records it as its failure instead of losing
+    the run."""
     from drake_gnc.outputs.flight_folder import write_flight
     from drake_gnc.sim.mission import simulate_mission
 
+    run_dir = Path(run_dir)
+    done = run_dir / ("report.html" if folder else "metrics.json")
+    if done.is_file():
+        return json.loads((run_dir / "metrics.json").read_text())
     mission = parse_mission(mission_data, mission_path)
     try:
         plan, loop = _plan_and_loop(mission)
@@ -105,11 +112,28 @@ def fly_run(mission_data, mission_path, run_dir, t_final=None, folder=False):
             (tmp / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
         return metrics
     metrics = outcome_metrics(outcome)
+    if folder and (run_dir / "metrics.json").is_file():
+        _add_folder(outcome, run_dir, metrics)
+        return json.loads((run_dir / "metrics.json").read_text())
     if folder or not metrics["mission_completed"]:
         return write_flight(outcome, run_dir, metrics).metrics
     with atomic_folder(run_dir) as tmp:
         (tmp / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
     return metrics
+
+
+def _add_folder(outcome, run_dir, metrics):
+    """The flight folder's files but metrics.json into `run_dir`, each by an atomic rename and
+    the report last: its presence says the folder is whole."""
+    from drake_gnc.outputs.flight_folder import write_flight
+
+    staged = run_dir.with_name(f".{run_dir.name}.folder")  # hidden: swept as stale on resume
+    shutil.rmtree(staged, ignore_errors=True)
+    write_flight(outcome, staged, metrics)
+    for f in sorted(staged.iterdir(), key=lambda f: f.name == "report.html"):
+        if f.name != "metrics.json":
+            os.replace(f, run_dir / f.name)
+    shutil.rmtree(staged)
 
 
 # --------------------------------------------------------------------------- the driver
@@ -145,11 +169,40 @@ class CampaignProgress:
         self.stream.flush()
 
 
-def _client(workers, scheduler):
+# s to reach a given scheduler before the address is bad input (dask's default is 30 s).
+SCHEDULER_CONNECT_S = 5.0
+
+
+def _connect(scheduler):
+    """A client of the running scheduler at `scheduler`; InputError (exit 2) for an address
+    that is malformed or that does not answer within SCHEDULER_CONNECT_S."""
+    from distributed import Client
+    from distributed.comm import parse_address
+
+    where = ("(command line)", "--scheduler")
+    try:
+        scheme, loc = parse_address(scheduler, strict=True)
+    except (ValueError, TypeError):
+        raise InputError(
+            *where, f"{scheduler!r} is not an address such as tcp://host:8786"
+        ) from None
+    host, _, port = loc.rpartition(":")
+    if scheme in ("tcp", "tls") and not (host and port.isdigit()):
+        raise InputError(*where, f"{scheduler!r} has no host:port") from None
+    try:
+        return Client(scheduler, timeout=f"{SCHEDULER_CONNECT_S}s")
+    except (OSError, TimeoutError) as e:
+        reason = " ".join(str(e).split()) or type(e).__name__
+        raise InputError(
+            *where,
+            f"no dask scheduler answers at {scheduler} within {SCHEDULER_CONNECT_S:.0f} s "
+            f"({reason})",
+        ) from None
+
+
+def _local_cluster(workers):
     from distributed import Client, LocalCluster
 
-    if scheduler:
-        return Client(scheduler, timeout="30s"), None
     cluster = LocalCluster(
         n_workers=workers,
         threads_per_worker=1,
@@ -166,6 +219,8 @@ def run_campaign(path, out, workers=None, scheduler=None, progress=None) -> dict
 
     campaign = load_campaign(path)
     prepared = prepare(campaign)
+    if workers is not None and workers < 1:
+        raise InputError("(command line)", "--workers", f"must be >= 1, got {workers}")
     out = Path(out).resolve()
     sig = _signature(prepared)
     stamp = out / "campaign.json"
@@ -178,6 +233,9 @@ def run_campaign(path, out, workers=None, scheduler=None, progress=None) -> dict
             raise InputError(out, "(folder)", "holds another campaign's runs: give another --out")
     elif out.exists() and any(out.iterdir()):
         raise InputError(out, "(folder)", "exists and is not a campaign folder")
+    client = cluster = None
+    if scheduler:  # a bad address is refused before anything is written
+        client = _connect(scheduler)
     (out / "runs").mkdir(parents=True, exist_ok=True)
     _write_atomic(stamp, json.dumps(sig, indent=1) + "\n")
     runs_dir = out / "runs"
@@ -190,18 +248,21 @@ def run_campaign(path, out, workers=None, scheduler=None, progress=None) -> dict
     todo = [r for r in range(campaign.runs) if not done(r)]
     workers = workers or os.cpu_count() or 1
     t0 = time.perf_counter()
-    client = cluster = None
+    resume = f"drake-gnc campaign {path} --out {out}" + (
+        f" --scheduler {scheduler}" if scheduler else ""
+    )
     try:
         fly_wall = 0.0
         if todo:
-            client, cluster = _client(workers, scheduler)
-            fly_wall = _fly_all(client, prepared, todo, runs_dir, progress)
+            if client is None:
+                client, cluster = _local_cluster(workers)
+            fly_wall = _fly_all(client, prepared, todo, runs_dir, progress, resume)
         metrics = {r: _read(runs_dir, r) for r in range(campaign.runs)}
         worst = _worst(metrics, runs_dir)
         if worst:  # flown again (the same flight: same seed) to write their folders
             if client is None:
-                client, cluster = _client(workers, scheduler)
-            _fly_all(client, prepared, worst, runs_dir, None, folder=True)
+                client, cluster = _local_cluster(workers)
+            _fly_all(client, prepared, worst, runs_dir, None, resume, folder=True)
             metrics.update({r: _read(runs_dir, r) for r in worst})
     finally:
         if client is not None:
@@ -211,8 +272,34 @@ def run_campaign(path, out, workers=None, scheduler=None, progress=None) -> dict
     wall = time.perf_counter() - t0
     _write_atomic(out / "runs.csv", runs_csv(prepared, metrics))
     s = summary(prepared, metrics, wall, len(todo), fly_wall, workers if not scheduler else None)
-    write_campaign_report(out / "campaign.html", prepared, metrics, s)
+    history = _history(out, todo, s, scheduler)
+    write_campaign_report(out / "campaign.html", prepared, metrics, s, history)
     return s
+
+
+def _history(out, flown, s, scheduler):
+    """history.json: one entry a command that flew runs (when, the runs, its wall and flying
+    time, the cluster and its throughput), this command's added; returns the entries."""
+    path = out / "history.json"
+    try:
+        entries = json.loads(path.read_text()) if path.is_file() else []
+    except (OSError, ValueError):
+        entries = []  # a history cut short by a crash: the runs themselves are on disk
+    if flown:
+        entries.append(
+            {
+                "ended_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+                "runs": list(flown),
+                "flown": len(flown),
+                "wall_s": s["wall_s"],
+                "flying_wall_s": s["flying_wall_s"],
+                "cluster": scheduler or f"LocalCluster of {s.get('workers')} workers",
+                "flights_per_minute": s.get("flights_per_minute"),
+                "flights_per_core_hour": s.get("flights_per_core_hour"),
+            }
+        )
+        _write_atomic(path, json.dumps(entries, indent=1) + "\n")
+    return entries
 
 
 def _read(runs_dir, run):
@@ -228,9 +315,14 @@ def _worst(metrics, runs_dir):
     return [r for r in flown[:n] if not (runs_dir / str(r) / "report.html").is_file()]
 
 
-def _fly_all(client, prepared, runs, runs_dir, progress, folder=False):
-    """Fly `runs` on the cluster; returns the wall time from submission to the last."""
-    from distributed import wait
+def _fly_all(client, prepared, runs, runs_dir, progress, resume, folder=False):
+    """Fly `runs` on the cluster; returns the wall time from submission to the last. Each
+    result is released as it arrives: nothing finished stays pinned on a worker, so a worker
+    lost later re-flies only the runs it was flying. Losing the scheduler, or every worker
+    for NO_WORKERS_S, stops the campaign (ClusterError): the runs done are on disk."""
+    from concurrent.futures import CancelledError
+
+    from distributed import KilledWorker, wait
 
     t0 = time.perf_counter()
     c = prepared.campaign
@@ -257,25 +349,50 @@ def _fly_all(client, prepared, runs, runs_dir, progress, folder=False):
         and (runs_dir / str(r) / "metrics.json").is_file()
         and not _read(runs_dir, r).get("mission_completed")
     )
-    finished, pending, idle_since = 0, set(futures), None
-    while pending:
+
+    def stop(what):
+        done = sum((runs_dir / str(r) / "metrics.json").is_file() for r in range(c.runs))
+        return ClusterError(
+            f"{what}; {done} of {c.runs} runs are done and kept: run `{resume}` again to fly "
+            "the rest"
+        )
+
+    finished, idle_since = 0, None
+    workers = set(client.scheduler_info().get("workers", {}))
+    while futures:
         try:
-            done, pending = wait(pending, timeout=5.0, return_when="FIRST_COMPLETED")
+            done, _ = wait(list(futures), timeout=5.0, return_when="FIRST_COMPLETED")
         except TimeoutError:  # none ended in the last 5 s
             done = set()
+        except CancelledError:  # the client cancels them all when the scheduler is lost
+            raise stop("lost the dask scheduler") from None
         for future in done:
-            m = future.result()
+            try:
+                m = future.result()
+            except KilledWorker:
+                raise stop(f"run {futures[future]} killed every worker that flew it") from None
+            except (CancelledError, OSError):
+                raise stop("lost the dask scheduler") from None
+            future.release()
+            del futures[future]
             finished += 1
             failed += 0 if m.get("mission_completed") else 1
             if progress:
                 progress(already + finished, failed, finished, len(runs))
+        if client.status not in ("running", "connecting", "newly-created"):
+            raise stop(f"lost the dask scheduler (client {client.status})")
+        now = set(client.scheduler_info().get("workers", {}))
+        for gone in sorted(workers - now):
+            print(
+                f"campaign: lost worker {gone}; its runs are flown again elsewhere", file=sys.stderr
+            )
+        workers = now
         # Runs wait for workers forever: with none for a while, say so and stop (resumable).
-        if pending and not client.scheduler_info().get("workers"):
+        if futures and not now:
             idle_since = idle_since or time.perf_counter()
             if time.perf_counter() - idle_since > NO_WORKERS_S:
-                raise ClusterError(
-                    f"no dask worker for {NO_WORKERS_S:.0f} s with {len(pending)} runs to fly; "
-                    "the runs done are kept: start workers and run the same command again"
+                raise stop(
+                    f"no dask worker for {NO_WORKERS_S:.0f} s with {len(futures)} runs to fly"
                 )
         else:
             idle_since = None
@@ -283,12 +400,13 @@ def _fly_all(client, prepared, runs, runs_dir, progress, folder=False):
 
 
 def runs_csv(prepared: Prepared, metrics: dict) -> str:
-    """runs.csv: `run`, each varied key, each metrics key (lists and mappings as JSON)."""
+    """runs.csv: `run`, each varied key, each other metrics key (lists and mappings as JSON);
+    each column once."""
     keys = list(prepared.campaign.vary)
-    mkeys = []
+    mkeys = []  # a metric named as a varied key (`seed`) is that key's column
     for r in sorted(metrics):
         for k in metrics[r]:
-            if k not in mkeys and k != "traceback":
+            if k not in mkeys and k not in keys and k != "traceback":
                 mkeys.append(k)
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
