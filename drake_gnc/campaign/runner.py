@@ -8,9 +8,10 @@ varied run by run, flown on dask.distributed (docs/campaigns.md).
   under DIR/runs/<run>/ (the whole flight folder for a failed flight). A worker keeps the
   plans and diagrams it built, per base mission: a diagram flies again in a new Context.
 - `run_campaign` drives it: a LocalCluster of worker processes, or a running scheduler;
-  only the runs without a `metrics.json` are flown; a worker that dies has its runs flown
-  elsewhere (the scheduler reschedules them); then the worst flights are flown again with
-  their folders, and `runs.csv` and `campaign.html` are written.
+  only the runs without a `metrics.json` are flown; a worker that dies has its runs in
+  flight flown elsewhere, and a lost scheduler stops the campaign for the same command to
+  resume (docs/campaigns.md has every fault); then the worst flights are flown again to add
+  their folders, and `runs.csv`, `history.json` and `campaign.html` are written.
 """
 
 from __future__ import annotations
@@ -236,22 +237,22 @@ def run_campaign(path, out, workers=None, scheduler=None, progress=None) -> dict
     client = cluster = None
     if scheduler:  # a bad address is refused before anything is written
         client = _connect(scheduler)
-    (out / "runs").mkdir(parents=True, exist_ok=True)
-    _write_atomic(stamp, json.dumps(sig, indent=1) + "\n")
-    runs_dir = out / "runs"
-    for stale in runs_dir.glob(".*"):  # a run's folder half-written by a worker that died
-        shutil.rmtree(stale, ignore_errors=True)
-
-    def done(run):
-        return (runs_dir / str(run) / "metrics.json").is_file()
-
-    todo = [r for r in range(campaign.runs) if not done(r)]
-    workers = workers or os.cpu_count() or 1
-    t0 = time.perf_counter()
-    resume = f"drake-gnc campaign {path} --out {out}" + (
-        f" --scheduler {scheduler}" if scheduler else ""
-    )
     try:
+        (out / "runs").mkdir(parents=True, exist_ok=True)
+        _write_atomic(stamp, json.dumps(sig, indent=1) + "\n")
+        runs_dir = out / "runs"
+        for stale in runs_dir.glob(".*"):  # a run's folder half-written by a worker that died
+            shutil.rmtree(stale, ignore_errors=True)
+
+        def done(run):
+            return (runs_dir / str(run) / "metrics.json").is_file()
+
+        todo = [r for r in range(campaign.runs) if not done(r)]
+        workers = workers or os.cpu_count() or 1
+        t0 = time.perf_counter()
+        resume = f"drake-gnc campaign {Path(path).resolve()} --out {out}" + (
+            f" --scheduler {scheduler}" if scheduler else ""
+        )
         fly_wall = 0.0
         if todo:
             if client is None:
