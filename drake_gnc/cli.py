@@ -11,6 +11,8 @@ is never half-written.
 from __future__ import annotations
 
 import argparse
+import logging
+import os
 import signal
 import sys
 import tempfile
@@ -22,6 +24,14 @@ from drake_gnc.interrupts import deferred_sigint
 from drake_gnc.outputs.folders import atomic_folder
 
 
+def _compile_notice():
+    """One line the first time a version of the package runs: numba compiles its kernels
+    (cached on disk after, drake_gnc/__init__.py)."""
+    cache = Path(os.environ.get("NUMBA_CACHE_DIR", ""))
+    if not cache.is_dir() or not any(cache.rglob("*.nbi")):
+        print("compiling kernels (about a minute, once)", file=sys.stderr, flush=True)
+
+
 def _plan(args):
     with deferred_sigint():  # Ctrl-C inside an extension's initialisation breaks the import
         from drake_gnc.config import load_mission
@@ -30,6 +40,7 @@ def _plan(args):
         from drake_gnc.planning.plan import plan_mission
 
     mission = load_mission(args.mission)
+    _compile_notice()
     with deferred_sigint():  # numba compiles the planner where it first calls it (interrupts)
         plan = plan_mission(mission)
     missions = plan_exports(plan)
@@ -44,26 +55,32 @@ def _plan(args):
 
 def _fly(args):
     with deferred_sigint():
+        from drake_gnc.config import load_mission
         from drake_gnc.outputs.exports import export_line
         from drake_gnc.outputs.flight_folder import ProgressBar, fly
         from drake_gnc.outputs.plan_files import corridor_line
 
+    load_mission(args.mission)  # bad input is said before the notice
+    _compile_notice()
     res = fly(args.mission, args.out, seed=args.seed, progress=ProgressBar())
     print(corridor_line(res.plan))
     if res.exports:
         print(export_line(res.exports))
     m = res.metrics
-    report = Path(args.out).resolve() / "report.html"
-    if not m["mission_completed"]:
-        print(f"flight: mission not completed: {m['failure']}", file=sys.stderr)
-        print(f"report: {report}")
-        return 1
-    print(
-        f"flight: max error {1e3 * m['max_position_error_m']:.2f} mm, "
-        f"RTF {m['realtime_factor']:.1f}, replay {res.replay_bytes / 1e6:.1f} MB"
-    )
-    print(f"report: {report}")
-    return 0
+    print(flight_line(m, Path(args.out).resolve()))
+    return 0 if m["mission_completed"] else 1
+
+
+def flight_line(m, out):
+    """The flight's last line: completed or not (why), coverage, tracking error, outputs."""
+    verdict = "completed" if m["mission_completed"] else f"not completed: {m['failure']}"
+    cov = m.get("corridor_coverage_fraction")
+    err = m.get("max_position_error_m")
+    facts = [
+        "coverage " + ("-" if cov is None else f"{100 * cov:.1f} %") + " of the flyable corridors",
+        "max tracking error " + ("-" if err is None else f"{1e3 * err:.2f} mm"),
+    ]
+    return f"{verdict}; {', '.join(facts)}; outputs in {out} (open report.html)"
 
 
 def _campaign(args):
@@ -72,6 +89,7 @@ def _campaign(args):
         from drake_gnc.campaign.spec import load_campaign
 
     total = load_campaign(args.campaign).runs
+    _compile_notice()  # the workers compile, each in its process, the first time
     s = run_campaign(args.campaign, args.out, args.workers, args.scheduler, CampaignProgress(total))
     lo, hi = s["success_rate_95ci"]
     print(
@@ -82,25 +100,69 @@ def _campaign(args):
     return 0
 
 
+PLAN_WRITES = (
+    "reads MISSION.yaml and the files it names (map, DEM or field); writes DIR/waypoints.csv, "
+    "trajectory.npz, plan.json, plan.png, and for a georeferenced mission mission.plan, "
+    "mission.waypoints (and one a sortie) and path.geojson"
+)
+FLY_WRITES = (
+    "reads what `plan` reads; plans as `plan` does, flies the closed loop in Drake, and writes "
+    "what `plan` writes plus "
+    "DIR/metrics.json, log.npz, replay.html, report.html and diagram.dot/.svg; exit 1 when the "
+    "mission is not completed (its folder says why)"
+)
+CAMPAIGN_WRITES = (
+    "reads CAMPAIGN.yaml and its base mission; flies every run on dask.distributed and writes "
+    "DIR/campaign.json, runs/<run>/metrics.json (and full folders for the failed and the worst "
+    "runs), runs.csv, history.json and campaign.html; the same command on the same DIR resumes"
+)
+EPILOG = (
+    "Exit codes: 0 done, 1 not completed (or a campaign stopped by its cluster), 2 bad input "
+    "(one line: error: FILE: KEY: what is wrong), 3 internal error, 130 interrupted. Outputs "
+    "are written whole or not at all. docs/contracts.md has every file and key."
+)
+
+
 def main(argv=None):
-    ap = argparse.ArgumentParser(prog="drake-gnc", description=__doc__.splitlines()[0])
-    sub = ap.add_subparsers(dest="command", required=True)
-    p = sub.add_parser("plan", help="coverage path, way-points and trajectory")
-    p.add_argument("mission", type=Path)
-    p.add_argument("--out", type=Path, required=True)
+    ap = argparse.ArgumentParser(
+        prog="drake-gnc",
+        description="Plan, fly and report quadrotor coverage flights over vineyards "
+        "(Mokrane et al., Sensors 2022, in Drake).",
+        epilog=EPILOG,
+    )
+    sub = ap.add_subparsers(dest="command", required=True, metavar="{plan,fly,campaign}")
+    p = sub.add_parser(
+        "plan", help="coverage path, way-points and trajectory: " + PLAN_WRITES,
+        description=PLAN_WRITES, epilog=EPILOG,
+    )  # fmt: skip
+    p.add_argument("mission", type=Path, help="MISSION.yaml")
+    p.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder")
     p.set_defaults(run=_plan)
-    f = sub.add_parser("fly", help="plan, simulate the closed loop, write the report")
-    f.add_argument("mission", type=Path)
-    f.add_argument("--out", type=Path, required=True)
+    f = sub.add_parser(
+        "fly", help="plan and fly one mission: " + FLY_WRITES, description=FLY_WRITES,
+        epilog=EPILOG,
+    )  # fmt: skip
+    f.add_argument("mission", type=Path, help="MISSION.yaml")
+    f.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder")
     f.add_argument("--seed", type=int, default=None, help="noise seed (default: the mission's)")
     f.set_defaults(run=_fly)
-    c = sub.add_parser("campaign", help="many flights on dask.distributed (Monte Carlo)")
-    c.add_argument("campaign", type=Path)
-    c.add_argument("--out", type=Path, required=True)
+    c = sub.add_parser(
+        "campaign", help="many flights (Monte Carlo): " + CAMPAIGN_WRITES,
+        description=CAMPAIGN_WRITES, epilog=EPILOG,
+    )  # fmt: skip
+    c.add_argument("campaign", type=Path, help="CAMPAIGN.yaml")
+    c.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder")
     c.add_argument("--workers", type=int, default=None, help="local worker processes (cores)")
-    c.add_argument("--scheduler", default=None, help="address of a running dask scheduler")
+    c.add_argument(
+        "--scheduler", default=None, metavar="ADDRESS",
+        help="a running dask scheduler, e.g. tcp://host:8786 (default: a LocalCluster)",
+    )  # fmt: skip
     c.set_defaults(run=_campaign)
     args = ap.parse_args(argv)
+    with deferred_sigint():
+        import pydrake.common  # noqa: F401  (it sets Drake's logger to INFO when imported)
+    # Drake's INFO lines (Meshcat's port, for one) are not the user's business.
+    logging.getLogger("drake").setLevel(logging.WARNING)
     try:
         return args.run(args)
     except InputError as e:

@@ -166,3 +166,39 @@ def test_failed_plan_keeps_previous_output(scenario, tmp_path):
     r = run("plan", scenario / "mission.yaml", "--out", out)
     assert r.returncode == 2
     assert (out / "plan.json").read_text() == before
+
+
+def test_help_says_what_each_command_reads_and_writes():
+    r = run("--help")
+    assert r.returncode == 0
+    for command, files in (
+        ("plan", ("waypoints.csv", "plan.json", "mission.plan")),
+        ("fly", ("metrics.json", "report.html", "replay.html", "log.npz")),
+        ("campaign", ("runs.csv", "campaign.html", "history.json")),
+    ):
+        sub = run(command, "--help")
+        assert sub.returncode == 0 and "reads" in sub.stdout
+        text = " ".join(sub.stdout.split())
+        for f in files:
+            assert f in text, (command, f)
+    assert "Exit codes" in r.stdout
+
+
+def test_fly_says_its_verdict_last_and_nothing_of_its_libraries(tmp_path):
+    """`fly` as a user runs it: the last line is the verdict with the coverage, the tracking
+    error and where the outputs are, each as metrics.json has them; no INFO line of Drake's
+    or of any other library on either stream."""
+    import json
+
+    out = tmp_path / "out"
+    r = run("fly", ROOT / "maps/flat_rectangle/mission.yaml", "--out", out)
+    assert r.returncode == 0, r.stderr
+    m = json.loads((out / "metrics.json").read_text())
+    last = r.stdout.strip().splitlines()[-1]
+    assert last == (
+        f"completed; coverage {100 * m['corridor_coverage_fraction']:.1f} % of the flyable "
+        f"corridors, max tracking error {1e3 * m['max_position_error_m']:.2f} mm; "
+        f"outputs in {out.resolve()} (open report.html)"
+    )
+    for stream in (r.stdout, r.stderr):
+        assert "INFO" not in stream and "Meshcat listening" not in stream

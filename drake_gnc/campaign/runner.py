@@ -20,6 +20,7 @@ import csv
 import dataclasses
 import io
 import json
+import logging
 import os
 import shutil
 import sys
@@ -94,6 +95,7 @@ def fly_run(mission_data, mission_path, run_dir, t_final=None, folder=False):
     from drake_gnc.outputs.flight_folder import write_flight
     from drake_gnc.sim.mission import simulate_mission
 
+    logging.getLogger("drake").setLevel(logging.WARNING)  # no Meshcat port a folder written
     run_dir = Path(run_dir)
     done = run_dir / ("report.html" if folder else "metrics.json")
     if done.is_file():
