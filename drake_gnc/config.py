@@ -239,6 +239,17 @@ class ExportConfig:
 
 
 @dataclass(frozen=True)
+class LogConfig:
+    """What `fly` stores of the flight (the metrics are computed from every sample)."""
+
+    # Hz at which log.npz is stored; None: every controller sample (docs/contracts.md).
+    rate_hz: float | None = field(
+        default=None, metadata={"yaml": "rate", "lo": 0.0, "lo_open": True, "hi": 10000.0,
+                                "optional_number": True}
+    )  # fmt: skip
+
+
+@dataclass(frozen=True)
 class Mission:
     path: Path
     map: Path | None = None  # ROS occupancy map; or `field` (vector data), exactly one
@@ -265,6 +276,7 @@ class Mission:
     replanner: ReplannerConfig = ReplannerConfig()
     verdict: VerdictConfig = VerdictConfig()
     export: ExportConfig = ExportConfig()
+    log: LogConfig = LogConfig()
     wind: WindConfig | None = None
     # Battery sorties (docs/sorties.md): seconds of flight per battery, take-off to landing
     # (None: one sortie, unlimited), the share of it kept in reserve, the pad's battery swap,
@@ -292,6 +304,7 @@ _SECTIONS = {
     "replanner": ReplannerConfig,
     "verdict": VerdictConfig,
     "export": ExportConfig,
+    "log": LogConfig,
     "wind": WindConfig,
 }
 
@@ -344,6 +357,10 @@ def _parse_fields(cls, data, file, prefix, skip=()):
         if isinstance(f.default, float):
             value = _number(file, full, value)
             _check_range(file, full, value, f.metadata)
+        elif f.metadata.get("optional_number"):
+            if value is not None:
+                value = _number(file, full, value)
+                _check_range(file, full, value, f.metadata)
         elif f.metadata.get("integer"):
             if isinstance(value, bool) or not isinstance(value, int):
                 raise InputError(file, full, f"expected a whole number, got {value!r}")

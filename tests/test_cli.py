@@ -104,6 +104,9 @@ def test_missing_mission(tmp_path):
         (BASE + "obstacles: [{x: 1, y: 2, radius: -0.3, height: 2}]\n", "obstacles[0].radius"),
         (BASE + "obstacles: [{x: 1, y: 2, height: 2}]\n", "obstacles[0].radius"),
         (BASE + "vehicle: {motor_time_constant: 0.0001}\n", "vehicle.motor_time_constant"),
+        (BASE + "log: {rate: 0}\n", "log.rate"),
+        (BASE + "log: {rate: fast}\n", "log.rate"),
+        (BASE + "log: {rates: 50}\n", "log.rates"),
         # flat_rectangle: a vine row runs along y = 2.5 for x in [2, 18]; the map ends at x 20.
         (BASE + "obstacles: [{x: 9, y: 2.5, radius: 0.2, height: 2}]\n", "obstacles[0]"),
         (BASE + "obstacles: [{x: 35, y: 2, radius: 0.2, height: 2}]\n", "obstacles[0]"),

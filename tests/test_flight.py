@@ -170,3 +170,29 @@ def test_seed_changes_the_noise_and_nothing_else(tmp_path):
     np.testing.assert_array_equal(la["reference_position"], lb["reference_position"])
     assert np.abs(la["measured_b1"] - lb["measured_b1"]).max() > 1e-3
     assert a.metrics["seed"] == 0 and b.metrics["seed"] == 5
+
+
+def test_log_rate_thins_the_log_and_not_the_metrics(flights, tmp_path):
+    """`log: {rate: 50}` stores every 10th controller sample (500 Hz) and the last: log.npz
+    at least five times smaller, its rows the full log's rows at those times; the metrics are
+    the full-rate flight's (they are computed before storing), timings aside."""
+    full = flights["flat_rectangle"]
+    mission = tmp_path / "m"
+    shutil.copytree(ROOT / "maps" / "flat_rectangle", mission)
+    with open(mission / "mission.yaml", "a") as f:
+        f.write("log: {rate: 50}\n")
+    out = tmp_path / "out"
+    fly(mission / "mission.yaml", out)
+    a, b = np.load(full / "log.npz"), np.load(out / "log.npz")
+    assert (full / "log.npz").stat().st_size >= 5 * (out / "log.npz").stat().st_size
+    n = len(a["t"])
+    want = np.append(np.arange(0, n, 10), [] if (n - 1) % 10 == 0 else [n - 1]).astype(int)
+    np.testing.assert_array_equal(b["t"], a["t"][want])
+    np.testing.assert_allclose(np.diff(b["t"][:-1]), 0.02, atol=1e-9)
+    for key in a.files:
+        np.testing.assert_array_equal(b[key], a[key][want], err_msg=key)
+    ma, mb = (json.loads((d / "metrics.json").read_text()) for d in (full, out))
+    timings = {"sim_wall_time_s", "realtime_factor", "report_build_time_s", "replay_bytes"}
+    assert {k: v for k, v in ma.items() if k not in timings} == {
+        k: v for k, v in mb.items() if k not in timings
+    }

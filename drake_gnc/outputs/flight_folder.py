@@ -26,7 +26,7 @@ from drake_gnc.outputs.plan_files import write_plan
 from drake_gnc.outputs.replay import write_replay
 from drake_gnc.outputs.report import write_report
 from drake_gnc.planning.plan import plan_mission
-from drake_gnc.sim.flight_log import StreamedLog, save_log
+from drake_gnc.sim.flight_log import StreamedLog, length, save_log, stored_rows
 from drake_gnc.sim.mission import Outcome, simulate_mission
 
 
@@ -85,7 +85,8 @@ def _write_folder(outcome: Outcome, tmp: Path, metrics=None, missions=None):
         metrics = outcome_metrics(outcome) if metrics is None else dict(metrics)
         interrupted()
         write_plan(plan, tmp, log, missions)
-        save_log(tmp / "log.npz", log, plan.field.frame_origin)
+        rows = stored_rows(length(log), outcome.loop.period, plan.mission.log.rate_hz)
+        save_log(tmp / "log.npz", log, plan.field.frame_origin, rows)
         interrupted()
         t0 = time.perf_counter()
         svg = diagram_picture(outcome.loop.diagram, tmp)

@@ -154,15 +154,28 @@ def blocks(log, keys, size=None):
         yield a, {k: read_rows(log, k, a, b) for k in keys}
 
 
-def save_log(path, log, frame_origin=(0.0, 0.0, 0.0)):
-    """log.npz (compressed): the time series at the controller's sample times, positions in
-    the map frame. Written a key at a time, a block of rows at a time, so a log of any length
-    (a StoredLog) passes through bounded memory; `np.load` reads it as any npz."""
+def stored_rows(n, period_s, rate_hz=None):
+    """The rows of an n-row log (one a controller sample, `period_s` apart) kept at `rate_hz`:
+    every k-th from the first, k = round(1 / (rate_hz * period_s)) >= 1, and the last (the
+    flight's end); all of them when rate_hz is None."""
+    if n == 0:
+        return np.arange(0)
+    k = 1 if rate_hz is None else max(1, round(1.0 / (rate_hz * period_s)))
+    rows = np.arange(0, n, k)
+    return rows if rows[-1] == n - 1 else np.append(rows, n - 1)
+
+
+def save_log(path, log, frame_origin=(0.0, 0.0, 0.0), rows=None):
+    """log.npz (compressed): the time series at the controller's sample times (or at `rows`
+    of them, increasing: stored_rows), positions in the map frame. Written a key at a time,
+    a block of rows at a time, so a log of any length (a StoredLog) passes through bounded
+    memory; `np.load` reads it as any npz."""
     origin = np.asarray(frame_origin, float)
     # Deflate's fastest level: the noisy doubles of a log shrink little more at higher levels,
     # and an hour's log (a gigabyte raw) would take a minute to write.
     with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_DEFLATED, compresslevel=1) as zf:
-        n = length(log) if log else 0
+        total = length(log) if log else 0
+        n = total if rows is None else len(rows)
         for key in log:
             first = read_rows(log, key, 0, 1)
             header = {"descr": npy.dtype_to_descr(first.dtype), "fortran_order": False,
@@ -170,7 +183,9 @@ def save_log(path, log, frame_origin=(0.0, 0.0, 0.0)):
             with zf.open(f"{key}.npy", "w", force_zip64=True) as f:
                 npy.write_array_header_2_0(f, header)
                 for a in range(0, n, _NPZ_ROWS):
-                    block = np.ascontiguousarray(read_rows(log, key, a, min(a + _NPZ_ROWS, n)))
+                    b = min(a + _NPZ_ROWS, n)
+                    block = read_rows(log, key, a, b) if rows is None else take(log, key, rows[a:b])
+                    block = np.ascontiguousarray(block)
                     if key in POINT_KEYS:
                         block = block + origin
                     f.write(block.tobytes())
