@@ -3,6 +3,7 @@ flown alone, resuming, a killed worker, bad campaign files, the page in a browse
 
 import csv
 import json
+import math
 import os
 import shutil
 import signal
@@ -589,3 +590,18 @@ def test_the_page_counts_the_flights_by_outcome():
         "blocked: no route reaches the rest": [5],
     }
     assert sum(len(v) for _, v in rows) == len(metrics)
+
+
+def test_the_success_interval_is_the_completed_flights():
+    """The page's 95 % interval is Wilson's for the completed flights (3 of 10 here, by the
+    formula written out), not for the failed ones: it holds 0.3, not 0.7."""
+    from drake_gnc.campaign.report import summary
+
+    metrics = {r: {"mission_completed": r < 3, "max_position_error_m": 0.001} for r in range(10)}
+    s = summary(None, metrics, 1.0, 10, 1.0, 2)
+    n, p, z = 10, 0.3, 1.959963984540054
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z / (1 + z * z / n) * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n))
+    assert s["success_rate"] == 0.3
+    np.testing.assert_allclose(s["success_rate_95ci"], [centre - half, centre + half], atol=1e-12)
+    assert s["success_rate_95ci"][0] < 0.3 < s["success_rate_95ci"][1] < 0.7

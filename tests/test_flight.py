@@ -196,3 +196,24 @@ def test_log_rate_thins_the_log_and_not_the_metrics(flights, tmp_path):
     assert {k: v for k, v in ma.items() if k not in timings} == {
         k: v for k, v in mb.items() if k not in timings
     }
+
+
+def test_the_missions_own_tracking_limit_is_the_verdicts(flights, tmp_path):
+    """verdict.max_position_error is the limit the flight is judged by, at its threshold: E is
+    the largest |position - reference| after the 5 s transient in the default flight's log;
+    the same flight with the limit at 0.8 E is not completed, naming the key, and at 1.25 E
+    it is."""
+    log = np.load(flights["flat_rectangle"] / "log.npz")
+    late = log["t"] > 5.0
+    err = float(np.linalg.norm(log["position"] - log["reference_position"], axis=1)[late].max())
+    results = {}
+    for factor in (0.8, 1.25):
+        mission = tmp_path / f"m{factor}"
+        shutil.copytree(ROOT / "maps" / "flat_rectangle", mission)
+        with open(mission / "mission.yaml", "a") as f:
+            f.write(f"verdict: {{max_position_error: {factor * err!r}}}\n")
+        results[factor] = fly(mission / "mission.yaml", tmp_path / f"out{factor}").metrics
+    assert results[1.25]["mission_completed"] is True, results[1.25]["failure"]
+    assert results[0.8]["mission_completed"] is False
+    assert "(verdict.max_position_error)" in results[0.8]["failure"]
+    assert f"{0.8 * err:g} m" in results[0.8]["failure"]
