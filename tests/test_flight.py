@@ -191,6 +191,8 @@ def test_log_rate_thins_the_log_and_not_the_metrics(flights, tmp_path):
     np.testing.assert_allclose(np.diff(b["t"][:-1]), 0.02, atol=1e-9)
     for key in a.files:
         np.testing.assert_array_equal(b[key], a[key][want], err_msg=key)
+    stamps = np.array([ns for ns, _ in _mcap(out / "log.mcap")[0]["/pose"]]) * 1e-9
+    np.testing.assert_allclose(stamps, b["t"], atol=1e-9)  # log.mcap at the same rate
     ma, mb = (json.loads((d / "metrics.json").read_text()) for d in (full, out))
     timings = {"sim_wall_time_s", "realtime_factor", "report_build_time_s", "replay_bytes"}
     assert {k: v for k, v in ma.items() if k not in timings} == {
@@ -217,3 +219,59 @@ def test_the_missions_own_tracking_limit_is_the_verdicts(flights, tmp_path):
     assert results[0.8]["mission_completed"] is False
     assert "(verdict.max_position_error)" in results[0.8]["failure"]
     assert f"{0.8 * err:g} m" in results[0.8]["failure"]
+
+
+def _mcap(path):
+    """Every message of an MCAP file by topic, read with the `mcap` library's reader (not our
+    writer), with the channels' schemas."""
+    from mcap.reader import make_reader
+
+    topics, schemas = {}, {}
+    with open(path, "rb") as f:
+        for schema, channel, message in make_reader(f).iter_messages():
+            schemas[channel.topic] = (schema.name, schema.encoding, json.loads(schema.data))
+            assert channel.message_encoding == "json"
+            topics.setdefault(channel.topic, []).append(
+                (message.log_time, json.loads(message.data))
+            )
+    return topics, schemas
+
+
+def test_log_mcap_holds_the_flight_for_foxglove(flights):
+    """log.mcap: at least five channels with JSON Schemas whose fields give their units; the
+    pose in Foxglove's PoseInFrame layout at every stored sample (>= 10 Hz) over the whole
+    flight, equal to log.npz; the tracking error |position - reference| of log.npz; the
+    verdict of metrics.json at the end."""
+    d = flights["flat_rectangle"]
+    topics, schemas = _mcap(d / "log.mcap")
+    log = np.load(d / "log.npz")
+    m = json.loads((d / "metrics.json").read_text())
+    assert len(topics) >= 5
+    for need in ("/pose", "/velocity", "/reference", "/tracking_error", "/rotors", "/imu"):
+        assert need in topics, need
+    assert schemas["/pose"][0] == "foxglove.PoseInFrame"
+    for topic, (_, encoding, schema) in schemas.items():
+        assert encoding == "jsonschema"
+        described = [
+            p for k, p in schema["properties"].items() if k not in ("timestamp", "frame_id", "pose")
+        ]
+        assert all("description" in p for p in described), topic
+    pose = topics["/pose"]
+    t = np.array([ns for ns, _ in pose]) * 1e-9
+    np.testing.assert_allclose(t, log["t"], atol=1e-9)
+    assert np.diff(t).max() <= 0.1 and t[-1] == pytest.approx(m["flight_time_s"], abs=1e-6)
+    xyz = np.array([[msg["pose"]["position"][a] for a in "xyz"] for _, msg in pose])
+    np.testing.assert_allclose(xyz, log["position"], rtol=0, atol=1e-6)
+    wxyz = np.array([[msg["pose"]["orientation"][a] for a in "wxyz"] for _, msg in pose])
+    np.testing.assert_allclose(wxyz, log["quaternion_wxyz"], rtol=0, atol=1e-9)
+    assert {msg["frame_id"] for _, msg in pose} == {"map"}
+    err = np.array([msg["error"] for _, msg in topics["/tracking_error"]])
+    want = np.linalg.norm(log["position"] - log["reference_position"], axis=1)
+    np.testing.assert_allclose(err, want, rtol=1e-9, atol=1e-12)
+    rotors = np.array([msg["thrust"] for _, msg in topics["/rotors"]])
+    np.testing.assert_allclose(rotors, log["rotor_thrust"], rtol=1e-9)
+    (end,) = topics["/verdict"]
+    assert (
+        end[1]["mission_completed"] == m["mission_completed"] and end[1]["failure"] == m["failure"]
+    )
+    assert end[0] == pose[-1][0]

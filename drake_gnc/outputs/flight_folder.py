@@ -21,6 +21,7 @@ from drake_gnc.config import load_mission
 from drake_gnc.interrupts import deferred_sigint
 from drake_gnc.outputs.exports import plan_exports
 from drake_gnc.outputs.folders import atomic_folder
+from drake_gnc.outputs.mcap_log import write_mcap
 from drake_gnc.outputs.metrics import outcome_metrics
 from drake_gnc.outputs.plan_files import write_plan
 from drake_gnc.outputs.replay import write_replay
@@ -87,6 +88,8 @@ def _write_folder(outcome: Outcome, tmp: Path, metrics=None, missions=None):
         write_plan(plan, tmp, log, missions)
         rows = stored_rows(length(log), outcome.loop.period, plan.mission.log.rate_hz)
         save_log(tmp / "log.npz", log, plan.field.frame_origin, rows)
+        interrupted()
+        write_mcap(tmp / "log.mcap", log, rows, plan.field.frame_origin, metrics, plan.obstacles())
         interrupted()
         t0 = time.perf_counter()
         svg = diagram_picture(outcome.loop.diagram, tmp)
