@@ -229,7 +229,9 @@ def main():
         row_offsets=np.arange(-42.5, 96.0, ROW_SPACING),
         headland=8.0,
         slope=(0.03, 0.01, 0.0),
-        extra="endurance: 1500.0\nendurance_reserve: 0.2\nbattery_swap: 120.0\nhome: [4.0, 4.0]\n",
+        # Stored at 50 Hz (docs/logs.md): at 500 Hz its logs would be some 2 GB.
+        extra="endurance: 1500.0\nendurance_reserve: 0.2\nbattery_swap: 120.0\nhome: [4.0, 4.0]\n"
+        "log: {rate: 50.0}\n",
         source="issue 15: a hectare in battery sorties",
     )
     # (f) A tight vineyard (issue 25): rows 2.2 m apart with a 0.5 m canopy leave corridors

@@ -169,16 +169,16 @@ def _distance_to_segment(p, a, b):
     return np.linalg.norm(p - (a + s[:, None] * ab), axis=1)
 
 
-def _height_error(plan, p, frames_z_home):
+def _height_error(plan, p, ground_z):
     """The largest |height over the DEM - altitude_agl| (m) along the straight legs through
-    `p` (N, 3; z relative to the home ground `frames_z_home`)."""
+    `p` (N, 3; z relative to home's ground, at height `ground_z`)."""
     terrain, agl = plan.field.terrain, plan.mission.altitude_agl_m
     worst = 0.0
     for a, b in zip(p[:-1], p[1:], strict=True):
         n = max(2, math.ceil(np.linalg.norm(b[:2] - a[:2]) / _HEIGHT_CHECK_STEP_M) + 1)
         s = np.linspace(0.0, 1.0, n)[:, None]
         q = a + s * (b - a)
-        h = q[:, 2] + frames_z_home - terrain.height(q[:, 0], q[:, 1])
+        h = q[:, 2] + ground_z - terrain.height(q[:, 0], q[:, 1])
         worst = max(worst, float(np.abs(h - agl).max()))
     return worst
 
@@ -227,8 +227,9 @@ def autopilot_mission(plan, sortie=None, name="mission") -> AutopilotMission:
         Item(DO_SET_ROI_NONE, FRAME_MISSION),
         Item(NAV_LAND, frame, (0.0, 0.0, 0.0, np.nan), home_lat, home_lon, 0.0),
     ]
-    error = None if reference == "terrain" else _height_error(plan, np.column_stack(
-        [p[keep, :2], h[keep]]), ground)  # fmt: skip
+    error = None
+    if reference == "home":
+        error = _height_error(plan, np.column_stack([p[keep, :2], h[keep]]), ground)
     edge = np.asarray(field.outline().exterior.coords)
     edge = np.column_stack([edge, np.zeros(len(edge))])
     fence = to_wgs(field.to_map(edge))[:-1, 1::-1]  # (lat, lon), open ring

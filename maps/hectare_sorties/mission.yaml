@@ -12,3 +12,4 @@ endurance: 1500.0
 endurance_reserve: 0.2
 battery_swap: 120.0
 home: [4.0, 4.0]
+log: {rate: 50.0}
