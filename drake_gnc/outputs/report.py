@@ -15,7 +15,7 @@ from matplotlib.collections import LineCollection  # noqa: E402
 
 from drake_gnc.sim import flight_log  # noqa: E402
 from drake_gnc.sim.flight_log import blocks, length, sortie_rows, take  # noqa: E402
-from drake_gnc.sim.verdict import TRANSIENT_S  # noqa: E402
+from drake_gnc.sim.verdict import TRANSIENT_S, evidence  # noqa: E402
 
 _MAP_PIXELS = 1200  # the map drawn at most this many pixels a side (a figure shows fewer)
 
@@ -578,6 +578,56 @@ def corridor_section(plan, log, metrics):
 </table>"""
 
 
+def verdict_section(plan, metrics):
+    """The verdict with its evidence: each rule, its limit, the flight's figure, held or not;
+    and the conditions the flight was flown in."""
+    word = {True: "yes", False: "NO", None: "n/a"}
+    rules = "\n".join(
+        f'<tr class="{"bad" if held is False else ""}"><td>{html.escape(rule)}</td>'
+        f"<td>{html.escape(limit)}</td><td>{html.escape(value)}</td><td>{word[held]}</td></tr>"
+        for rule, limit, value, held in evidence(plan.mission, metrics)
+    )
+    conditions = "\n".join(
+        f"<tr><td>{html.escape(k)}</td><td>{html.escape(v)}</td></tr>"
+        for k, v in flight_conditions(plan.mission)
+    )
+    return f"""<h2>Verdict and its evidence</h2>
+<table id="rules"><tr><td>rule</td><td>limit</td><td>this flight</td><td>held</td></tr>
+{rules}
+</table>
+<h3>Conditions</h3>
+<table id="conditions">
+{conditions}
+</table>"""
+
+
+def flight_conditions(mission):
+    """(name, value) of what the flight was flown in: air, sensors, estimator, seed, ..."""
+    w, s, c = mission.wind, mission.sensors, mission.controller
+    air = "still air (no wind section: no drag)"
+    if w is not None:
+        speed = float(np.linalg.norm(w.mean_m_s))
+        air = f"mean {speed:.2f} m/s {list(w.mean_m_s)}, gusts {w.gust_std_m_s:g} m/s (Dryden)"
+    sensors = "the paper's: vector IMU, exact position and velocity"
+    if s.model == "realistic":
+        sensors = (
+            f"realistic: IMU, GNSS {s.gnss_rate_hz:g} Hz ({s.gnss_position_std_m:g} m, "
+            f"{s.gnss_latency_s:g} s latency), lidar"
+        )
+    return [
+        ("air", air),
+        ("sensors", sensors),
+        ("attitude estimate", c.attitude_filter),
+        ("controller", f"k_x {c.k_x:g} N/m, k_v {c.k_v:g} N s/m, k_i {c.k_i:g} N/(m s)"),
+        ("vehicle", f"mass {mission.vehicle.mass_kg:g} kg (model error "
+                    f"{mission.vehicle.mass_error:+.0%}), rotor lag "
+                    f"{mission.vehicle.motor_time_constant_s:g} s"),
+        ("obstacles the map does not show", str(len(mission.obstacles))),
+        ("re-planner", f"the paper's APF, detour {mission.replanner.detour}"),
+        ("seed", str(mission.seed)),
+    ]  # fmt: skip
+
+
 def write_report(path, plan, log, metrics, diagram_svg=None):
     """One self-contained page: metrics, the paper's figures, the replay link, the diagram."""
     rows = "\n".join(
@@ -604,6 +654,7 @@ def write_report(path, plan, log, metrics, diagram_svg=None):
 trajectory, APF re-planning, vector-measurement geometric SE(3) control, noisy IMU.
 Mission file: <code>{html.escape(str(plan.mission.path))}</code>.
 <a href="replay.html">Open the 3D replay</a> (Meshcat, plays offline).</p>
+{verdict_section(plan, metrics)}
 <h2>Metrics</h2>
 <table id="metrics">
 {rows}
