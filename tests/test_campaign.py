@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
+from html_tables import table_rows
 from processes import CHROMIUM, screenshot
 
 from drake_gnc.campaign.report import wilson_interval
@@ -190,36 +191,7 @@ def test_campaign_writes_its_page_and_folders(local_campaign):
 
 
 def _history_table(out):
-    """The page's history rows, read with the standard library's HTML parser."""
-    from html.parser import HTMLParser
-
-    class Rows(HTMLParser):
-        def __init__(self):
-            super().__init__()
-            self.rows, self.inside, self.cell = [], False, None
-
-        def handle_starttag(self, tag, attrs):
-            if tag == "table":
-                self.inside = dict(attrs).get("id") == "history"
-            elif self.inside and tag == "tr":
-                self.rows.append([])
-            elif self.inside and tag == "td":
-                self.cell = ""
-
-        def handle_endtag(self, tag):
-            if tag == "table":
-                self.inside = False
-            elif self.inside and tag == "td":
-                self.rows[-1].append(self.cell)
-                self.cell = None
-
-        def handle_data(self, data):
-            if self.cell is not None:
-                self.cell += data
-
-    parser = Rows()
-    parser.feed((out / "campaign.html").read_text())
-    return parser.rows[1:]  # after the header
+    return table_rows(out / "campaign.html", "history")
 
 
 def test_resuming_flies_only_what_is_missing(local_campaign):

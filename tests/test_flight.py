@@ -7,6 +7,7 @@ import signal
 
 import numpy as np
 import pytest
+from html_tables import table_rows
 from processes import CHROMIUM, screenshot, start_fly
 
 from drake_gnc.cli import main
@@ -221,42 +222,13 @@ def test_the_missions_own_tracking_limit_is_the_verdicts(flights, tmp_path):
     assert f"{0.8 * err:g} m" in results[0.8]["failure"]
     # The report's rule table says which rule and by how much.
     for factor, want in ((0.8, "NO"), (1.25, "yes")):
-        rules = _table(tmp_path / f"out{factor}" / "report.html", "rules")
+        rules = table_rows(tmp_path / f"out{factor}" / "report.html", "rules")
         (row,) = [r for r in rules if r[0].startswith("tracking error")]
         assert row[1] == f"<= {1e3 * factor * err:g} mm" and row[3] == want
-    assert {r[3] for r in _table(tmp_path / "out1.25" / "report.html", "rules")} <= {"yes", "n/a"}
-
-
-def _table(page, table_id):
-    """The rows (cells' text) of the table `table_id` of an HTML page, after its header."""
-    from html.parser import HTMLParser
-
-    class Rows(HTMLParser):
-        rows, inside, cell = [], False, None
-
-        def handle_starttag(self, tag, attrs):
-            if tag == "table":
-                self.inside = dict(attrs).get("id") == table_id
-            elif self.inside and tag == "tr":
-                self.rows.append([])
-            elif self.inside and tag == "td":
-                self.cell = ""
-
-        def handle_endtag(self, tag):
-            if tag == "table":
-                self.inside = False
-            elif self.inside and tag == "td":
-                self.rows[-1].append(self.cell)
-                self.cell = None
-
-        def handle_data(self, data):
-            if self.cell is not None:
-                self.cell += data
-
-    parser = Rows()
-    parser.rows = []
-    parser.feed(page.read_text())
-    return parser.rows[1:]
+    assert {r[3] for r in table_rows(tmp_path / "out1.25" / "report.html", "rules")} <= {
+        "yes",
+        "n/a",
+    }
 
 
 def _mcap(path):
