@@ -17,6 +17,8 @@ import numpy as np
 import pytest
 import yaml
 from html_tables import table_rows
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from processes import CHROMIUM, screenshot
 
 from drake_gnc.campaign.report import wilson_interval
@@ -577,3 +579,40 @@ def test_the_success_interval_is_the_completed_flights():
     assert s["success_rate"] == 0.3
     np.testing.assert_allclose(s["success_rate_95ci"], [centre - half, centre + half], atol=1e-12)
     assert s["success_rate_95ci"][0] < 0.3 < s["success_rate_95ci"][1] < 0.7
+
+
+@settings(max_examples=80, deadline=None)
+@given(st.lists(st.one_of(st.floats(-5, 5), st.just(float("nan"))), min_size=1, max_size=40))
+def test_each_cdf_reaches_one_and_counts_its_own_runs(values):
+    """The page's CDFs: over a group's finite values F(x) is the share at or below x (counted
+    here directly), so each group's curve ends at 1 whatever the other group's size."""
+    from drake_gnc.campaign.report import empirical_cdf
+
+    x, f = empirical_cdf(values)
+    finite = [v for v in values if not math.isnan(v)]
+    assert len(x) == len(finite)
+    if finite:
+        assert f[-1] == 1.0 and np.all(np.diff(f) > 0)
+        for k in range(len(x)):
+            if k == len(x) - 1 or x[k + 1] > x[k]:  # the last of equal values
+                assert f[k] == sum(v <= x[k] for v in finite) / len(finite)
+
+
+def test_the_page_lists_constant_keys_once_and_counts_its_percentiles(tmp_path):
+    """A key varied over one value is a condition of the campaign: listed once, with no
+    figure against it; the error percentiles say over how many runs they are."""
+    from drake_gnc.campaign.report import summary, write_campaign_report
+
+    vary = {"seed": {"uniform_int": [0, 1000]}, "controller.k_i": [40.0]}
+    prepared = prepare(load_campaign(_campaign(tmp_path, runs=6, vary=vary)))
+    metrics = {r: {"mission_completed": r != 2, "max_position_error_m": 0.001 * (r + 1)}
+               for r in range(6)}  # fmt: skip
+    metrics[5]["max_position_error_m"] = None  # a run that never got going
+    s = summary(prepared, metrics, 1.0, 6, 1.0, 2)
+    write_campaign_report(tmp_path / "c.html", prepared, metrics, s, [])
+    page = (tmp_path / "c.html").read_text()
+    constant = page.split('<ul id="constant">')[1].split("</ul>")[0]
+    assert "controller.k_i" in constant and "40.0" in constant and "seed" not in constant
+    assert "Against controller.k_i" not in page and "Against seed" in page
+    rows = dict((r[0], r[1]) for r in table_rows(tmp_path / "c.html", "summary"))
+    assert rows["max tracking error p50 (mm, n = 5 runs)"] == "3.00"

@@ -124,6 +124,22 @@ def _unit_of(v):
     return " (count)" if isinstance(v, list) else ""
 
 
+def empirical_cdf(values):
+    """(x, F): the finite values sorted and the share of them at or below each, ending at 1."""
+    x = np.sort(np.asarray(values, float)[np.isfinite(values)])
+    return x, np.arange(1, len(x) + 1) / max(len(x), 1)
+
+
+def constant_keys(prepared) -> dict:
+    """The varied keys that took one value in every run (listed once, as conditions)."""
+    out = {}
+    for key in prepared.campaign.vary:
+        seen = {json.dumps(v[key], sort_keys=True) for v in prepared.values}
+        if len(seen) == 1:
+            out[key] = prepared.values[0][key]
+    return out
+
+
 def _figures(prepared, metrics):
     ms = [metrics[r] for r in sorted(metrics)]
     ok = np.array([bool(m.get("mission_completed")) for m in ms])
@@ -132,19 +148,21 @@ def _figures(prepared, metrics):
     for ax, (key, label, scale) in zip(axs, FIGURES, strict=True):
         v = _values(ms, key) * scale
         for sel, colour, name in ((ok, "tab:blue", "completed"), (~ok, "tab:red", "failed")):
-            x = np.sort(v[sel & np.isfinite(v)])
+            x, f = empirical_cdf(v[sel])
             if len(x):
-                ax.step(
-                    x, np.arange(1, len(x) + 1) / len(v), where="post", color=colour, label=name
-                )
+                ax.step(x, f, where="post", color=colour, label=f"{name} (n = {len(x)})")
         ax.set_xlabel(label)
-        ax.set_ylim(0, 1)
-    axs[0].set_ylabel("share of runs")
-    axs[0].legend(fontsize=7)
-    fig.suptitle("Empirical distributions (CDFs) over the runs")
+        ax.set_ylim(0, 1.02)
+        if ax.get_lines():
+            ax.legend(fontsize=7)
+    axs[0].set_ylabel("share of the group's runs at or below")
+    fig.suptitle("Empirical distributions (CDFs), completed and failed runs each to 1")
     fig.tight_layout()
     figs.append(("Distributions", figure_png(fig)))
+    fixed = constant_keys(prepared)
     for key in prepared.campaign.vary:
+        if key in fixed:
+            continue
         x = np.array([_scalar(prepared.values[r][key]) for r in sorted(metrics)], dtype=object)
         if any(v is None for v in x):
             labels = sorted({json.dumps(prepared.values[r][key]) for r in sorted(metrics)})
@@ -189,6 +207,7 @@ def _history_rows(history):
 def write_campaign_report(path, prepared, metrics: dict, s: dict, history=()):
     lo, hi = s["success_rate_95ci"]
     pct = s["max_position_error_mm_percentiles"]
+    n_err = sum(m.get("max_position_error_m") is not None for m in metrics.values())
     rows = [
         ("runs", s["runs"]),
         ("completed", s["completed"]),
@@ -196,7 +215,7 @@ def write_campaign_report(path, prepared, metrics: dict, s: dict, history=()):
             "success rate",
             f"{100 * s['success_rate']:.1f} % (95 % CI {100 * lo:.1f}-{100 * hi:.1f} %)",
         ),
-        *((f"max tracking error {k} (mm)", f"{v:.2f}") for k, v in pct.items()),
+        *((f"max tracking error {k} (mm, n = {n_err} runs)", f"{v:.2f}") for k, v in pct.items()),
     ]
     table = "\n".join(
         f"<tr><td>{html.escape(str(k))}</td><td>{html.escape(str(v))}</td></tr>" for k, v in rows
@@ -232,10 +251,19 @@ def write_campaign_report(path, prepared, metrics: dict, s: dict, history=()):
     ]
     least = f"{min(covered):.3f}" if covered else "-"
     figs = figures_html(_figures(prepared, metrics))
+    same = constant_keys(prepared)
+    fixed = ""
+    if same:
+        items = "".join(
+            f"<li><code>{html.escape(k)}</code> = {html.escape(json.dumps(v))}</li>"
+            for k, v in same.items()
+        )
+        fixed = f'<p>The same in every run:</p>\n<ul id="constant">{items}</ul>'
     name = html.escape(prepared.campaign.path.name)
     body = f"""<h1>Campaign {name}: {s["completed"]} of {s["runs"]} flights completed</h1>
 <p>Base mission <code>{html.escape(str(prepared.campaign.mission_path))}</code>, campaign seed
 {prepared.campaign.seed}; every run's values and metrics are in <code>runs.csv</code>.</p>
+{fixed}
 <h2>Summary</h2>
 <table id="summary">
 {table}
