@@ -285,3 +285,18 @@ def test_log_mcap_holds_the_flight_for_foxglove(flights):
         end[1]["mission_completed"] == m["mission_completed"] and end[1]["failure"] == m["failure"]
     )
     assert end[0] == pose[-1][0]
+
+
+def test_the_replay_is_titled_by_its_verdict_and_has_a_legend(flights):
+    """replay.html's title names the mission and its verdict (metrics.json's), and a legend
+    over the scene names every colour the scene uses."""
+    for name, d in flights.items():
+        page = (d / "replay.html").read_text()
+        m = json.loads((d / "metrics.json").read_text())
+        verdict = "completed" if m["mission_completed"] else "not completed"
+        assert f"<title>drake_gnc replay: {name}, {verdict}" in page
+        legend = page.split('<div id="legend"')[1].split("</div></div>")[0]
+        for label in ("terrain", "vine rows", "obstacles", "way-points", "planned", "flown",
+                      "pointing"):  # fmt: skip
+            assert label in legend, label
+        assert legend.count("background:rgb(") == 7

@@ -93,7 +93,7 @@ def _write_folder(outcome: Outcome, tmp: Path, metrics=None, missions=None):
         interrupted()
         t0 = time.perf_counter()
         svg = diagram_picture(outcome.loop.diagram, tmp)
-        replay_bytes = write_replay(tmp / "replay.html", plan, log)
+        replay_bytes = write_replay(tmp / "replay.html", plan, log, metrics=metrics)
         interrupted()
         write_report(tmp / "report.html", plan, log, metrics, svg)
         metrics["report_build_time_s"] = time.perf_counter() - t0

@@ -33,6 +33,11 @@ from drake_gnc.systems.plant import add_rigid_body
 VINE_HEIGHT_M = 1.6  # drawn height of the canopy (the map is 2D)
 TERRAIN_RGBA = Rgba(0.55, 0.75, 0.35, 1.0)  # the browser test looks for this green
 VINE_RGBA = Rgba(0.12, 0.38, 0.10, 1.0)
+OBSTACLE_RGBA = Rgba(0.8, 0.4, 0.1, 1)
+WAYPOINT_RGBA = Rgba(0.95, 0.85, 0.1, 1)
+PLANNED_RGBA = Rgba(0.1, 0.3, 0.9, 1)
+FLOWN_RGBA = Rgba(0.9, 0.1, 0.1, 1)
+POINTING_RGBA = Rgba(0.9, 0.1, 0.6, 1)
 
 
 MAX_TERRAIN_SIDE = 150  # terrain vertices a side at most: a block's replay stays small
@@ -103,14 +108,56 @@ MAX_FRAMES_PER_SORTIE = 15_000  # 20 min at 12 frames/s
 MAX_FRAMES = 100_000  # in all: Meshcat holds the whole animation in memory while it is built
 
 
-def write_replay(path, plan, log, fps=12.0):
-    """Record the flight in Meshcat and write the self-contained HTML; returns its size."""
+# The legend's entries: what each colour of the scene is.
+LEGEND = [
+    ("terrain (DEM)", TERRAIN_RGBA),
+    ("vine rows (the map)", VINE_RGBA),
+    ("obstacles the map does not show", OBSTACLE_RGBA),
+    ("way-points", WAYPOINT_RGBA),
+    ("planned trajectory", PLANNED_RGBA),
+    ("flown path", FLOWN_RGBA),
+    ("pointing target S_p and the commanded pointing ray", POINTING_RGBA),
+]
+
+
+def _title_and_legend(html_text, plan, metrics):
+    """The page titled by mission and verdict, and a legend over the scene (Meshcat's own
+    page has neither)."""
+    import html as h
+
+    name = plan.mission.path.parent.name
+    if metrics is None:
+        verdict = ""
+    elif metrics["mission_completed"]:
+        verdict = "completed"
+    else:
+        verdict = f"not completed: {metrics.get('failure')}"
+    title = f"drake_gnc replay: {name}" + (f", {verdict}" if verdict else "")
+
+    def swatch(c):
+        rgb = ",".join(str(round(255 * v)) for v in (c.r(), c.g(), c.b()))
+        style = f"display:inline-block;width:0.8em;height:0.8em;background:rgb({rgb})"
+        return f'<span style="{style}"></span>'
+
+    rows = "".join(f"<div>{swatch(c)} {h.escape(label)}</div>" for label, c in LEGEND)
+    box = (
+        '<div id="legend" style="position:fixed;left:0.5rem;bottom:0.5rem;z-index:10;'
+        "background:rgba(255,255,255,0.85);padding:0.4rem 0.6rem;font:12px sans-serif;"
+        f'border-radius:4px"><b>{h.escape(title)}</b>{rows}</div>'
+    )
+    out = html_text.replace("<title>Drake MeshCat</title>", f"<title>{h.escape(title)}</title>", 1)
+    return out.replace("<body>", "<body>\n" + box, 1)
+
+
+def write_replay(path, plan, log, fps=12.0, metrics=None):
+    """Record the flight in Meshcat and write the self-contained HTML, titled by the mission
+    and its verdict (`metrics`) with a legend; returns its size."""
     # An ephemeral port on localhost: processes writing replays side by side (a campaign's
     # workers) would otherwise race for the first free port from 7000.
     meshcat = Meshcat(MeshcatParams(host="localhost", port=0))
     try:
         _static_scene(meshcat, plan, log)
-        html = _record(meshcat, plan, log, fps)
+        html = _title_and_legend(_record(meshcat, plan, log, fps), plan, metrics)
     finally:
         # Meshcat must be destroyed on the thread that made it (Drake asserts it, and the
         # process ends). The recording's diagram holds it in a reference cycle, which the
@@ -131,7 +178,7 @@ def _static_scene(meshcat, plan, log):
         meshcat.SetTriangleMesh("/field/vines", V, F, VINE_RGBA)
     for k, c in enumerate(plan.obstacles()):
         meshcat.SetObject(
-            f"/field/obstacles/{k}", Cylinder(c.radius, c.top - c.base), Rgba(0.8, 0.4, 0.1, 1)
+            f"/field/obstacles/{k}", Cylinder(c.radius, c.top - c.base), OBSTACLE_RGBA
         )
         meshcat.SetTransform(
             f"/field/obstacles/{k}", RigidTransform([c.x, c.y, 0.5 * (c.base + c.top)])
@@ -139,13 +186,13 @@ def _static_scene(meshcat, plan, log):
     # The way-points as one point cloud: an object each would cost the replay ~0.5 kB apiece.
     cloud = PointCloud(len(plan.waypoints))
     cloud.mutable_xyzs()[:] = plan.waypoints.position.T
-    meshcat.SetObject("/plan/waypoints", cloud, 0.12, Rgba(0.95, 0.85, 0.1, 1))
+    meshcat.SetObject("/plan/waypoints", cloud, 0.12, WAYPOINT_RGBA)
     planned = plan.dense(4000)[1].T
-    meshcat.SetLine("/plan/trajectory", np.ascontiguousarray(planned), 2.0, Rgba(0.1, 0.3, 0.9, 1))
+    meshcat.SetLine("/plan/trajectory", np.ascontiguousarray(planned), 2.0, PLANNED_RGBA)
     flown = take(log, "position", np.arange(0, length(log), max(length(log) // 4000, 1))).T
-    meshcat.SetLine("/flight/flown", np.ascontiguousarray(flown), 2.0, Rgba(0.9, 0.1, 0.1, 1))
+    meshcat.SetLine("/flight/flown", np.ascontiguousarray(flown), 2.0, FLOWN_RGBA)
     sp = plan.pointing_target()
-    meshcat.SetObject("/plan/pointing_target", Sphere(0.15), Rgba(0.9, 0.1, 0.6, 1))
+    meshcat.SetObject("/plan/pointing_target", Sphere(0.15), POINTING_RGBA)
     meshcat.SetTransform("/plan/pointing_target", RigidTransform(sp))
     x0, x1, y0, y1 = field.grid.extent
     c = np.array([(x0 + x1) / 2, (y0 + y1) / 2, float(sp[2])])
@@ -165,7 +212,7 @@ def _record(meshcat, plan, log, fps):
     ctx = diagram.CreateDefaultContext()
     pctx = plant.GetMyMutableContextFromRoot(ctx)
     vctx = vis.GetMyContextFromRoot(ctx)
-    meshcat.SetObject("/flight/pointing_command", Cylinder(0.01, 1.5), Rgba(0.9, 0.1, 0.6, 1))
+    meshcat.SetObject("/flight/pointing_command", Cylinder(0.01, 1.5), POINTING_RGBA)
     # Frames within the sorties only (not over the battery swaps), at most MAX_FRAMES_PER_SORTIE
     # a sortie and MAX_FRAMES in all: a replay of hours stays a few MB a sortie, and the
     # animation of a day's sorties within memory.
