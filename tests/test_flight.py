@@ -300,3 +300,31 @@ def test_the_replay_is_titled_by_its_verdict_and_has_a_legend(flights):
                       "pointing"):  # fmt: skip
             assert label in legend, label
         assert legend.count("background:rgb(") == 7
+
+
+def test_coverage_is_of_the_flown_path(tmp_path):
+    """A flight stopped at 60 s of its 116 s: its corridor coverage is the share of the
+    corridors' centre lines (plan.json) that the flown positions (log.npz) passed within half
+    the corridor's width of, measured here by brute force every centimetre; not the plan's."""
+    from scipy.spatial import cKDTree
+
+    out = tmp_path / "out"
+    res = fly(ROOT / "maps/flat_rectangle/mission.yaml", out, t_final=60.0)
+    m = res.metrics
+    assert m["mission_completed"] is False  # it ended before the mission's end
+    corridors = [
+        c for c in json.loads((out / "plan.json").read_text())["corridors"] if c["flyable"]
+    ]
+    flown = cKDTree(np.load(out / "log.npz")["position"][:, :2])
+    covered = total = 0.0
+    for c in corridors:
+        line = np.array(c["centre_line"])
+        for a, b in zip(line[:-1], line[1:], strict=True):
+            n = max(2, int(np.linalg.norm(b - a) / 0.01))
+            pts = a + np.linspace(0.0, 1.0, n)[:, None] * (b - a)
+            near = flown.query(pts)[0] <= c["width_m"] / 2
+            covered += near.sum()
+            total += n
+    share = covered / total
+    assert 0.2 < share < 0.8  # the test means something: part of the field was flown
+    assert m["corridor_coverage_fraction"] == pytest.approx(share, abs=0.02)
