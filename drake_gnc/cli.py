@@ -55,14 +55,12 @@ def _plan(args):
 
 def _fly(args):
     with deferred_sigint():
-        from drake_gnc.config import load_mission
         from drake_gnc.outputs.exports import export_line
         from drake_gnc.outputs.flight_folder import ProgressBar, fly
         from drake_gnc.outputs.plan_files import corridor_line
 
-    load_mission(args.mission)  # bad input is said before the notice
-    _compile_notice()
-    res = fly(args.mission, args.out, seed=args.seed, progress=ProgressBar())
+    # The notice once the mission is read: bad input is said alone.
+    res = fly(args.mission, args.out, args.seed, ProgressBar(), loaded=_compile_notice)
     print(corridor_line(res.plan))
     if res.exports:
         print(export_line(res.exports))
@@ -131,33 +129,27 @@ def main(argv=None):
         epilog=EPILOG,
     )
     sub = ap.add_subparsers(dest="command", required=True, metavar="{plan,fly,campaign}")
-    p = sub.add_parser(
-        "plan", help="coverage path, way-points and trajectory: " + PLAN_WRITES,
-        description=PLAN_WRITES, epilog=EPILOG,
-    )  # fmt: skip
-    p.add_argument("mission", type=Path, help="MISSION.yaml")
-    p.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder")
-    p.set_defaults(run=_plan)
-    f = sub.add_parser(
-        "fly", help="plan and fly one mission: " + FLY_WRITES, description=FLY_WRITES,
-        epilog=EPILOG,
-    )  # fmt: skip
-    f.add_argument("mission", type=Path, help="MISSION.yaml")
-    f.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder")
-    f.add_argument("--seed", type=int, default=None, help="noise seed (default: the mission's)")
-    f.set_defaults(run=_fly)
-    c = sub.add_parser(
-        "campaign", help="many flights (Monte Carlo): " + CAMPAIGN_WRITES,
-        description=CAMPAIGN_WRITES, epilog=EPILOG,
-    )  # fmt: skip
-    c.add_argument("campaign", type=Path, help="CAMPAIGN.yaml")
-    c.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder")
-    c.add_argument("--workers", type=int, default=None, help="local worker processes (cores)")
-    c.add_argument(
+    commands = {}
+    for name, summary, writes, run, input_name in (
+        ("plan", "coverage path, way-points and trajectory", PLAN_WRITES, _plan, "mission"),
+        ("fly", "plan and fly one mission", FLY_WRITES, _fly, "mission"),
+        ("campaign", "many flights (Monte Carlo)", CAMPAIGN_WRITES, _campaign, "campaign"),
+    ):
+        c = sub.add_parser(name, help=f"{summary}: {writes}", description=writes, epilog=EPILOG)
+        c.add_argument(input_name, type=Path, help=f"{input_name.upper()}.yaml")
+        c.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder")
+        c.set_defaults(run=run)
+        commands[name] = c
+    commands["fly"].add_argument(
+        "--seed", type=int, default=None, help="noise seed (default: the mission's)"
+    )
+    commands["campaign"].add_argument(
+        "--workers", type=int, default=None, help="local worker processes (cores)"
+    )
+    commands["campaign"].add_argument(
         "--scheduler", default=None, metavar="ADDRESS",
         help="a running dask scheduler, e.g. tcp://host:8786 (default: a LocalCluster)",
     )  # fmt: skip
-    c.set_defaults(run=_campaign)
     args = ap.parse_args(argv)
     with deferred_sigint():
         import pydrake.common  # noqa: F401  (it sets Drake's logger to INFO when imported)

@@ -246,10 +246,7 @@ def run_campaign(path, out, workers=None, scheduler=None, progress=None) -> dict
         for stale in runs_dir.glob(".*"):  # a run's folder half-written by a worker that died
             shutil.rmtree(stale, ignore_errors=True)
 
-        def done(run):
-            return (runs_dir / str(run) / "metrics.json").is_file()
-
-        todo = [r for r in range(campaign.runs) if not done(r)]
+        todo = [r for r in range(campaign.runs) if not _done(runs_dir, r)]
         workers = workers or os.cpu_count() or 1
         t0 = time.perf_counter()
         resume = f"drake-gnc campaign {Path(path).resolve()} --out {out}" + (
@@ -305,6 +302,11 @@ def _history(out, flown, s, scheduler):
     return entries
 
 
+def _done(runs_dir, run):
+    """Whether run `run` has been flown (its metrics.json is on disk)."""
+    return (runs_dir / str(run) / "metrics.json").is_file()
+
+
 def _read(runs_dir, run):
     return json.loads((runs_dir / str(run) / "metrics.json").read_text())
 
@@ -349,12 +351,12 @@ def _fly_all(client, prepared, runs, runs_dir, progress, resume, folder=False):
         1
         for r in range(c.runs)
         if r not in futures.values()
-        and (runs_dir / str(r) / "metrics.json").is_file()
+        and _done(runs_dir, r)
         and not _read(runs_dir, r).get("mission_completed")
     )
 
     def stop(what):
-        done = sum((runs_dir / str(r) / "metrics.json").is_file() for r in range(c.runs))
+        done = sum(_done(runs_dir, r) for r in range(c.runs))
         return ClusterError(
             f"{what}; {done} of {c.runs} runs are done and kept: run `{resume}` again to fly "
             "the rest"
@@ -376,6 +378,12 @@ def _fly_all(client, prepared, runs, runs_dir, progress, resume, folder=False):
                 raise stop(f"run {futures[future]} killed every worker that flew it") from None
             except (CancelledError, OSError):
                 raise stop("lost the dask scheduler") from None
+            except Exception as e:  # fly_run records its own errors: this is the worker's
+                what = " ".join(f"{type(e).__name__}: {e}".split())
+                raise stop(
+                    f"a worker could not run run {futures[future]} ({what}): is the same "
+                    "drake_gnc installed on every worker?"
+                ) from None
             future.release()
             del futures[future]
             finished += 1

@@ -112,13 +112,16 @@ def write_flight(outcome: Outcome, out, metrics=None) -> FlightResult:
     )
 
 
-def fly(mission_path, out, seed=None, progress=None, t_final=None) -> FlightResult:
+def fly(mission_path, out, seed=None, progress=None, t_final=None, loaded=None) -> FlightResult:
     """The project's main job (docs/contracts.md): MISSION.yaml -> DIR. Raises InputError on bad
     input before anything is written. The log streams to disk inside the temporary folder as
-    the flight goes (StreamedLog): memory stays bounded however long the flight."""
+    the flight goes (StreamedLog): memory stays bounded however long the flight. `loaded()`
+    is called once the mission has been read and checked, before the planning."""
     mission = load_mission(mission_path)
     if seed is not None:
         mission = dataclasses.replace(mission, seed=int(seed))
+    if loaded is not None:
+        loaded()
     with deferred_sigint():  # numba compiles the planner where it first calls it (interrupts)
         plan = plan_mission(mission)
     missions = plan_exports(plan)  # refused now (export.max_items), not after the flight
