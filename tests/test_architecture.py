@@ -179,3 +179,19 @@ def test_editing_a_nested_module_changes_the_numba_cache_key(tmp_path):
     for p in sorted(copy.rglob("*.py"), key=lambda p: p.relative_to(copy).as_posix()):
         digest.update(p.relative_to(copy).as_posix().encode() + b"\0" + p.read_bytes())
     assert after == digest.hexdigest()[:16]
+
+
+MAX_FUNCTION_LINES = 60  # issue 27: a long function is split into named steps
+
+
+def test_every_function_reads_as_steps():
+    """No function or method in the package runs past MAX_FUNCTION_LINES lines (its
+    signature, docstring and body, as Python's own parser spans it)."""
+    long = []
+    for path in sorted(PACKAGE.rglob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.FunctionDef | ast.AsyncFunctionDef):
+                lines = node.end_lineno - node.lineno + 1
+                if lines > MAX_FUNCTION_LINES:
+                    long.append(f"{path.relative_to(PACKAGE)}:{node.lineno} {node.name} {lines}")
+    assert not long, long

@@ -204,9 +204,8 @@ def _history_rows(history):
     )
 
 
-def write_campaign_report(path, prepared, metrics: dict, s: dict, history=()):
+def _summary_table(metrics, s):
     lo, hi = s["success_rate_95ci"]
-    pct = s["max_position_error_mm_percentiles"]
     n_err = sum(m.get("max_position_error_m") is not None for m in metrics.values())
     rows = [
         ("runs", s["runs"]),
@@ -215,58 +214,73 @@ def write_campaign_report(path, prepared, metrics: dict, s: dict, history=()):
             "success rate",
             f"{100 * s['success_rate']:.1f} % (95 % CI {100 * lo:.1f}-{100 * hi:.1f} %)",
         ),
-        *((f"max tracking error {k} (mm, n = {n_err} runs)", f"{v:.2f}") for k, v in pct.items()),
+        *(
+            (f"max tracking error {k} (mm, n = {n_err} runs)", f"{v:.2f}")
+            for k, v in s["max_position_error_mm_percentiles"].items()
+        ),
     ]
-    table = "\n".join(
+    return "\n".join(
         f"<tr><td>{html.escape(str(k))}</td><td>{html.escape(str(v))}</td></tr>" for k, v in rows
     )
-    failed = [r for r in sorted(metrics) if not metrics[r].get("mission_completed")]
-    fail_rows = "\n".join(
-        f'<tr><td><a href="runs/{r}/report.html">{r}</a></td>'
-        f"<td>{html.escape(str(metrics[r].get('failure')))}</td>"
+
+
+def _run_rows(prepared, runs, cell):
+    """One row a run: its link, `cell(r)` (already HTML) and its drawn values."""
+    return "\n".join(
+        f'<tr><td><a href="runs/{r}/report.html">{r}</a></td><td>{cell(r)}</td>'
         f"<td>{html.escape(json.dumps(prepared.values[r]))}</td></tr>"
-        for r in failed
+        for r in runs
     )
-    worst = sorted(
-        (r for r in metrics if metrics[r].get("mission_completed")),
-        key=lambda r: -(metrics[r].get("max_position_error_m") or 0.0),
-    )[:WORST]
-    worst_rows = "\n".join(
-        f'<tr><td><a href="runs/{r}/report.html">{r}</a></td>'
-        f"<td>{1e3 * metrics[r]['max_position_error_m']:.2f}</td>"
-        f"<td>{html.escape(json.dumps(prepared.values[r]))}</td></tr>"
-        for r in worst
-    )
-    outcome_rows = "\n".join(
+
+
+def _outcome_rows(metrics):
+    return "\n".join(
         f"<tr><td>{html.escape(str(kind))}</td><td>{len(runs)}</td>"
         f"<td>{html.escape(', '.join(str(r) for r in runs[:40]))}"
         f"{' ...' if len(runs) > 40 else ''}</td></tr>"
         for kind, runs in outcomes(metrics)
     )
+
+
+def _least_coverage(metrics):
+    """The least corridor coverage of a completed flight, formatted ("-" if none)."""
     covered = [
-        metrics[r].get("corridor_coverage_fraction")
-        for r in metrics
-        if metrics[r].get("mission_completed")
-        and metrics[r].get("corridor_coverage_fraction") is not None
+        m["corridor_coverage_fraction"]
+        for m in metrics.values()
+        if m.get("mission_completed") and m.get("corridor_coverage_fraction") is not None
     ]
-    least = f"{min(covered):.3f}" if covered else "-"
-    figs = figures_html(_figures(prepared, metrics))
+    return f"{min(covered):.3f}" if covered else "-"
+
+
+def _constant_list(prepared):
     same = constant_keys(prepared)
-    fixed = ""
-    if same:
-        items = "".join(
-            f"<li><code>{html.escape(k)}</code> = {html.escape(json.dumps(v))}</li>"
-            for k, v in same.items()
-        )
-        fixed = f'<p>The same in every run:</p>\n<ul id="constant">{items}</ul>'
+    if not same:
+        return ""
+    items = "".join(
+        f"<li><code>{html.escape(k)}</code> = {html.escape(json.dumps(v))}</li>"
+        for k, v in same.items()
+    )
+    return f'<p>The same in every run:</p>\n<ul id="constant">{items}</ul>'
+
+
+def write_campaign_report(path, prepared, metrics: dict, s: dict, history=()):
+    failed = [r for r in sorted(metrics) if not metrics[r].get("mission_completed")]
+    fail_rows = _run_rows(prepared, failed, lambda r: html.escape(str(metrics[r].get("failure"))))
+    worst = sorted(
+        (r for r in metrics if metrics[r].get("mission_completed")),
+        key=lambda r: -(metrics[r].get("max_position_error_m") or 0.0),
+    )[:WORST]
+    worst_rows = _run_rows(
+        prepared, worst, lambda r: f"{1e3 * metrics[r]['max_position_error_m']:.2f}"
+    )
     name = html.escape(prepared.campaign.path.name)
     body = f"""<h1>Campaign {name}: {s["completed"]} of {s["runs"]} flights completed</h1>
 <p>Base mission <code>{html.escape(str(prepared.campaign.mission_path))}</code>, campaign seed
 {prepared.campaign.seed}; every run's values and metrics are in <code>runs.csv</code>.</p>
-{fixed}
+{_constant_list(prepared)}
 <h2>Summary</h2>
 <table id="summary">
-{table}
+{_summary_table(metrics, s)}
 </table>
 <h2>Commands that flew runs</h2>
 <p>Each command that flew runs of this campaign (a resumed campaign adds one), from
@@ -277,9 +291,9 @@ def write_campaign_report(path, prepared, metrics: dict, s: dict, history=()):
 {_history_rows(history)}
 </table>
 <h2>Outcomes by reason</h2>
-<p>The least corridor coverage of a completed flight: {least}.</p>
+<p>The least corridor coverage of a completed flight: {_least_coverage(metrics)}.</p>
 <table id="outcomes"><tr><td>outcome</td><td>flights</td><td>runs</td></tr>
-{outcome_rows}
+{_outcome_rows(metrics)}
 </table>
 <h2>Failures ({len(failed)})</h2>
 <table id="failures"><tr><td>run</td><td>reason</td><td>values</td></tr>
@@ -290,7 +304,7 @@ def write_campaign_report(path, prepared, metrics: dict, s: dict, history=()):
 {worst_rows}
 </table>
 <h2>Figures</h2>
-{figs}"""
+{figures_html(_figures(prepared, metrics))}"""
     tmp = path.with_name(f".{path.name}.tmp")
     tmp.write_text(html_page(f"drake_gnc campaign: {prepared.campaign.path.name}", body, 72))
     tmp.replace(path)

@@ -320,18 +320,10 @@ def _worst(metrics, runs_dir):
     return [r for r in flown[:n] if not (runs_dir / str(r) / "report.html").is_file()]
 
 
-def _fly_all(client, prepared, runs, runs_dir, progress, resume, folder=False):
-    """Fly `runs` on the cluster; returns the wall time from submission to the last. Each
-    result is released as it arrives: nothing finished stays pinned on a worker, so a worker
-    lost later re-flies only the runs it was flying. Losing the scheduler, or every worker
-    for NO_WORKERS_S, stops the campaign (ClusterError): the runs done are on disk."""
-    from concurrent.futures import CancelledError
-
-    from distributed import KilledWorker, wait
-
-    t0 = time.perf_counter()
+def _submit(client, prepared, runs, runs_dir, folder):
+    """One future a run, keyed by the run and a digest of its values: {future: run}."""
     c = prepared.campaign
-    futures = {
+    return {
         client.submit(
             fly_run,
             prepared.missions[r],
@@ -346,13 +338,53 @@ def _fly_all(client, prepared, runs, runs_dir, progress, resume, folder=False):
         ): r
         for r in runs
     }
+
+
+def _result(future, run, stop):
+    """The metrics a finished future carries, or the cluster fault it stands for (`stop`)."""
+    from concurrent.futures import CancelledError
+
+    from distributed import KilledWorker
+
+    try:
+        return future.result()
+    except KilledWorker:
+        raise stop(f"run {run} killed every worker that flew it") from None
+    except (CancelledError, OSError):
+        raise stop("lost the dask scheduler") from None
+    except Exception as e:  # fly_run records its own errors: this is the worker's
+        what = " ".join(f"{type(e).__name__}: {e}".split())
+        raise stop(
+            f"a worker could not run run {run} ({what}): is the same drake_gnc installed on "
+            "every worker?"
+        ) from None
+
+
+def _workers_now(client, before):
+    """The scheduler's workers now; each one lost since `before` is announced."""
+    now = set(client.scheduler_info().get("workers", {}))
+    for gone in sorted(before - now):
+        print(f"campaign: lost worker {gone}; its runs are flown again elsewhere", file=sys.stderr)
+    return now
+
+
+def _fly_all(client, prepared, runs, runs_dir, progress, resume, folder=False):
+    """Fly `runs` on the cluster; returns the wall time from submission to the last. Each
+    result is released as it arrives: nothing finished stays pinned on a worker, so a worker
+    lost later re-flies only the runs it was flying. Losing the scheduler, or every worker
+    for NO_WORKERS_S, stops the campaign (ClusterError): the runs done are on disk."""
+    from concurrent.futures import CancelledError
+
+    from distributed import wait
+
+    t0 = time.perf_counter()
+    c = prepared.campaign
+    futures = _submit(client, prepared, runs, runs_dir, folder)
     already = c.runs - len(runs)
     failed = sum(
         1
-        for r in range(c.runs)
-        if r not in futures.values()
-        and _done(runs_dir, r)
-        and not _read(runs_dir, r).get("mission_completed")
+        for r in set(range(c.runs)) - set(runs)
+        if _done(runs_dir, r) and not _read(runs_dir, r).get("mission_completed")
     )
 
     def stop(what):
@@ -372,18 +404,7 @@ def _fly_all(client, prepared, runs, runs_dir, progress, resume, folder=False):
         except CancelledError:  # the client cancels them all when the scheduler is lost
             raise stop("lost the dask scheduler") from None
         for future in done:
-            try:
-                m = future.result()
-            except KilledWorker:
-                raise stop(f"run {futures[future]} killed every worker that flew it") from None
-            except (CancelledError, OSError):
-                raise stop("lost the dask scheduler") from None
-            except Exception as e:  # fly_run records its own errors: this is the worker's
-                what = " ".join(f"{type(e).__name__}: {e}".split())
-                raise stop(
-                    f"a worker could not run run {futures[future]} ({what}): is the same "
-                    "drake_gnc installed on every worker?"
-                ) from None
+            m = _result(future, futures[future], stop)
             future.release()
             del futures[future]
             finished += 1
@@ -392,14 +413,9 @@ def _fly_all(client, prepared, runs, runs_dir, progress, resume, folder=False):
                 progress(already + finished, failed, finished, len(runs))
         if client.status not in ("running", "connecting", "newly-created"):
             raise stop(f"lost the dask scheduler (client {client.status})")
-        now = set(client.scheduler_info().get("workers", {}))
-        for gone in sorted(workers - now):
-            print(
-                f"campaign: lost worker {gone}; its runs are flown again elsewhere", file=sys.stderr
-            )
-        workers = now
+        workers = _workers_now(client, workers)
         # Runs wait for workers forever: with none for a while, say so and stop (resumable).
-        if futures and not now:
+        if futures and not workers:
             idle_since = idle_since or time.perf_counter()
             if time.perf_counter() - idle_since > NO_WORKERS_S:
                 raise stop(

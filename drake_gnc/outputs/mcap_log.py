@@ -67,6 +67,39 @@ def _schema(title, properties):
 TIME = {"type": "number", "description": "s since the start of the flight"}
 
 
+class _Stream:
+    """An open MCAP writer and the flight's times: channels and rows of JSON messages."""
+
+    def __init__(self, writer, t_s):
+        self.writer = writer
+        self.t_s = t_s
+        self.stamps = np.round(t_s * 1e9).astype(np.int64).tolist()
+
+    def channel(self, topic, name, properties):
+        data = _schema(name, properties)
+        schema = self.writer.register_schema(name=name, encoding="jsonschema", data=data)
+        return self.writer.register_channel(topic=topic, message_encoding="json", schema_id=schema)
+
+    def rows(self, cid, columns):
+        """One JSON message a row: {"t": t, name: a number or a list of numbers}, formatted
+        from a template (a million rows take seconds, not a minute of dicts)."""
+        parts, blocks = ['{"t":%.9g'], [self.t_s[:, None]]
+        for name, v in columns.items():
+            v = np.asarray(v, float).reshape(len(self.t_s), -1)
+            field = ",".join(["%.12g"] * v.shape[1])
+            parts.append(f',"{name}":' + (field if v.shape[1] == 1 else f"[{field}]"))
+            blocks.append(v)
+        template = "".join(parts) + "}"
+        for stamp, row in zip(self.stamps, np.hstack(blocks).tolist(), strict=True):
+            self.writer.add_message(cid, stamp, (template % tuple(row)).encode(), stamp)
+
+    def once(self, cid, at_end, message):
+        """One message, at the first row's time or the last's."""
+        stamp = (self.stamps[-1] if at_end else self.stamps[0]) if self.stamps else 0
+        t = (self.t_s[-1] if at_end else self.t_s[0]) if self.stamps else 0.0
+        self.writer.add_message(cid, stamp, json.dumps({"t": float(t)} | message).encode(), stamp)
+
+
 def write_mcap(path, log, rows, frame_origin, metrics, obstacles):
     """Write log.mcap at `path` from the flight's `log` rows `rows` (increasing), positions
     shifted to the map frame by `frame_origin`; `metrics` gives the verdict at the end and
@@ -74,103 +107,89 @@ def write_mcap(path, log, rows, frame_origin, metrics, obstacles):
     from mcap.writer import CompressionType, Writer
 
     origin = np.asarray(frame_origin, float)
-    t_s = take(log, "t", rows)
-    stamps = np.round(t_s * 1e9).astype(np.int64).tolist()
-    t = t_s.tolist()
     with open(path, "wb") as f:
         w = Writer(f, compression=CompressionType.ZSTD)
         w.start(profile="", library="drake_gnc")
-
-        def channel(topic, name, properties):
-            data = _schema(name, properties)
-            schema = w.register_schema(name=name, encoding="jsonschema", data=data)
-            return w.register_channel(topic=topic, message_encoding="json", schema_id=schema)
-
-        def write_rows(cid, columns):
-            """One JSON message a row: {"t": t, name: a number or a list of numbers}, formatted
-            from a template (a million rows take seconds, not a minute of dicts)."""
-            parts, blocks = ['{"t":%.9g'], [t_s[:, None]]
-            for name, v in columns.items():
-                v = np.asarray(v, float).reshape(len(t_s), -1)
-                field = ",".join(["%.12g"] * v.shape[1])
-                parts.append(f',"{name}":' + (field if v.shape[1] == 1 else f"[{field}]"))
-                blocks.append(v)
-            template = "".join(parts) + "}"
-            for stamp, row in zip(stamps, np.hstack(blocks).tolist(), strict=True):
-                w.add_message(cid, stamp, (template % tuple(row)).encode(), stamp)
-
+        stream = _Stream(w, take(log, "t", rows))
         position = take(log, "position", rows) + origin
-        q = take(log, "quaternion_wxyz", rows)
-        vec3 = {"type": "object", "properties": {a: {"type": "number"} for a in "xyz"}}
-        pose_id = channel("/pose", "foxglove.PoseInFrame", {
-            "timestamp": {"type": "object", "properties": {"sec": {"type": "integer"},
-                                                           "nsec": {"type": "integer"}}},
-            "frame_id": {"type": "string", "description": "map: x east, y north, z up, m"},
-            "pose": {"type": "object", "properties": {
-                "position": vec3 | {"description": "m, map frame"},
-                "orientation": {"type": "object", "description": "map from body (x, y, z, w)",
-                                "properties": {a: {"type": "number"} for a in "xyzw"}}}},
-        })  # fmt: skip
-        template = (
-            '{"timestamp":{"sec":%d,"nsec":%d},"frame_id":"map","pose":{"position":'
-            '{"x":%.12g,"y":%.12g,"z":%.12g},"orientation":{"x":%.12g,"y":%.12g,"z":%.12g,'
-            '"w":%.12g}}}'
-        )
-        xyzw = q[:, [1, 2, 3, 0]]
-        for stamp, p, o in zip(stamps, position.tolist(), xyzw.tolist(), strict=True):
-            msg = template % (stamp // 10**9, stamp % 10**9, *p, *o)
-            w.add_message(pose_id, stamp, msg.encode(), stamp)
-
-        err = position - (take(log, "reference_position", rows) + origin)
-        cid = channel("/tracking_error", "drake_gnc.TrackingError", {
-            "t": TIME,
-            "error": {"type": "number", "description": "m: |position - reference|"},
-            "error_xyz": {"type": "array", "description": "m, map frame: position - reference"},
-        })  # fmt: skip
-        write_rows(cid, {"error": np.linalg.norm(err, axis=1), "error_xyz": err})
-
-        for topic, name, fields in CHANNELS:
-            present = [(n, key, unit) for n, key, unit in fields if key in log]
-            if not present:
-                continue
-            props = {"t": TIME} | {n: {"description": unit} for n, key, unit in present}
-            cid = channel(topic, name, props)
-            columns = {}
-            for n, key, _ in present:
-                v = take(log, key, rows)
-                columns[n] = (
-                    v + origin if key in ("reference_position", "estimated_position") else v
-                )
-            write_rows(cid, columns)
-
-        cid = channel("/obstacles", "drake_gnc.Obstacles", {
-            "t": TIME,
-            "obstacles": {"type": "array", "description": "cylinders the map does not show: "
-                          "x, y (m, map frame), base z (m, the ground), radius, height (m)"},
-        })  # fmt: skip
-        posts = [
-            {"x": ob.x + origin[0], "y": ob.y + origin[1], "base_z": ob.base + origin[2],
-             "radius": ob.radius, "height": ob.height}
-            for ob in obstacles
-        ]  # fmt: skip
-        first = stamps[0] if stamps else 0
-        start = {"t": t[0] if t else 0.0, "obstacles": posts}
-        w.add_message(cid, first, json.dumps(start).encode(), first)
-
-        cid = channel("/verdict", "drake_gnc.Verdict", {
-            "t": TIME,
-            "mission_completed": {"type": "boolean",
-                                  "description": "every rule kept, the field covered"},
-            "failure": {"type": ["string", "null"], "description": "why not, or null"},
-            "corridor_coverage_fraction": {"type": ["number", "null"],
-                                           "description": "share of the flyable corridors flown"},
-            "max_position_error_m": {"type": ["number", "null"], "description": "m"},
-        })  # fmt: skip
-        last = stamps[-1] if stamps else 0
-        verdict = {"t": t[-1] if t else 0.0} | {
-            k: metrics.get(k)
-            for k in ("mission_completed", "failure", "corridor_coverage_fraction",
-                      "max_position_error_m")
-        }  # fmt: skip
-        w.add_message(cid, last, json.dumps(verdict).encode(), last)
+        _write_pose(stream, position, take(log, "quaternion_wxyz", rows))
+        _write_tracking_error(stream, position - (take(log, "reference_position", rows) + origin))
+        _write_signals(stream, log, rows, origin)
+        _write_obstacles(stream, obstacles, origin)
+        _write_verdict(stream, metrics)
         w.finish()
+
+
+def _write_pose(stream, position, q_wxyz):
+    """/pose in Foxglove's PoseInFrame layout, so its 3-D panel draws the vehicle."""
+    vec3 = {"type": "object", "properties": {a: {"type": "number"} for a in "xyz"}}
+    pose_id = stream.channel("/pose", "foxglove.PoseInFrame", {
+        "timestamp": {"type": "object", "properties": {"sec": {"type": "integer"},
+                                                       "nsec": {"type": "integer"}}},
+        "frame_id": {"type": "string", "description": "map: x east, y north, z up, m"},
+        "pose": {"type": "object", "properties": {
+            "position": vec3 | {"description": "m, map frame"},
+            "orientation": {"type": "object", "description": "map from body (x, y, z, w)",
+                            "properties": {a: {"type": "number"} for a in "xyzw"}}}},
+    })  # fmt: skip
+    template = (
+        '{"timestamp":{"sec":%d,"nsec":%d},"frame_id":"map","pose":{"position":'
+        '{"x":%.12g,"y":%.12g,"z":%.12g},"orientation":{"x":%.12g,"y":%.12g,"z":%.12g,'
+        '"w":%.12g}}}'
+    )
+    xyzw = q_wxyz[:, [1, 2, 3, 0]]
+    for stamp, p, o in zip(stream.stamps, position.tolist(), xyzw.tolist(), strict=True):
+        msg = template % (stamp // 10**9, stamp % 10**9, *p, *o)
+        stream.writer.add_message(pose_id, stamp, msg.encode(), stamp)
+
+
+def _write_tracking_error(stream, err):
+    cid = stream.channel("/tracking_error", "drake_gnc.TrackingError", {
+        "t": TIME,
+        "error": {"type": "number", "description": "m: |position - reference|"},
+        "error_xyz": {"type": "array", "description": "m, map frame: position - reference"},
+    })  # fmt: skip
+    stream.rows(cid, {"error": np.linalg.norm(err, axis=1), "error_xyz": err})
+
+
+def _write_signals(stream, log, rows, origin):
+    """The CHANNELS the log has, positions shifted to the map frame."""
+    for topic, name, fields in CHANNELS:
+        present = [(n, key, unit) for n, key, unit in fields if key in log]
+        if not present:
+            continue
+        props = {"t": TIME} | {n: {"description": unit} for n, key, unit in present}
+        cid = stream.channel(topic, name, props)
+        columns = {}
+        for n, key, _ in present:
+            v = take(log, key, rows)
+            columns[n] = v + origin if key in ("reference_position", "estimated_position") else v
+        stream.rows(cid, columns)
+
+
+def _write_obstacles(stream, obstacles, origin):
+    cid = stream.channel("/obstacles", "drake_gnc.Obstacles", {
+        "t": TIME,
+        "obstacles": {"type": "array", "description": "cylinders the map does not show: "
+                      "x, y (m, map frame), base z (m, the ground), radius, height (m)"},
+    })  # fmt: skip
+    posts = [
+        {"x": ob.x + origin[0], "y": ob.y + origin[1], "base_z": ob.base + origin[2],
+         "radius": ob.radius, "height": ob.height}
+        for ob in obstacles
+    ]  # fmt: skip
+    stream.once(cid, False, {"obstacles": posts})
+
+
+def _write_verdict(stream, metrics):
+    cid = stream.channel("/verdict", "drake_gnc.Verdict", {
+        "t": TIME,
+        "mission_completed": {"type": "boolean",
+                              "description": "every rule kept, the field covered"},
+        "failure": {"type": ["string", "null"], "description": "why not, or null"},
+        "corridor_coverage_fraction": {"type": ["number", "null"],
+                                       "description": "share of the flyable corridors flown"},
+        "max_position_error_m": {"type": ["number", "null"], "description": "m"},
+    })  # fmt: skip
+    keys = ("mission_completed", "failure", "corridor_coverage_fraction", "max_position_error_m")
+    stream.once(cid, True, {k: metrics.get(k) for k in keys})

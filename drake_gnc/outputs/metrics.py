@@ -285,6 +285,38 @@ class _CorridorCoverage:
         return [float(self.excluded[self.bands.owner == i].mean()) for i in range(self.bands.count)]
 
 
+class _Pass:
+    """The figures gathered in the one pass over the log (flight_metrics)."""
+
+    def __init__(self, plan, log, around, cut_off):
+        n = length(log)
+        self.clearance, self.peaks, self.per_sortie = (
+            _Clearance(around),
+            _Peaks(plan.field),
+            _Sorties(),
+        )
+        self.track = _Tracking()
+        self.nav = _Navigation() if "estimated_position" in log else None
+        keys = {*_Tracking.KEYS, *_Peaks.KEYS}
+        keys = tuple(sorted(keys | set(_Navigation.KEYS if self.nav else ())))
+        t = read_rows(log, "t", 0, min(n, 2))
+        dt = float(t[1] - t[0]) if len(t) > 1 else 1.0
+        self.corridors = _CorridorCoverage(plan, dt, cut_off)
+        step = max(n // 20000, 1)  # the flown points the coverage is measured on
+        flown_xy = []
+        for a, r, w in _settled_blocks(log, keys, [s.t_takeoff_s for s in plan.sorties]):
+            airframe = self.clearance.add(r)
+            self.peaks.add(r)
+            self.corridors.add(a, r)
+            flown_xy.append(r["position"][(-a) % step :: step, :2].copy())  # a view: the block
+            err = np.linalg.norm(r["position"] - r["reference_position"], axis=1)
+            self.track.add(r, w, err[w])
+            if self.nav is not None:
+                self.nav.add(r, w)
+            self.per_sortie.add(r, w, err, airframe)
+        self.flown_xy = np.concatenate(flown_xy)
+
+
 def flight_metrics(plan, log, wall_s, seed, failure=None, around=None, lost=(), detours=()):
     """`metrics.json` (docs/contracts.md), every figure from the log, read a block of rows at
     a time (a flight of any length in bounded memory), in one pass (an hour's log is
@@ -298,40 +330,22 @@ def flight_metrics(plan, log, wall_s, seed, failure=None, around=None, lost=(), 
     end = plan.waypoints.position[-1] if held is None else held
     final_err = float(np.linalg.norm(read_rows(log, "position", n - 1, n)[0] - end))
     around = surroundings(plan) if around is None else around
-    step = max(n // 20000, 1)  # the flown points the coverage is measured on
-    clearance, peaks, per_sortie = _Clearance(around), _Peaks(plan.field), _Sorties()
-    track = _Tracking()
-    nav = _Navigation() if "estimated_position" in log else None
-    keys = {*_Tracking.KEYS, *_Peaks.KEYS}
-    keys = tuple(sorted(keys | set(_Navigation.KEYS if nav else ())))
-    flown_xy = []
-    t = read_rows(log, "t", 0, min(n, 2))
-    corridors = _CorridorCoverage(plan, float(t[1] - t[0]) if len(t) > 1 else 1.0, cut_off)
-    for a, r, w in _settled_blocks(log, keys, [s.t_takeoff_s for s in plan.sorties]):
-        airframe = clearance.add(r)
-        peaks.add(r)
-        corridors.add(a, r)
-        flown_xy.append(r["position"][(-a) % step :: step, :2].copy())  # a view: the block
-        err = np.linalg.norm(r["position"] - r["reference_position"], axis=1)
-        track.add(r, w, err[w])
-        if nav is not None:
-            nav.add(r, w)
-        per_sortie.add(r, w, err, airframe)
-    shares, blocked = corridors.shares(), corridors.blocked()
+    got = _Pass(plan, log, around, cut_off)
+    shares, blocked = got.corridors.shares(), got.corridors.blocked()
     covered = corridor_coverage(plan.path.corridors, shares, blocked)
-    failure = mission_failure(failure, clearance.closest, final_err, t_end, plan.trajectory.t_final,
-                              covered, plan.mission.verdict.min_coverage,
+    failure = mission_failure(failure, got.clearance.closest, final_err, t_end,
+                              plan.trajectory.t_final, covered, plan.mission.verdict.min_coverage,
                               _missed(plan.path.corridors, shares), held is not None)  # fmt: skip
     m = {"mission_completed": failure is None, "failure": failure}
-    tracking = track.figures()
-    m.update(_accuracy_figures(plan, around, clearance, peaks, tracking, np.concatenate(flown_xy)))
+    tracking = got.track.figures()
+    m.update(_accuracy_figures(plan, around, got.clearance, got.peaks, tracking, got.flown_xy))
     m["corridor_coverage_fraction"] = covered
     m["coverage_lost"] = [_lost_entry(plan.field, e) for e in lost]
     m["detours"] = [
         {"t_s": d.t_s, "obstacle": d.obstacle, "action": d.action, "detail": d.detail}
         for d in detours
     ]
-    sorties = sortie_figures(plan, per_sortie.flown)
+    sorties = sortie_figures(plan, got.per_sortie.flown)
     flown = float(sum(s["flight_time_s"] for s in sorties))
     m.update(
         {
@@ -342,11 +356,16 @@ def flight_metrics(plan, log, wall_s, seed, failure=None, around=None, lost=(), 
             "final_waypoint_error_m": final_err,
         }
     )
-    m.update(_peak_figures(peaks, tracking))
-    if nav is not None:
-        m.update(nav.figures())
+    m.update(_peak_figures(got.peaks, tracking))
+    if got.nav is not None:
+        m.update(got.nav.figures())
     m["sorties"] = sorties
-    m["corridors"] = [
+    m["corridors"] = _corridor_rows(plan.path.corridors, shares, blocked)
+    return m
+
+
+def _corridor_rows(corridors, shares, blocked):
+    return [
         {
             "corridor": c.index,
             "part": c.part,
@@ -354,9 +373,8 @@ def flight_metrics(plan, log, wall_s, seed, failure=None, around=None, lost=(), 
             "flown_coverage": f,
             "truly_blocked_m": c.length_m * b,
         }
-        for c, f, b in zip(plan.path.corridors, shares, blocked, strict=True)
+        for c, f, b in zip(corridors, shares, blocked, strict=True)
     ]
-    return m
 
 
 def _lost_entry(field, e):

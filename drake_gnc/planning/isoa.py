@@ -359,37 +359,14 @@ def plan_coverage(
     from the map, or the ISOA's search on a map without rows)."""
     t_start = time.perf_counter()
     planner = ISOAPlanner(grid, clearance, swath_width_m, radius_m + margin_m)
-    need = 2.0 * radius_m
     if theta_rad is None:
         theta_rad = row_direction(grid)
     beam = planner.search() if theta_rad is None else planner.refine_offset(theta_rad)
-    corridors = find_corridors(grid, beam.theta, swath_width_m, need)
-    if corridors and not any(c.flyable for c in corridors):
-        widths = sorted({round(c.width_m, 2) for c in corridors})
-        raise TooNarrow(
-            f"no corridor is wide enough to fly: they are "
-            f"{', '.join(f'{w:.2f}' for w in widths)} m wide, and the airframe needs {need:.2f} m"
-        )
+    corridors = _corridors_that_fit(grid, beam, swath_width_m, 2.0 * radius_m)
     roomy = without_corridors(planner.inflated, [c for c in corridors if not c.flyable])
-    tolerance = edge_tolerance_m(grid.resolution)
-    segs = [
-        seg
-        for c in corridors
-        if c.flyable
-        for seg in corridor_segment(c, clearance, roomy, radius_m - tolerance)
-    ]
-    bands = CorridorBands(corridors)
-    for i, a, b in beam.segments:
-        p0, p1 = beam.s[i] * beam.n + a * beam.d, beam.s[i] * beam.n + b * beam.d
-        if not in_corridor(p0, p1, bands):  # a corridor's own segment flies it
-            segs.append(np.array(_centred(p0, p1, beam, roomy)))
-    if not segs:
-        raise NothingToCover("nothing to cover: no main segment fits")
-    # Across the rows, then along them: the visiting order starts from an extreme segment.
-    segs.sort(
-        key=lambda seg: (round(float(np.mean(seg @ beam.n)), 6), float(np.mean(seg @ beam.d)))
-    )
+    segs = _main_segments(grid, clearance, roomy, beam, corridors, radius_m)
     segs, parts, unreachable = _reachable(segs, roomy)
+    bands = CorridorBands(corridors)
     for at, _ in unreachable:  # a corridor's segment cut off from the rest
         inside = bands.inside(at)[0]
         if inside >= 0:
@@ -419,6 +396,41 @@ def plan_coverage(
         roomy=roomy,
         unreachable=unreachable,
     )
+
+
+def _corridors_that_fit(grid, beam, swath_width_m, need_m):
+    """The corridors across the beam's rows; TooNarrow when there are some and none fits."""
+    corridors = find_corridors(grid, beam.theta, swath_width_m, need_m)
+    if corridors and not any(c.flyable for c in corridors):
+        widths = sorted({round(c.width_m, 2) for c in corridors})
+        raise TooNarrow(
+            f"no corridor is wide enough to fly: they are "
+            f"{', '.join(f'{w:.2f}' for w in widths)} m wide, and the airframe needs {need_m:.2f} m"
+        )
+    return corridors
+
+
+def _main_segments(grid, clearance, roomy, beam, corridors, radius_m):
+    """Each flyable corridor's centre-line segments, and the beam's segments in the open;
+    sorted across the rows, then along them, so the visiting order starts from an extreme."""
+    tolerance = edge_tolerance_m(grid.resolution)
+    segs = [
+        seg
+        for c in corridors
+        if c.flyable
+        for seg in corridor_segment(c, clearance, roomy, radius_m - tolerance)
+    ]
+    bands = CorridorBands(corridors)
+    for i, a, b in beam.segments:
+        p0, p1 = beam.s[i] * beam.n + a * beam.d, beam.s[i] * beam.n + b * beam.d
+        if not in_corridor(p0, p1, bands):  # a corridor's own segment flies it
+            segs.append(np.array(_centred(p0, p1, beam, roomy)))
+    if not segs:
+        raise NothingToCover("nothing to cover: no main segment fits")
+    segs.sort(
+        key=lambda seg: (round(float(np.mean(seg @ beam.n)), 6), float(np.mean(seg @ beam.d)))
+    )
+    return segs
 
 
 def _reachable(segs, roomy: OccupancyGrid):

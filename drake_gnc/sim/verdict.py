@@ -365,72 +365,88 @@ def evidence(mission, metrics) -> list:
     """The rules with the flight's figures, as the report shows them: (rule, limit, measured,
     held: True, False, or None when not measured). The verdict itself is `mission_failure`'s
     (metrics' `failure`); this sets each of its rules beside the flight's figure."""
-    v, rows = mission.verdict, []
-
-    def row(rule, limit, value, fmt, held):
-        rows.append(
-            (
-                rule,
-                limit,
-                "n/a" if value is None else fmt(value),
-                None if value is None else bool(held(value)),
-            )
+    return [
+        (
+            rule,
+            limit,
+            "n/a" if value is None else fmt(value),
+            None if value is None else bool(held(value)),
         )
+        for rule, limit, value, fmt, held in _vehicle_rules(mission, metrics)
+        + _mission_rules(mission, metrics)
+    ]
 
-    row(
-        "no contact: the airframe's least clearance to rows, field edge, obstacles, ground",
-        "> 0 m",
-        metrics.get("min_airframe_clearance_m"),
-        "{:.3f} m".format,
-        lambda c: c > 0.0,
-    )
-    top = mission.vehicle.rotor_max_thrust_n
-    row(
-        "every rotor's thrust demand within the rotors' range",
-        f"[0, {top:g}] N",
-        metrics.get("rotor_thrust_demand_range_n"),
-        lambda r: f"[{r[0]:.2f}, {r[1]:.2f}] N",
-        lambda r: r[0] >= -ROTOR_LIMIT_TOLERANCE_N and r[1] <= top + ROTOR_LIMIT_TOLERANCE_N,
-    )
-    row(
-        f"tracking error after the {TRANSIENT_S:g} s transient (verdict.max_position_error)",
-        f"<= {1e3 * v.max_position_error_m:g} mm",
-        metrics.get("max_position_error_m"),
-        lambda e: f"{1e3 * e:.2f} mm",
-        lambda e: e <= v.max_position_error_m,
-    )
-    row(
-        "pointing error after the transient (verdict.max_pointing_error)",
-        f"<= {v.max_pointing_error_deg:g} deg",
-        metrics.get("max_pointing_error_deg"),
-        "{:.2f} deg".format,
-        lambda p: p <= v.max_pointing_error_deg,
-    )
-    row(
-        "flyable corridors flown (verdict.min_coverage)",
-        f">= {v.min_coverage:.0%}",
-        metrics.get("corridor_coverage_fraction"),
-        "{:.1%}".format,
-        lambda c: c >= v.min_coverage,
-    )
+
+def _vehicle_rules(mission, metrics):
+    """(rule, limit, measured value, its format, whether it held) of contact, rotors,
+    tracking and pointing."""
+    v, top = mission.verdict, mission.vehicle.rotor_max_thrust_n
+    return [
+        (
+            "no contact: the airframe's least clearance to rows, field edge, obstacles, ground",
+            "> 0 m",
+            metrics.get("min_airframe_clearance_m"),
+            "{:.3f} m".format,
+            lambda c: c > 0.0,
+        ),
+        (
+            "every rotor's thrust demand within the rotors' range",
+            f"[0, {top:g}] N",
+            metrics.get("rotor_thrust_demand_range_n"),
+            lambda r: f"[{r[0]:.2f}, {r[1]:.2f}] N",
+            lambda r: r[0] >= -ROTOR_LIMIT_TOLERANCE_N and r[1] <= top + ROTOR_LIMIT_TOLERANCE_N,
+        ),
+        (
+            f"tracking error after the {TRANSIENT_S:g} s transient (verdict.max_position_error)",
+            f"<= {1e3 * v.max_position_error_m:g} mm",
+            metrics.get("max_position_error_m"),
+            lambda e: f"{1e3 * e:.2f} mm",
+            lambda e: e <= v.max_position_error_m,
+        ),
+        (
+            "pointing error after the transient (verdict.max_pointing_error)",
+            f"<= {v.max_pointing_error_deg:g} deg",
+            metrics.get("max_pointing_error_deg"),
+            "{:.2f} deg".format,
+            lambda p: p <= v.max_pointing_error_deg,
+        ),
+    ]
+
+
+def _mission_rules(mission, metrics):
+    """The same of coverage, the end of the flight and the battery."""
     # A flight that ended where the rest of its path is out of reach is judged from there
     # (held_end), not from the last way-point: its figure is not this one.
     held_end = bool(metrics.get("coverage_lost")) and metrics.get("failure") is None
-    row(
-        "the flight ends at its last way-point"
-        + (" (this one ended where the rest is out of reach: coverage_lost)" if held_end else ""),
-        f"< {FINAL_WAYPOINT_TOLERANCE_M:g} m",
-        None if held_end else metrics.get("final_waypoint_error_m"),
-        "{:.3f} m".format,
-        lambda f: f < FINAL_WAYPOINT_TOLERANCE_M,
-    )
+    rules = [
+        (
+            "flyable corridors flown (verdict.min_coverage)",
+            f">= {mission.verdict.min_coverage:.0%}",
+            metrics.get("corridor_coverage_fraction"),
+            "{:.1%}".format,
+            lambda c: c >= mission.verdict.min_coverage,
+        ),
+        (
+            "the flight ends at its last way-point"
+            + (
+                " (this one ended where the rest is out of reach: coverage_lost)"
+                if held_end
+                else ""
+            ),
+            f"< {FINAL_WAYPOINT_TOLERANCE_M:g} m",
+            None if held_end else metrics.get("final_waypoint_error_m"),
+            "{:.3f} m".format,
+            lambda f: f < FINAL_WAYPOINT_TOLERANCE_M,
+        ),
+    ]
     if mission.endurance_s is not None and metrics.get("sorties"):
-        longest = max(s["flight_time_s"] for s in metrics["sorties"])
-        row(
-            "every sortie within the battery's endurance",
-            f"<= {mission.endurance_s:g} s",
-            longest,
-            "{:.1f} s".format,
-            lambda s: s <= mission.endurance_s,
+        rules.append(
+            (
+                "every sortie within the battery's endurance",
+                f"<= {mission.endurance_s:g} s",
+                max(s["flight_time_s"] for s in metrics["sorties"]),
+                "{:.1f} s".format,
+                lambda s: s <= mission.endurance_s,
+            )
         )
-    return rows
+    return rules
