@@ -548,3 +548,53 @@ def test_a_post_at_the_corner_a_detour_must_reach_is_reported_at_once(tmp_path):
     # It stalled 60 s before (the flight ended at 141 s); now it ends as it finds out.
     assert blocked < sensed + 20.0 and m["flight_time_s"] < blocked + 3.0
     assert m["min_airframe_clearance_m"] > 0.0
+
+
+def test_control_is_handed_back_at_rest_on_a_corner(three_cylinders):
+    """Each time the re-planner hands back to the global trajectory (avoiding -> merging),
+    its reference is at rest on a corner of the global path: within 2 cm of a way-point
+    (waypoints, the plan's) and slower than 2 cm/s. Handed back early, the merge would
+    start from a moving reference short of the corner."""
+    _, log, plan = three_cylinders
+    mode = log["replanner_mode"]
+    k = np.flatnonzero((mode[:-1] == Mode.AVOIDING) & (mode[1:] == Mode.MERGING)) + 1
+    assert len(k) >= 2  # the flight passed more than one obstacle
+    corners = plan.waypoints.position
+    for i in k:
+        gap = np.linalg.norm(corners - log["reference_position"][i], axis=1).min()
+        assert gap < 0.02, (log["t"][i], gap)
+        assert np.linalg.norm(log["reference_velocity"][i]) < 0.02
+
+
+@pytest.mark.parametrize("past_ceiling_m", [-0.01, 0.01])
+def test_a_post_is_flown_over_exactly_when_it_fits_under_the_ceiling(flat_plan, past_ceiling_m):
+    """The ceiling of a detour is altitude_agl + replanner.max_climb over the post's ground
+    (2.0 + 1.5 m here). A post too wide to pass beside whose top plus the barrier comes 1 cm
+    under it is flown over; 1 cm over it, it is not."""
+    cfg = ReplannerConfig()
+    ceiling = 2.0 + cfg.max_climb_m
+    post = Obstacle(8.0, 1.25, 0.5, ceiling - BARRIER + past_ceiling_m)
+    ep = plan_episode(flat_plan.field, post, (5.0, 1.25, 2.0), (1.0, 0.0), ceiling, cfg, BARRIER)
+    if past_ceiling_m < 0:
+        assert ep.mode == Mode.AVOIDING and ep.way == Way.OVER
+    else:
+        assert ep.mode == Mode.BLOCKED and "too tall to fly over" in ep.reason
+
+
+def test_a_flight_over_a_post_stays_under_the_ceiling(tmp_path):
+    """A post dead centre, too wide to pass beside, its top plus the barrier 2 cm under the
+    ceiling (altitude_agl + max_climb = 3.5 m over the flat ground): the flight goes over it
+    (its height reaches the post's top plus the barrier, to the tracking error) and never
+    above the ceiling."""
+    ceiling = 2.0 + ReplannerConfig().max_climb_m
+    height = ceiling - BARRIER - 0.02
+    mission = scenario(tmp_path, f"\n  - {{x: 8.0, y: 1.25, radius: 0.5, height: {height!r}}}\n")
+    res = fly(mission, tmp_path / "out", t_final=45.0)
+    log = np.load(res.out / "log.npz")
+    p = log["position"]
+    near = np.hypot(p[:, 0] - 8.0, p[:, 1] - 1.25) < 0.5
+    assert near.any()  # it passed over the post, not round it
+    terrain = plan_mission(load_mission(mission)).field.terrain
+    top = (p[:, 2] - terrain.height(p[:, 0], p[:, 1])).max()  # over the ground
+    assert height + BARRIER - 0.01 < top <= ceiling + 0.005
+    assert res.metrics["min_airframe_clearance_m"] > 0.0

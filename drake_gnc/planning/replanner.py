@@ -72,6 +72,7 @@ class Way(enum.Enum):
 _TANGENT = 2.0  # weight of the tangent in a "beside" episode's repulsion
 _MAX_EPISODE_S = 60.0
 _ROOM_MARGIN_M = 0.1  # m from the inflated free space's edge where the carrot slides along it
+_AT_CEILING_M = 1e-6  # m under the ceiling where the carrot counts as at it
 _MERGE_TOL = 0.01  # m and m/s from rest at the corner before merging
 _AHEAD_DT_S = 0.05  # s between the samples of the global path the re-planner looks along
 # an avoidance still going after this is reported, not waited for
@@ -91,6 +92,7 @@ class Episode:
     wall_reach: float = 0.5  # m: the corridor's sides repel within this of them
     reason: str = ""
     sense: float = 1.0  # +1: round the obstacle counter-clockwise seen from above
+    ceiling: float = math.inf  # m (map frame): the carrot climbs no higher over an obstacle
 
 
 def _improved_repulsion(rho, grad, p, target, d_o, k_rep, n):
@@ -144,6 +146,10 @@ def apf_velocity(p, target, obstacles, episode: Episode, cfg):
             sense = episode.sense
             t = (-sense * grad[1], sense * grad[0])
             tilted = (grad[0] + _TANGENT * t[0], grad[1] + _TANGENT * t[1], 0.0)
+        elif p[2] >= c.top + episode.barrier:
+            # Over the barrier's top no level motion can enter it: the repulsion only lifts
+            # (under the ceiling), and nothing holds the carrot back from passing over.
+            tilted = (0.0, 0.0, 1.0)
         else:
             tilted = (grad[0] + e[0], grad[1] + e[1], grad[2] + e[2])
         k = 1.0 / math.sqrt(tilted[0] ** 2 + tilted[1] ** 2 + tilted[2] ** 2)
@@ -156,6 +162,8 @@ def apf_velocity(p, target, obstacles, episode: Episode, cfg):
         rho = max(rho, 1e-3)
         f = _wall_repulsion(rho, normal, episode.wall_reach, k_rep)
         F = [F[i] + f[i] for i in range(3)]
+    if F[2] > 0.0 and p[2] >= episode.ceiling - _AT_CEILING_M:
+        F[2] = 0.0  # at the ceiling the lift goes, before the speed cap takes its share
     speed = math.sqrt(F[0] ** 2 + F[1] ** 2 + F[2] ** 2)
     if speed > cfg.max_speed_m_s:
         F = [f * cfg.max_speed_m_s / speed for f in F]
@@ -248,7 +256,9 @@ def plan_episode(field, obstacle: Obstacle, ref_p, direction, ceiling, cfg, barr
     if reach <= 0.0:
         reach = cfg.wall_influence_m
     if obstacle.top + barrier <= ceiling:
-        return Episode(Mode.AVOIDING, Way.OVER, (0.0, 0.0, 1.0), walls, barrier, reach)
+        return Episode(
+            Mode.AVOIDING, Way.OVER, (0.0, 0.0, 1.0), walls, barrier, reach, ceiling=ceiling
+        )
     s_c = (c[0] - foot[0]) * n[0] + (c[1] - foot[1]) * n[1]  # obstacle's lateral offset
     room_plus = w_plus - (s_c + obstacle.radius)
     room_minus = (s_c - obstacle.radius) + w_minus
@@ -328,13 +338,22 @@ class Room:
         return (vx, vy, v[2])
 
 
+def under_ceiling(p, v, episode: Episode, dt):
+    """The carrot's velocity v at p, its climb cut so that dt later it is no higher than the
+    episode's ceiling (altitude_agl + replanner.max_climb over the obstacle's ground): the
+    escape axis of a flight over an obstacle points up, and the repulsion would otherwise
+    lift the carrot past the mission's altitude limit while the obstacle is near."""
+    room = (episode.ceiling - p[2]) / dt
+    return v if v[2] <= room else (v[0], v[1], max(room, 0.0))
+
+
 def run_particle(start, target, obstacles, episode, cfg, dt=0.002, t_max=60.0):
     """The paper's particle test: the carrot alone moved by the field from start to target.
     Returns the (K, 3) path."""
     p = list(map(float, start))
     path = [tuple(p)]
     for _ in range(int(t_max / dt)):
-        v = apf_velocity(p, target, obstacles, episode, cfg)
+        v = under_ceiling(p, apf_velocity(p, target, obstacles, episode, cfg), episode, dt)
         p = [p[i] + dt * v[i] for i in range(3)]
         path.append(tuple(p))
         if math.dist(p, target) < 1e-3:
@@ -525,28 +544,12 @@ def _start(setup, s, i, chain, t):
     # Where the global trajectory is at that corner (at rest [corners]).
     target = tuple(setup.global_reference.values(corners[k])[0:3].tolist())
     p = chain[0:3].tolist()
-    # The corridor runs toward the target corner (the velocity turns at corners).
-    h = math.hypot(target[0] - p[0], target[1] - p[1])
-    d = ((target[0] - p[0]) / h, (target[1] - p[1]) / h) if h > 1e-6 else (1.0, 0.0)
     obstacles = s.obstacles
     c = obstacles[i]
     in_corridor = tuple(
         j for j in range(len(armed)) if j == i or _in_sight(setup, p[0:2], obstacles[j])
     )
-    ceiling = c.base + setup.altitude_agl_m + setup.cfg.max_climb_m
-    episode = plan_episode(setup.field, c, p, d, ceiling, setup.cfg, setup.barrier)
-    holding = [j for j in in_corridor if cylinder_distance(target, obstacles[j])[0] < setup.barrier]
-    if episode.mode != Mode.BLOCKED and holding:
-        # The corner the detour must reach lies within an obstacle's barrier: the carrot
-        # would stall short of it [room]. Say so now, not after the episode's 60 s.
-        j = holding[0]
-        episode = dataclasses.replace(
-            episode,
-            mode=Mode.BLOCKED,
-            way=None,
-            reason=f"the corner at ({target[0]:.2f}, {target[1]:.2f}) m it must reach lies "
-            f"within {setup.barrier:.2f} m of obstacle {j}",
-        )
+    episode = _episode(setup, c, p, target, [(j, obstacles[j]) for j in in_corridor])
     search = setup.detour is not None and episode.mode == Mode.BLOCKED
     if episode.mode == Mode.BLOCKED and not search:
         reason = (
@@ -585,6 +588,29 @@ def _start(setup, s, i, chain, t):
     return new
 
 
+def _episode(setup, c, p, target, in_corridor):
+    """The paper's episode (Sec. 2.3.3) round obstacle `c` from p toward the target corner;
+    blocked at once when the corner lies within the barrier of an obstacle in sight
+    (`in_corridor`: (index, obstacle) pairs)."""
+    # The corridor runs toward the target corner (the velocity turns at corners).
+    h = math.hypot(target[0] - p[0], target[1] - p[1])
+    d = ((target[0] - p[0]) / h, (target[1] - p[1]) / h) if h > 1e-6 else (1.0, 0.0)
+    ceiling = c.base + setup.altitude_agl_m + setup.cfg.max_climb_m
+    episode = plan_episode(setup.field, c, p, d, ceiling, setup.cfg, setup.barrier)
+    holding = [j for j, ob in in_corridor if cylinder_distance(target, ob)[0] < setup.barrier]
+    if episode.mode != Mode.BLOCKED and holding:
+        # The corner the detour must reach lies within an obstacle's barrier: the carrot
+        # would stall short of it [room]. Say so now, not after the episode's 60 s.
+        episode = dataclasses.replace(
+            episode,
+            mode=Mode.BLOCKED,
+            way=None,
+            reason=f"the corner at ({target[0]:.2f}, {target[1]:.2f}) m it must reach lies "
+            f"within {setup.barrier:.2f} m of obstacle {holding[0]}",
+        )
+    return episode
+
+
 def _carrot_outside(setup, chain, obstacles):
     """Where the carrot starts: `ChainFilter.carrot_for` (ahead of the reference by the
     filter's lag), pulled back toward the reference as far as keeps it outside the barrier
@@ -601,6 +627,36 @@ def _carrot_outside(setup, chain, obstacles):
 
 def _next_segment(setup, s, t):
     """The segment from t to the next update, from where the last one ended."""
+    mode, shift, reason, z, carrot = _mode_now(setup, s, t)
+    if mode == Mode.MERGING and np.abs(z).max() < 1e-9:
+        # Merged, with no jump: from here on the delayed global trajectory.
+        return dataclasses.replace(
+            s, mode=Mode.RESUMED, shift_s=shift, coeffs=None, chain_end=_ZERO_CHAIN
+        )
+    if mode == Mode.MERGING:
+        # Onto the delayed global trajectory: the chain's error from it decays by the
+        # filter's own dynamics.
+        coeffs, end = setup.chain.segment(z)
+    else:
+        v = _carrot_velocity(setup, s, mode, carrot)
+        coeffs, end = setup.chain.segment(z, carrot, v)
+        carrot = tuple(carrot[i] + setup.period_s * v[i] for i in range(3))
+    coeffs.setflags(write=False)
+    return dataclasses.replace(
+        s,
+        mode=mode,
+        shift_s=shift,
+        segment_start_s=t,
+        coeffs=coeffs,
+        chain_end=tuple(end.tolist()),
+        carrot_end=carrot,
+        blocked_reason=reason,
+    )
+
+
+def _mode_now(setup, s, t):
+    """(mode, time shift, blocked reason, chain state z, carrot) at t: merging once the chain
+    rests at the corner, blocked when an episode without a detour search runs too long."""
     g = setup.global_reference
     mode, shift, reason = s.mode, s.shift_s, s.blocked_reason
     z, carrot, target = np.array(s.chain_end), s.carrot_end, s.target
@@ -635,36 +691,20 @@ def _next_segment(setup, s, t):
             f" within {_MAX_EPISODE_S:.0f} s of sensing obstacle {s.obstacle}: stuck near"
             f" ({z[0]:.2f}, {z[1]:.2f}) m"
         )
-    if mode == Mode.MERGING and np.abs(z).max() < 1e-9:
-        # Merged, with no jump: from here on the delayed global trajectory.
-        return dataclasses.replace(
-            s, mode=Mode.RESUMED, shift_s=shift, coeffs=None, chain_end=_ZERO_CHAIN
-        )
-    if mode == Mode.MERGING:
-        # Onto the delayed global trajectory: the chain's error from it decays by the
-        # filter's own dynamics.
-        coeffs, end = setup.chain.segment(z)
-    else:
-        v = (0.0, 0.0, 0.0)
-        if mode == Mode.AVOIDING and s.episode.way is Way.ROUTE:
-            v = _route_velocity(carrot, target, setup)
-        elif mode == Mode.AVOIDING:
-            known = [s.obstacles[k] for k in s.in_corridor]
-            v = apf_velocity(carrot, target, known, s.episode, setup.cfg)
-            v = setup.room.confine(carrot, v, _ROOM_MARGIN_M)
-        coeffs, end = setup.chain.segment(z, carrot, v)
-        carrot = tuple(carrot[i] + setup.period_s * v[i] for i in range(3))
-    coeffs.setflags(write=False)
-    return dataclasses.replace(
-        s,
-        mode=mode,
-        shift_s=shift,
-        segment_start_s=t,
-        coeffs=coeffs,
-        chain_end=tuple(end.tolist()),
-        carrot_end=carrot,
-        blocked_reason=reason,
-    )
+    return mode, shift, reason, z, carrot
+
+
+def _carrot_velocity(setup, s, mode, carrot):
+    """The carrot's velocity: along the route, the APF's (Eqs. 14-19) confined to the room,
+    or at rest."""
+    if mode == Mode.AVOIDING and s.episode.way is Way.ROUTE:
+        return _route_velocity(carrot, s.target, setup)
+    if mode == Mode.AVOIDING:
+        known = [s.obstacles[k] for k in s.in_corridor]
+        v = apf_velocity(carrot, s.target, known, s.episode, setup.cfg)
+        v = under_ceiling(carrot, v, s.episode, setup.period_s)
+        return setup.room.confine(carrot, v, _ROOM_MARGIN_M)
+    return (0.0, 0.0, 0.0)
 
 
 def _path_ahead(setup, t_global, length):
