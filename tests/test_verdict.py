@@ -27,7 +27,7 @@ from drake_gnc.planning.waypoints import make_waypoints
 from drake_gnc.sim.diagram import HORIZON_TICKS, build_closed_loop, tick_period
 from drake_gnc.sim.flight import simulate
 from drake_gnc.sim.stability import hover_trajectory
-from drake_gnc.sim.verdict import FlightChecks, Surroundings, surroundings
+from drake_gnc.sim.verdict import FlightChecks, Surroundings, evidence, surroundings
 from drake_gnc.systems.controller import (
     allocate,
     bearing,
@@ -75,11 +75,12 @@ def test_mixer_stays_within_the_rotors_and_gives_up_yaw_first(flat_plan, f, tx, 
     assert np.all(u >= -1e-9) and np.all(u <= top + 1e-9)
     ideal = np.linalg.solve(M, [f, tx, ty, tz])
     given_ = M @ u
-    if np.all(ideal >= 0) and np.all(ideal <= top):  # feasible: all of it, exactly
+    if np.all(ideal >= 1e-9) and np.all(ideal <= top - 1e-9):  # feasible: all of it, exactly
         assert exact
+    if exact:  # feasible, or on the range's edge to round-off: all of it was given
+        assert np.all(ideal >= -1e-9) and np.all(ideal <= top + 1e-9)
         np.testing.assert_allclose(given_, [f, tx, ty, tz], atol=1e-9)
         return
-    assert not exact
     # Without yaw, is thrust + roll/pitch feasible? Then those are kept to the digit.
     no_yaw = np.linalg.solve(M, [f, tx, ty, 0.0])
     if np.all(no_yaw >= -1e-12) and np.all(no_yaw <= top + 1e-12):
@@ -291,6 +292,37 @@ def test_checks_name_every_other_failure():
     with pytest.raises(FlightError, match="tracking error.*t = 6.000") as e:
         checks.check(t, off, p, yaw, b2, b2)
     assert e.value.t_s == 6.0
+
+
+@pytest.mark.parametrize("bound", ["lower", "upper"])
+def test_the_rotors_range_is_judged_at_both_of_its_ends(flat_plan, bound):
+    """A command whose rotor thrusts are exactly 0 N (or exactly the top) is within the rotors'
+    range; a millionth of a newton past either end is a rotor-limit failure, in flight and in
+    the report's evidence. The thrusts are chosen; the command is their (f, tau) through an
+    allocation of arm 0.3 m and yaw ratio 0.02 m, so the mixer is that allocation's inverse."""
+    top = 30.0
+    allocation = np.array(
+        [[1, 1, 1, 1], [0, 0.3, 0, -0.3], [-0.3, 0, 0.3, 0], [0.02, -0.02, 0.02, -0.02]], float
+    )
+    checks = FlightChecks(mixer=np.linalg.inv(allocation), rotor_max_thrust_n=top)
+    edge = 0.0 if bound == "lower" else top
+    step = -1e-6 if bound == "lower" else 1e-6
+    t, p, b2 = np.arange(3.0), np.zeros((3, 3)), np.tile([0.0, 1.0, 0.0], (3, 1))
+
+    def command(last_rotor_n):
+        thrusts = np.array([[12.0, 14.0, 16.0, last_rotor_n]] * 3)
+        return thrusts @ allocation.T
+
+    checks.check(t, p, p, command(edge), b2, b2)  # at the end of the range: within it
+    with pytest.raises(FlightError, match="rotor limit"):
+        checks.check(t, p, p, command(edge + step), b2, b2)
+    # The report's evidence judges the measured range against the mission's own top.
+    rule = "every rotor's thrust demand within the rotors' range"
+    edge = 0.0 if bound == "lower" else flat_plan.mission.vehicle.rotor_max_thrust_n
+    for value, held in ((edge, True), (edge + step, False)):
+        m = {"rotor_thrust_demand_range_n": [min(1.0, value), max(1.0, value)]}
+        rows = {r[0]: r[3] for r in evidence(flat_plan.mission, m)}
+        assert rows[rule] is held
 
 
 def test_corridor_excursion_and_coverage_can_fail(flat_plan):
