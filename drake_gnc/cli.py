@@ -151,11 +151,12 @@ def main(argv=None):
         help="a running dask scheduler, e.g. tcp://host:8786 (default: a LocalCluster)",
     )  # fmt: skip
     args = ap.parse_args(argv)
-    with deferred_sigint():
-        import pydrake.common  # noqa: F401  (it sets Drake's logger to INFO when imported)
-    # Drake's INFO lines (Meshcat's port, for one) are not the user's business.
-    logging.getLogger("drake").setLevel(logging.WARNING)
     try:
+        # A Ctrl-C held back while Drake loads is raised as the block ends: inside the try.
+        with deferred_sigint():
+            import pydrake.common  # noqa: F401  (it sets Drake's logger to INFO when imported)
+        # Drake's INFO lines (Meshcat's port, for one) are not the user's business.
+        logging.getLogger("drake").setLevel(logging.WARNING)
         return args.run(args)
     except InputError as e:
         print(f"error: {e.file}: {e.key}: {e.message}", file=sys.stderr)
