@@ -62,6 +62,12 @@ class Plan:
         t = np.linspace(self.trajectory.t0, self.trajectory.t_final, max_points)
         return t, self.reference.evaluate(t, slice(0, 3))
 
+    @property
+    def barrier_m(self):
+        """m the re-planner keeps the vehicle's centre from an obstacle's surface:
+        vehicle.radius + safety_radius + replanner.clearance."""
+        return self.field.inflation_m + self.mission.replanner.clearance_m
+
     def obstacles(self):
         """The mission's obstacles in the local frame, standing on the DEM's ground."""
         return local_obstacles(self.mission, self.field)

@@ -280,7 +280,7 @@ def _add_replanner(b, plan, plant, ref, sensors: _Sensors, period):
         plan.trajectory,
         w.t[w.corner.astype(bool)],
         mission.altitude_agl_m,
-        plan.field.inflation_m + mission.replanner.clearance_m,
+        plan.barrier_m,
         mission.replanner,
         _ticks(mission, mission.replanner.range_rate_hz) * period,
     )

@@ -239,7 +239,7 @@ def _barrier_discs(plan, above_m):
     """The discs (K, 3: x, y, radius m) of the obstacles whose top plus the re-planner's
     barrier (vehicle.radius + safety_radius + replanner.clearance) comes over `above_m` above
     their ground, each its radius plus the barrier."""
-    barrier = plan.field.inflation_m + plan.mission.replanner.clearance_m
+    barrier = plan.barrier_m
     high = [c for c in plan.obstacles() if c.height + barrier > above_m]
     discs = [(c.x, c.y, c.radius + barrier) for c in high]
     return np.array(discs, float).reshape(-1, 3)
