@@ -325,6 +325,170 @@ def test_the_rotors_range_is_judged_at_both_of_its_ends(flat_plan, bound):
         assert rows[rule] is held
 
 
+def _with_posts(plan, *posts):
+    """`plan` with the mission's obstacles replaced by `posts` (the path is the same: the
+    planner never sees them)."""
+    import dataclasses
+
+    return dataclasses.replace(plan, mission=dataclasses.replace(plan.mission, obstacles=posts))
+
+
+@pytest.mark.parametrize("past_ceiling_m", [-0.01, 0.01])
+def test_what_no_flight_can_reach_is_the_barrier_of_a_post_too_tall(flat_plan, past_ceiling_m):
+    """Two posts (r 0.2 m) in the first corridor (centre line y = 1.25 m), at x = 6 and 14 m.
+    Their tops plus the barrier (vehicle.radius + safety_radius + replanner.clearance) 1 cm
+    over the ceiling (altitude_agl + max_climb = 3.5 m): no flight reaches within the
+    barrier of either (to a centimetre of it), nor the stretch of the corridor between them;
+    the corridor beside them is reachable. 1 cm under the ceiling: nothing is blocked."""
+    from drake_gnc.sim.verdict import truly_blocked
+
+    m = flat_plan.mission
+    barrier = flat_plan.barrier_m
+    ceiling = m.altitude_agl_m + m.replanner.max_climb_m
+    h = ceiling - barrier + past_ceiling_m
+    plan = _with_posts(flat_plan, Obstacle(6.0, 1.25, 0.2, h), Obstacle(14.0, 1.25, 0.2, h))
+    blocked = truly_blocked(plan)
+    if past_ceiling_m < 0:
+        assert blocked is None
+        return
+    reach = 0.2 + barrier
+    points = np.array(
+        [
+            [6.0 - reach + 0.01, 1.25],  # inside the first post's barrier, the far side
+            [6.0 - reach - 0.01, 1.25],  # just outside it, on the open side
+            [10.0, 1.25],  # between the posts: cut off
+            [13.0, 1.25],
+            [10.0, 3.75],  # the next corridor
+            [14.0 + reach + 0.01, 1.25],  # past the second post, on the open side
+            [-50.0, -50.0],  # off the map, either side: no obstacle's doing
+            [500.0, 500.0],
+        ]
+    )
+    assert blocked(points).tolist() == [True, False, True, True, False, False, False, False]
+
+
+@pytest.mark.parametrize("past_height_m", [-0.01, 0.01])
+def test_the_end_out_of_reach_begins_where_the_path_meets_the_posts_barrier(
+    flat_plan, past_height_m
+):
+    """A post (r 0.2 m) on the last way-point, its top plus the barrier 1 cm over the flight's
+    height (altitude_agl over its ground): the path's end is out of reach, and where that
+    begins is the global path's last point outside the post's barrier, sampled every 20 ms
+    (within 2 cm of the barrier, at the cruise speed). 1 cm under the flight's height, the
+    path flies over it and the end is reachable."""
+    from drake_gnc.sim.verdict import held_end
+
+    end = flat_plan.waypoints.position[-1]
+    h = flat_plan.mission.altitude_agl_m - flat_plan.barrier_m + past_height_m
+    plan = _with_posts(flat_plan, Obstacle(float(end[0]), float(end[1]), 0.2, h))
+    at = held_end(plan)
+    if past_height_m < 0:
+        assert at is None
+        return
+    reach = 0.2 + flat_plan.barrier_m
+    gap = math.hypot(at[0] - end[0], at[1] - end[1])
+    assert reach <= gap < reach + 0.021
+    t = np.arange(0.0, plan.trajectory.t_final, 0.02)
+    on_path = plan.trajectory.derivatives(t)[:, :3]
+    assert np.linalg.norm(on_path - at, axis=1).min() < 1e-9  # a sample of the global path
+    assert held_end(_with_posts(flat_plan, Obstacle(10.0, 3.75, 0.2, 5.0))) is None
+
+
+def test_the_end_of_a_flight_is_judged_at_its_tolerances():
+    """mission_failure on the whole log (docs/verdict.md): a flight ends within 0.1 m of its
+    last way-point, or, when the rest of its path is out of reach, within 0.1 + 0.3 m of
+    where that begins; no earlier than 10 ms before the trajectory's end (unless the end is
+    out of reach); a contact the checks missed is a collision; a rule broken in flight
+    stands whatever the rest."""
+    from drake_gnc.sim.verdict import mission_failure
+
+    clear = (0.2, 1.0, "rows")
+    assert mission_failure(None, clear, 0.0999, 10.0, 10.0) is None
+    assert mission_failure(None, clear, 0.1, 10.0, 10.0) == "ended 0.100 m from the last way-point"
+    assert mission_failure(None, clear, 0.3999, 5.0, 10.0, held=True) is None
+    assert "out of reach" in mission_failure(None, clear, 0.4, 5.0, 10.0, held=True)
+    assert mission_failure(None, clear, 0.0, 9.991, 10.0) is None
+    assert "before the mission's end" in mission_failure(None, clear, 0.0, 9.989, 10.0)
+    touched = mission_failure(None, (-1e-6, 3.0, "obstacles"), 0.0, 10.0, 10.0)
+    assert touched == "collision: the airframe touched an obstacle at t = 3.000 s"
+    assert mission_failure(None, (0.0, 3.0, "ground"), 0.0, 10.0, 10.0) is None
+    assert mission_failure("NaN at t = 2 s", clear, 5.0, 1.0, 10.0, 0.1, 0.95) == "NaN at t = 2 s"
+
+
+def test_the_reports_evidence_judges_each_rule_at_its_limit(flat_plan):
+    """The report's table (docs/verdict.md [evidence]) against the mission's own limits: each
+    figure at its limit holds as the verdict holds it, and just past it does not; a figure
+    not measured is "n/a" and neither."""
+    import dataclasses
+
+    mission = dataclasses.replace(flat_plan.mission, endurance_s=600.0)
+    v = mission.verdict
+    at = {
+        "min_airframe_clearance_m": 1e-6,
+        "rotor_thrust_demand_range_n": [0.0, mission.vehicle.rotor_max_thrust_n],
+        "max_position_error_m": v.max_position_error_m,
+        "max_pointing_error_deg": v.max_pointing_error_deg,
+        "corridor_coverage_fraction": v.min_coverage,
+        "final_waypoint_error_m": 0.0999,
+        "sorties": [{"flight_time_s": 300.0}, {"flight_time_s": 600.0}],
+    }
+    past = {
+        "min_airframe_clearance_m": 0.0,
+        "rotor_thrust_demand_range_n": [0.0, mission.vehicle.rotor_max_thrust_n + 1e-6],
+        "max_position_error_m": v.max_position_error_m + 1e-6,
+        "max_pointing_error_deg": v.max_pointing_error_deg + 1e-6,
+        "corridor_coverage_fraction": v.min_coverage - 1e-6,
+        "final_waypoint_error_m": 0.1,
+        "sorties": [{"flight_time_s": 600.1}],
+    }
+    held = [r[3] for r in evidence(mission, at)]
+    assert held == [True] * 7
+    assert [r[3] for r in evidence(mission, past)] == [False] * 7
+    rows = evidence(mission, {})
+    assert len(rows) == 6  # no sorties measured: no battery row
+    assert all(r[2] == "n/a" and r[3] is None for r in rows)
+    limits = [r[1] for r in evidence(mission, at)]
+    assert limits[2] == f"<= {1e3 * v.max_position_error_m:g} mm"
+    assert limits[4] == f">= {v.min_coverage:.0%}" and limits[6] == "<= 600 s"
+
+
+def test_a_flights_checks_are_the_missions_own_limits(flat_plan):
+    """FlightChecks.for_flight judges by the mission's verdict limits and rotors, not the
+    defaults: with limits of 0.05 m, 3 deg and rotors of 9 N, a tracking error of 0.0501 m,
+    a pointing error of 3.01 deg or a rotor asked for 9.001 N each ends the flight, and
+    0.0499 m, 2.99 deg, 8.999 N do not."""
+    import dataclasses
+
+    from drake_gnc.sim.verdict import FlightChecks
+
+    m = flat_plan.mission
+    mission = dataclasses.replace(
+        m,
+        verdict=dataclasses.replace(
+            m.verdict, max_position_error_m=0.05, max_pointing_error_deg=3.0
+        ),
+        vehicle=dataclasses.replace(m.vehicle, rotor_max_thrust_n=9.0),
+    )
+    plan = dataclasses.replace(flat_plan, mission=mission)
+    checks = FlightChecks.for_flight(plan, np.eye(4), None)  # the mixer: thrusts = (f, tau)
+    t, p, b2 = np.array([6.0]), np.zeros((1, 3)), np.array([[0.0, 1.0, 0.0]])
+
+    def flies(error_m=0.0, turn_deg=0.0, rotor_n=1.0):
+        ref = p + [error_m, 0.0, 0.0]
+        a = math.radians(turn_deg)
+        try:
+            checks.check(
+                t, p, ref, np.array([[rotor_n, 1, 1, 1]]), b2, [[math.sin(a), math.cos(a), 0]]
+            )
+        except FlightError:
+            return False
+        return True
+
+    assert flies(0.0499) and not flies(0.0501)
+    assert flies(turn_deg=2.99) and not flies(turn_deg=3.01)
+    assert flies(rotor_n=8.999) and not flies(rotor_n=9.001)
+
+
 def test_corridor_excursion_and_coverage_can_fail(flat_plan):
     """A point 0.2 m into an inflated row measures 0.2 m (to a cell); a path along one
     corridor covers about a fifth of the field."""

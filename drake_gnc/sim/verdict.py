@@ -279,15 +279,28 @@ def truly_blocked(plan):
     i, j = room.to_cell(start[0], start[1])
     main = parts[i, j]
 
+    def part(points):
+        pi, pj = room.to_cell(points[:, 0], points[:, 1])
+        ok = (pi >= 0) & (pi < free.shape[0]) & (pj >= 0) & (pj < free.shape[1])
+        label = np.zeros(len(points), int)
+        label[ok] = parts[pi[ok], pj[ok]]
+        return label
+
     def blocked(points):
         points = np.atleast_2d(np.asarray(points, float))
         inside = _in_discs(points, discs)
         if main == 0:
             return inside
-        pi, pj = room.to_cell(points[:, 0], points[:, 1])
-        ok = (pi >= 0) & (pi < free.shape[0]) & (pj >= 0) & (pj < free.shape[1])
-        label = np.zeros(len(points), int)
-        label[ok] = parts[pi[ok], pj[ok]]
+        label = part(points)
+        # Outside the discs on a cell whose centre one holds: the part it belongs to is the
+        # cell's a diagonal further out from the nearest disc.
+        edge = (label == 0) & ~inside
+        if edge.any():
+            q = points[edge]
+            d = np.hypot(q[:, None, 0] - discs[:, 0], q[:, None, 1] - discs[:, 1])
+            k = np.argmin(d - discs[:, 2], axis=1)
+            out = (q - discs[k, :2]) / np.maximum(d[np.arange(len(q)), k], 1e-9)[:, None]
+            label[edge] = part(q + out * room.resolution * np.sqrt(2.0))
         # A point on a cell the room does not hold (a corridor's edge) counts by its discs.
         return inside | ((label != main) & (label != 0))
 
