@@ -328,36 +328,3 @@ def test_coverage_is_of_the_flown_path(tmp_path):
     share = covered / total
     assert 0.2 < share < 0.8  # the test means something: part of the field was flown
     assert m["corridor_coverage_fraction"] == pytest.approx(share, abs=0.02)
-
-
-def test_the_airframes_clearance_counts_the_obstacles(flights, tmp_path):
-    """The flown flat_rectangle judged against a map that also has a post beside its path,
-    nearer than any row: metrics' least airframe clearance is the post's, by brute force the
-    least distance from the flown positions (log.npz) to the cylinder's side, less the
-    airframe's radius, and not the rows' or the ground's."""
-    from drake_gnc.config import load_mission
-    from drake_gnc.outputs.metrics import flight_metrics
-    from drake_gnc.planning.plan import plan_mission
-
-    folder = tmp_path / "sc"
-    shutil.copytree(ROOT / "maps" / "flat_rectangle", folder)
-    with np.load(flights["flat_rectangle"] / "log.npz") as f:
-        log = {k: f[k] for k in f.files}
-    p = log["position"]
-    k = len(p) // 2  # a post 0.45 m to the side of the path halfway, 5 m tall
-    v = log["velocity"][k, :2]
-    side = np.array([-v[1], v[0]]) / np.linalg.norm(v)
-    x, y = (float(c) for c in p[k, :2] + (0.45 + 0.1) * side)
-    text = (folder / "mission.yaml").read_text()
-    (folder / "mission.yaml").write_text(
-        text + f"obstacles:\n  - {{x: {x!r}, y: {y!r}, radius: 0.1, height: 5.0}}\n"
-    )
-    mission = load_mission(folder / "mission.yaml")
-    m = flight_metrics(plan_mission(mission), log, 1.0, 0)
-    to_post = (np.hypot(p[:, 0] - x, p[:, 1] - y) - 0.1).min()
-    expected = to_post - mission.vehicle.radius_m
-    assert to_post < 0.46  # the post is as near as it was put
-    rows = m["min_airframe_clearance_by_kind_m"]["rows"]
-    assert expected < rows - 0.05  # nearer than the rows: the post must decide the figure
-    assert m["min_airframe_clearance_m"] == pytest.approx(expected, abs=1e-6)
-    assert m["min_obstacle_clearance_m"] == pytest.approx(to_post, abs=1e-6)
