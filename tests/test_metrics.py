@@ -201,3 +201,25 @@ def test_a_flight_stopped_short_of_its_end_is_not_completed(flown):
     m = flight_metrics(plan, cut, 1.0, 0)
     assert m["mission_completed"] is False
     assert m["failure"].startswith("ended")
+
+
+def test_the_reports_coverage_map_says_what_was_left_out_and_why(flown):
+    """The report's coverage section lists each stretch metrics.json's coverage_lost holds,
+    numbered as on the map, with its length, ends, obstacle and reason; and says so when
+    nothing was left out."""
+    from drake_gnc.outputs.report import corridor_section
+
+    plan, log, written = flown
+    assert "No stretch of the path was left out" in corridor_section(plan, log, written)
+    lost = {
+        "from": [8.8424, 3.7368],
+        "to": [11.178, 3.7381],
+        "length_m": 2.3356,
+        "obstacle": {"index": 0, "at": [10.0, 3.75], "radius_m": 0.3, "height_m": 5.0},
+        "reason": "too tall to fly over, and no room beside it",
+    }
+    html = corridor_section(plan, log, dict(written, coverage_lost=[lost, lost]))
+    listed = html.split('<ol id="left-out">')[1].split("</ol>")[0]
+    assert listed.count("<li>") == 2
+    assert "2.3 m from (8.84, 3.74) to (11.18, 3.74) m, at obstacle 0" in listed
+    assert "too tall to fly over, and no room beside it" in listed

@@ -173,7 +173,7 @@ def _error_envelope(log, n=4000):
 def figure_png(fig):
     """A matplotlib figure as base64 PNG (closed after)."""
     buf = io.BytesIO()
-    fig.savefig(buf, format="png")
+    fig.savefig(buf, format="png", bbox_inches="tight")  # no label clipped at the edges
     plt.close(fig)
     return base64.b64encode(buf.getvalue()).decode("ascii")
 
@@ -248,7 +248,17 @@ def _trajectory_3d_figure(plan, d, planned):
     ax = fig.add_subplot(projection="3d")
     ax.plot(*planned.T, color="tab:blue", lw=1, label="trajectory")
     ax.plot(*d["position"].T, color="tab:red", lw=0.6, label="flown")
-    ax.scatter(*plan.waypoints.position.T, s=8, c="tab:green")
+    ax.scatter(*plan.waypoints.position.T, s=8, c="tab:green", label="way-points")
+    # Metres of height over a field tens of metres wide: the height axis drawn a third as
+    # tall as the field is wide, so its ticks are readable.
+    ax.set_box_aspect((1.0, 1.0, 0.35))
+    ax.zaxis.labelpad = 6
+    # Heights in metres: at least a metre's span, so millimetres of tracking do not fill the
+    # axis, and no offset notation.
+    z = np.concatenate([planned[:, 2], d["position"][:, 2]])
+    mid, half = 0.5 * (z.min() + z.max()), max(0.5 * (z.max() - z.min()), 0.5) + 0.1
+    ax.set_zlim(mid - half, mid + half)
+    ax.zaxis.get_major_formatter().set_useOffset(False)
     _finish(ax, "Fig. 11: trajectory in 3D", ("x (m)", "y (m)", "z (m)"))
     return figure_png(fig)
 
@@ -402,8 +412,10 @@ def _rotor_figure(plan, d):
     for k in range(4):
         line = ax.plot(d["t"], d["rotor_thrust_demand"][:, k], lw=0.5, label=f"rotor {k} asked")
         ax.plot(d["t"], d["rotor_thrust"][:, k], lw=0.8, ls="--", color=line[0].get_color())
-    for limit in (0.0, top):
+    for limit, name in ((0.0, "0 N"), (top, f"rotor_max_thrust {top:g} N")):
         ax.axhline(limit, color="black", lw=0.8)
+        ax.annotate(name, (1.0, limit), xycoords=("axes fraction", "data"), fontsize=7,
+                    ha="right", va="bottom")  # fmt: skip
     ax.set_ylim(-0.05 * top, 1.05 * top)
     _finish(ax, "Rotor thrusts: asked (solid) and given (dashed), within [0, max]",
             ("t (s)", "thrust (N)"), ncol=4)  # fmt: skip
@@ -526,6 +538,44 @@ def figures_html(figs):
     )
 
 
+def _flown_by_error(fig, ax, d):
+    """The flown path coloured by |position - reference| (mm), with its colour bar."""
+    xy = d["position"][:, :2]
+    err = 1e3 * np.linalg.norm(d["position"] - d["reference_position"], axis=1)
+    lines = LineCollection(np.stack([xy[:-1], xy[1:]], axis=1), cmap="viridis", lw=1.2, zorder=3)
+    lines.set_array(0.5 * (err[:-1] + err[1:]))
+    ax.add_collection(lines)
+    fig.colorbar(lines, ax=ax, shrink=0.7, label="tracking error (mm)")
+
+
+def _skipped(ax, plan, metrics):
+    """Each stretch of the path left out in flight (metrics' coverage_lost), and its reason,
+    numbered on the map and in the legend."""
+    origin = plan.field.frame_origin[:2]
+    for k, e in enumerate(metrics.get("coverage_lost") or [], start=1):
+        a, b = np.asarray(e["from"]) - origin, np.asarray(e["to"]) - origin
+        ax.plot([a[0], b[0]], [a[1], b[1]], color="magenta", lw=4.0, alpha=0.7, zorder=4,
+                label=f"left out {k}: {e['length_m']:.1f} m (below)")  # fmt: skip
+        ax.annotate(str(k), tuple((a + b) / 2), color="magenta", fontsize=9, zorder=5)
+
+
+def _skipped_list(metrics):
+    """The stretches left out in flight, numbered as on the map, with where and why."""
+    lost = metrics.get("coverage_lost") or []
+    if not lost:
+        return "<p>No stretch of the path was left out in flight.</p>"
+    items = "".join(
+        f"<li>{e['length_m']:.1f} m from ({e['from'][0]:.2f}, {e['from'][1]:.2f}) to "
+        f"({e['to'][0]:.2f}, {e['to'][1]:.2f}) m, at obstacle {e['obstacle']['index']}: "
+        f"{html.escape(e['reason'])}</li>"
+        for e in lost
+    )
+    return (
+        "<p>Left out in flight (the verdict's coverage forgives only what no flight can "
+        f'reach):</p>\n<ol id="left-out">{items}</ol>'
+    )
+
+
 def corridor_section(plan, log, metrics):
     """The corridors (docs/coverage.md [corridors]): a map of them coloured by how much of
     each the flight flew, and their table: width, flyable or why not, planned and flown."""
@@ -535,8 +585,8 @@ def corridor_section(plan, log, metrics):
     flown = {(c["corridor"], c["part"]): c["flown_coverage"] for c in metrics.get("corridors", [])}
     fig, ax = plt.subplots(figsize=(8, 6), dpi=90)
     _map_axes(ax, plan.field)
-    d = _decimate(log)
-    ax.plot(d["position"][:, 0], d["position"][:, 1], color="0.4", lw=0.6, label="flown")
+    _flown_by_error(fig, ax, _decimate(log))
+    _skipped(ax, plan, metrics)
     for c in corridors:
         f = flown.get((c.index, c.part), 0.0)
         if not c.flyable:
@@ -546,9 +596,12 @@ def corridor_section(plan, log, metrics):
         ax.plot(c.centre[:, 0], c.centre[:, 1], **style)
         x, y = c.centre[len(c.centre) // 2]
         ax.annotate(f"{c.index}" if c.part == 1 else f"{c.index}.{c.part}", (x, y), fontsize=7)
-    ax.plot([], [], color="tab:red", ls=":", lw=2.0, label="too narrow: skipped")
-    ax.plot([], [], color=plt.cm.RdYlGn(1.0), lw=3.0, label="flown (red: not flown)")
-    _finish(ax, "Corridors: flown share of each, and those the airframe does not fit")
+    _obstacles(ax, plan)
+    if not all(c.flyable for c in corridors):
+        ax.plot([], [], color="tab:red", ls=":", lw=2.0, label="too narrow: skipped")
+    ax.plot([], [], color=plt.cm.RdYlGn(1.0), lw=3.0, label="corridor flown (red: not flown)")
+    _finish(ax, "Coverage: corridors by the share flown, the flight by its tracking error",
+            fontsize=7, loc="upper left", bbox_to_anchor=(0.0, -0.12), ncol=3)  # fmt: skip
     rows = "\n".join(
         "<tr>"
         + "".join(
@@ -571,6 +624,7 @@ def corridor_section(plan, log, metrics):
 <p>{len(corridors)} corridor parts between the rows; a corridor is flyable when it is at least
 {need:.2f} m wide (2 x (vehicle.radius + safety_radius)).</p>
 {figures_html([("Corridors", figure_png(fig))])}
+{_skipped_list(metrics)}
 <table id="corridors">
 <tr><th>corridor</th><th>length (m)</th><th>width (m)</th><th>flyable</th><th>why not</th>
 <th>planned</th><th>flown</th></tr>
