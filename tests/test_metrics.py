@@ -223,3 +223,62 @@ def test_the_reports_coverage_map_says_what_was_left_out_and_why(flown):
     assert listed.count("<li>") == 2
     assert "2.3 m from (8.84, 3.74) to (11.18, 3.74) m, at obstacle 0" in listed
     assert "too tall to fly over, and no room beside it" in listed
+
+
+def test_navigation_figures_are_those_of_a_known_estimate(flown):
+    """An estimate made here: the true position shifted by 3 cm east for the settled samples
+    (5 cm in one sample of the transient, which is not counted), and the true attitude
+    turned by 2 deg about z. Its figures: the estimation error's max and RMS 0.03 m, the
+    attitude estimate's error 2 deg, and the tracking error against the estimate, by brute
+    force."""
+    from drake_gnc.outputs.metrics import navigation_figures
+
+    plan, log, _ = flown
+    late = log["t"] > TRANSIENT_S
+    shift = np.where(late[:, None], [0.03, 0.0, 0.0], 0.0)
+    shift[int(np.argmax(late)) - 1] = [0.05, 0.0, 0.0]
+    half = math.radians(2.0) / 2.0
+    turn = np.array([math.cos(half), 0.0, 0.0, math.sin(half)])  # w x y z, about z
+
+    def compose(a, b):  # Hamilton product, rows of (w, x, y, z)
+        w1, x1, y1, z1 = a.T
+        w2, x2, y2, z2 = b
+        return np.column_stack([
+            w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
+            w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+            w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
+            w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
+        ])  # fmt: skip
+
+    est = dict(log, estimated_position=log["position"] + shift,
+               estimated_quaternion_wxyz=3.0 * compose(log["quaternion_wxyz"], turn))  # fmt: skip
+    nav = navigation_figures(est)
+    assert nav["max_estimation_error_m"] == pytest.approx(0.03, abs=1e-12)
+    assert nav["rms_estimation_error_m"] == pytest.approx(0.03, abs=1e-12)
+    assert nav["max_attitude_estimation_error_deg"] == pytest.approx(2.0, abs=1e-6)
+    off = np.linalg.norm(est["estimated_position"] - log["reference_position"], axis=1)[late]
+    assert nav["max_estimated_position_error_m"] == pytest.approx(off.max(), rel=1e-12)
+    assert navigation_figures(log) == {}
+    m = flight_metrics(plan, est, 1.0, 0)
+    assert m["max_estimation_error_m"] == pytest.approx(0.03, abs=1e-12)
+
+
+def test_a_stretch_left_out_is_recorded_in_the_map_frame():
+    """metrics.json's coverage_lost entry: its ends and the obstacle's place shifted from the
+    local frame to the map's by the field's origin, rounded to 0.1 mm; the rest as given."""
+    from types import SimpleNamespace
+
+    from drake_gnc.outputs.metrics import _lost_entry
+    from drake_gnc.planning.replanner import LostStretch
+    from drake_gnc.world.field import Field
+
+    field = SimpleNamespace(frame_origin=np.array([500000.0, 4000000.0, 120.0]))
+    field.to_map = lambda p: Field.to_map(field, p)
+    e = LostStretch((1.00004, 2.0), (3.0, 4.00006), 2.83, 1, (2.0, 3.0, 0.25, 2.5), "blocked")
+    assert _lost_entry(field, e) == {
+        "from": [500001.0, 4000002.0],
+        "to": [500003.0, 4000004.0001],
+        "length_m": 2.83,
+        "obstacle": {"index": 1, "at": [500002.0, 4000003.0], "radius_m": 0.25, "height_m": 2.5},
+        "reason": "blocked",
+    }
