@@ -446,6 +446,7 @@ class PlannerState:
     best: tuple = (math.inf, 0.0)  # the carrot's least distance to the target (m) and when
     stalls: int = 0  # the running episode's searches for want of progress
     threats: int = 0  # and for obstacles sensed since on its route
+    over_tried: bool = False  # the running episode has planned a route over the obstacle
     route_obstacles: tuple = ()  # the obstacles the goals were planned round
     look_until_s: float = -1.0  # holding at the ceiling to see an obstacle's top till then
     ends: bool = False  # the goals end the flight: nothing of the path after them is reachable
@@ -579,7 +580,8 @@ def _start(setup, s, i, chain, t):
         return new
     carrot, carrot_t = _carrot_on_path(setup, chain, t - s.shift_s, s.obstacles)
     new = dataclasses.replace(
-        new, goals=(), settle=False, best=(math.inf, t), stalls=0, threats=0, look_until_s=-1.0,
+        new, goals=(), settle=False, best=(math.inf, t), stalls=0, threats=0, over_tried=False,
+        look_until_s=-1.0,
         from_t_s=t - s.shift_s, route_obstacles=(), carrot_end=carrot, carrot_t_s=carrot_t,
         lost_from=len(s.lost),
     )  # fmt: skip
@@ -848,7 +850,9 @@ def _take_over(setup, s, t, why):
             ),
             t, "look", f"climbing to {ceiling:.2f} m to see its top ({why})",
         )  # fmt: skip
-    if not unseen and c.top + setup.barrier <= ceiling and s.stalls + s.threats == 0:
+    # Over it once an episode: also when the paper's APF stalled climbing over it (its
+    # repulsion holds the carrot back at the ceiling), the planned route over is tried first.
+    if not unseen and c.top + setup.barrier <= ceiling and not s.over_tried and s.threats == 0:
         return _over(setup, s, t, why)
     return _search(setup, s, t, why)
 
@@ -879,7 +883,7 @@ def _over(setup, s, t, why):
     goals = [*_rest_here(s), *(_goal(setup, q) for q in stops), (*P[a - 1].tolist(), -1.0)]
     goals += [(float(x), float(y), max(z, float(P[a - 1, 2])), -1.0) for x, y in up]
     goals.append((*P[b].tolist(), float(ts[b])))
-    s = _flying(setup, s, t, goals, k)
+    s = _flying(setup, s, t, goals, k, over_tried=True)
     detail = f"over it at {z:.2f} m along the path to ({P[b][0]:.2f}, {P[b][1]:.2f}) m ({why})"
     return _note(s, t, "over", detail)
 
