@@ -2,7 +2,7 @@ PY := .venv/bin/python
 STAMP := .venv/.installed-stamp
 SCENARIO ?= flat_rectangle
 
-.PHONY: venv fly plan test sysdeps bench lint format maps clean
+.PHONY: venv fly plan test sysdeps bench mutate lint format maps clean
 
 venv: $(STAMP)
 
@@ -35,6 +35,16 @@ test: $(STAMP) sysdeps
 bench: $(STAMP)
 	$(PY) bench/run_all.py
 
+# Mutation testing of the modules that decide or report (docs/testing.md); MODULES=sim/verdict.py
+# for one. Each module's survivors: build/mutate/<module>/survivors.txt.
+MUTATE_STAMP := .venv/.mutate-stamp
+$(MUTATE_STAMP): pyproject.toml $(STAMP)
+	$(PY) -m pip install --quiet -e '.[test,mutate]'
+	touch $(MUTATE_STAMP)
+
+mutate: $(MUTATE_STAMP)
+	$(PY) tests/mutate.py $(MODULES)
+
 lint: $(STAMP)
 	$(PY) -m ruff check .
 	$(PY) -m ruff format --check .
@@ -47,4 +57,4 @@ maps: $(STAMP)
 	$(PY) maps/make_maps.py
 
 clean:
-	rm -rf .venv reports/*/ .pytest_cache
+	rm -rf .venv reports/*/ .pytest_cache build/mutate
