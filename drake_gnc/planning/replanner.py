@@ -92,7 +92,7 @@ class Episode:
     wall_reach: float = 0.5  # m: the corridor's sides repel within this of them
     reason: str = ""
     sense: float = 1.0  # +1: round the obstacle counter-clockwise seen from above
-    ceiling: float = math.inf  # m (map frame): the carrot climbs no higher over an obstacle
+    ceiling: float = math.inf  # m (local frame, as the carrot's z): no higher over an obstacle
 
 
 def _improved_repulsion(rho, grad, p, target, d_o, k_rep, n):
