@@ -46,6 +46,8 @@ TARGETS = {
         "tests/test_campaign.py::test_the_success_interval_is_the_completed_flights",
         "tests/test_campaign.py::test_each_cdf_reaches_one_and_counts_its_own_runs",
         "tests/test_campaign.py::test_the_page_lists_constant_keys_once_and_counts_its_percentiles",
+        "tests/test_campaign.py::test_the_campaigns_figures_are_those_of_its_runs",
+        "tests/test_campaign.py::test_a_failures_kind_is_its_head_without_its_numbers",
     ],
     "planning/corridors.py": [
         "tests/test_corridors.py::test_the_same_field_at_three_cell_sizes_plans_the_same_corridors",

@@ -616,3 +616,56 @@ def test_the_page_lists_constant_keys_once_and_counts_its_percentiles(tmp_path):
     assert "Against controller.k_i" not in page and "Against seed" in page
     rows = dict((r[0], r[1]) for r in table_rows(tmp_path / "c.html", "summary"))
     assert rows["max tracking error p50 (mm, n = 5 runs)"] == "3.00"
+
+
+def test_the_campaigns_figures_are_those_of_its_runs():
+    """summary's figures by hand: six runs with max tracking errors 1-6 mm and one without
+    (not counted): the percentiles by linear interpolation between the sorted errors (p50
+    3.5, p90 5.5, p99 5.95, p100 6 mm); the simulated time the sum of the flights' (one
+    unknown: 0); 7 flights flown in 35 s on 2 workers: 12 a minute, 360 a core-hour; nothing
+    flown in this command or no worker count: no throughput. No runs' interval is [0, 1]."""
+    from drake_gnc.campaign.report import summary
+
+    metrics = {
+        r: {"mission_completed": True, "max_position_error_m": 1e-3 * (r + 1),
+            "flight_time_s": 10.0}
+        for r in range(6)
+    }  # fmt: skip
+    metrics[6] = {"mission_completed": False, "max_position_error_m": None, "flight_time_s": None}
+    s = summary(None, metrics, 40.0, 7, 35.0, 2)
+    pct = s["max_position_error_mm_percentiles"]
+    assert pct == pytest.approx({"p50": 3.5, "p90": 5.5, "p99": 5.95, "p100": 6.0}, abs=1e-9)
+    assert s["simulated_s"] == 60.0 and s["runs"] == 7 and s["completed"] == 6
+    assert s["flights_per_minute"] == pytest.approx(12.0)
+    assert s["flights_per_core_hour"] == pytest.approx(360.0)
+    assert s["workers"] == 2 and s["wall_s"] == 40.0 and s["flying_wall_s"] == 35.0
+    resumed = summary(None, metrics, 1.0, 0, 0.0, 2)
+    assert "flights_per_minute" not in resumed and "flights_per_core_hour" not in resumed
+    on_a_scheduler = summary(None, metrics, 40.0, 7, 35.0, None)
+    assert "workers" not in on_a_scheduler and "flights_per_core_hour" not in on_a_scheduler
+    assert on_a_scheduler["flights_per_minute"] == pytest.approx(12.0)
+    assert wilson_interval(0, 0) == (0.0, 1.0)
+
+
+def test_a_failures_kind_is_its_head_without_its_numbers():
+    """The outcome table's kinds: the message before its first colon, numbers as '#', at most
+    40 characters of it (a head of exactly 40 is kept whole); the re-planner's own endings by
+    their words wherever they stand; a completed flight has none."""
+    from drake_gnc.campaign.report import failure_kind
+
+    assert failure_kind(None) is None
+    assert (
+        failure_kind("ended 10.310 m from the last way-point")
+        == "ended # m from the last way-point"
+    )
+    assert failure_kind("collision: the airframe touched a row at t = 3 s") == "collision"
+    forty = "a" * 38 + " 7"  # 40 characters, no colon
+    assert failure_kind(forty) == "a" * 38 + " #"
+    assert failure_kind(forty + "b: more") == "a" * 38 + " #"  # 41 before the colon: 40 kept
+    assert (
+        failure_kind("x: obstacle 2 at (1, 2) m blocks the corridor: y")
+        == "blocked in its corridor"
+    )
+    assert (
+        failure_kind("flight: every re-plan failed: 6 searches") == "blocked: every re-plan failed"
+    )
