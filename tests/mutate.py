@@ -71,12 +71,7 @@ TARGETS = {
         "tests/test_exports.py::test_files_agree_item_by_item",
     ],
     "config.py": [
-        "tests/test_cli.py::test_bad_mission_values",
-        "tests/test_cli.py::test_missing_mission",
-        "tests/test_georef.py::test_bad_georeferenced_input",
-        "tests/test_exports.py::test_bad_export_keys",
-        "tests/test_sorties.py::test_bad_endurance_or_home_exits_2",
-        "tests/test_verdict.py::test_rate_that_does_not_divide_is_refused",
+        "tests/test_config.py",  # in process: test_cli's bad-input cases run a process each
     ],
     "outputs/metrics.py": [
         "tests/test_metrics.py",  # on one flown log, DRAKE_GNC_FLOWN's
