@@ -879,8 +879,15 @@ def _over(setup, s, t, why):
         return _search(setup, s, t, why)
     inside = [q for q in range(len(setup.corner_times)) if ts[a] < setup.corner_times[q] < ts[b]]
     up = [P[a - 1, :2], *(_corner(setup, q)[:2] for q in inside), P[b, :2]]
-    stops = _path_stops(setup, s, a)[:-1]
-    goals = [*_rest_here(s), *(_goal(setup, q) for q in stops), (*P[a - 1].tolist(), -1.0)]
+    if s.carrot_t_s >= 0.0:  # on the path: along it to before the barrier, then up
+        stops = _path_stops(setup, s, a)[:-1]
+        goals = [*(_goal(setup, q) for q in stops), (*P[a - 1].tolist(), -1.0)]
+    else:
+        # Off the path (the APF stalled near the obstacle, outside its barrier): straight up
+        # where it is, which keeps it outside, then on at the height that clears the top.
+        c = s.carrot_end
+        goals = [(*c, -1.0), (c[0], c[1], max(z, c[2]), -1.0)]
+        up = up[1:] if math.dist(c[:2], P[a - 1, :2]) > math.dist(c[:2], P[b, :2]) else up
     goals += [(float(x), float(y), max(z, float(P[a - 1, 2])), -1.0) for x, y in up]
     goals.append((*P[b].tolist(), float(ts[b])))
     s = _flying(setup, s, t, goals, k, over_tried=True)
