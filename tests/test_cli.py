@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from bad_missions import BAD_VALUES
 
 from drake_gnc.planning.riccati import solve_min_snap
 from drake_gnc.planning.trajectory import PiecewiseReference
@@ -93,20 +94,7 @@ def test_missing_mission(tmp_path):
 @pytest.mark.parametrize(
     "text,key",
     [
-        ("map: [ogm.yaml\n", "line 2"),
-        (BASE + "altitude_agl: high\n", "altitude_agl"),
-        (BASE + "altitude_agl: -2\n", "altitude_agl"),
-        (BASE + "cruise_speed: 0\n", "cruise_speed"),
-        (BASE + "colour: red\n", "colour"),
-        (BASE + "trajectory: {s_velocity: -1}\n", "trajectory.s_velocity"),
-        (BASE + "seed: 1.5\n", "seed"),
-        ("dem: dem.tif\n", "map"),
-        (BASE + "obstacles: [{x: 1, y: 2, radius: -0.3, height: 2}]\n", "obstacles[0].radius"),
-        (BASE + "obstacles: [{x: 1, y: 2, height: 2}]\n", "obstacles[0].radius"),
-        (BASE + "vehicle: {motor_time_constant: 0.0001}\n", "vehicle.motor_time_constant"),
-        (BASE + "log: {rate: 0}\n", "log.rate"),
-        (BASE + "log: {rate: fast}\n", "log.rate"),
-        (BASE + "log: {rates: 50}\n", "log.rates"),
+        *BAD_VALUES,
         # flat_rectangle: a vine row runs along y = 2.5 for x in [2, 18]; the map ends at x 20.
         (BASE + "obstacles: [{x: 9, y: 2.5, radius: 0.2, height: 2}]\n", "obstacles[0]"),
         (BASE + "obstacles: [{x: 35, y: 2, radius: 0.2, height: 2}]\n", "obstacles[0]"),
