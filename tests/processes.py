@@ -24,9 +24,8 @@ def start_fly(mission, out, **env):
     )
 
 
-def screenshot(page, png, size="1000,800"):
-    """A headless, offline Chromium screenshot of `page` (RGB array)."""
-    cmd = [
+def _chromium(profile, size):
+    return [
         CHROMIUM,
         "--headless",
         "--no-sandbox",
@@ -39,8 +38,15 @@ def screenshot(page, png, size="1000,800"):
         "--disable-component-update",
         "--disable-sync",
         "--host-resolver-rules=MAP * ~NOTFOUND",  # offline: any network load would fail
-        f"--user-data-dir={png.parent / 'chromium-profile'}",
+        f"--user-data-dir={profile}",
         f"--window-size={size}",
+    ]
+
+
+def screenshot(page, png, size="1000,800"):
+    """A headless, offline Chromium screenshot of `page` (RGB array)."""
+    cmd = [
+        *_chromium(png.parent / "chromium-profile", size),
         # No --virtual-time-budget: it renders every animation frame of the replay in software
         # (41 s idle, 175 s with both cores busy); the shot after the load already shows the scene.
         f"--screenshot={png}",
@@ -48,3 +54,15 @@ def screenshot(page, png, size="1000,800"):
     ]
     subprocess.run(cmd, capture_output=True, timeout=180, check=True)
     return np.asarray(Image.open(png).convert("RGB")).astype(int)
+
+
+def page_after(page, seconds, profile):
+    """The DOM of `page` after `seconds` of its (virtual) time in headless, offline Chromium:
+    what its scripts have made of it by then."""
+    cmd = [
+        *_chromium(profile, "800,600"),
+        f"--virtual-time-budget={round(1e3 * seconds)}",
+        "--dump-dom",
+        page.as_uri(),
+    ]
+    return subprocess.run(cmd, capture_output=True, text=True, timeout=180, check=True).stdout

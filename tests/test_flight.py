@@ -8,7 +8,7 @@ import signal
 import numpy as np
 import pytest
 from html_tables import table_rows
-from processes import CHROMIUM, screenshot, start_fly
+from processes import CHROMIUM, page_after, screenshot, start_fly
 
 from drake_gnc.cli import main
 from drake_gnc.outputs.flight_folder import fly
@@ -289,17 +289,38 @@ def test_log_mcap_holds_the_flight_for_foxglove(flights):
 
 def test_the_replay_is_titled_by_its_verdict_and_has_a_legend(flights):
     """replay.html's title names the mission and its verdict (metrics.json's), and a legend
-    over the scene names every colour the scene uses."""
+    over the scene names every colour the scene uses: on these fields (30 m and 44 m across)
+    the vehicle itself is larger than a marker would be, and no lidar flies."""
     for name, d in flights.items():
         page = (d / "replay.html").read_text()
         m = json.loads((d / "metrics.json").read_text())
         verdict = "completed" if m["mission_completed"] else "not completed"
         assert f"<title>drake_gnc replay: {name}, {verdict}" in page
-        legend = page.split('<div id="legend"')[1].split("</div></div>")[0]
+        legend = page.split('<div id="legend"')[1].split('<div id="readout"')[0]
         for label in ("terrain", "vine rows", "obstacles", "way-points", "planned", "flown",
                       "pointing"):  # fmt: skip
             assert label in legend, label
+        assert "marker" not in legend and "lidar" not in legend
         assert legend.count("background:rgb(") == 7
+
+
+def test_the_replays_readout_follows_the_animation(flights, tmp_path):
+    """After 3 s of the page's time the readout under the legend shows the frame then
+    playing: its time about 3 s in, and the speed and tracking error log.npz has then."""
+    assert CHROMIUM, "needs Debian's chromium: `make test` installs it (Makefile: sysdeps)"
+    d = flights["flat_rectangle"]
+    dom = page_after(d / "replay.html", 3.0, tmp_path / "profile")
+    text = re.search(r'<div id="readout"[^>]*>([^<]*)<', dom).group(1)
+    got = re.fullmatch(r"t (\S+) s\s+speed (\S+) m/s\s+tracking error (\S+) mm", text.strip())
+    t, speed, err = (float(v) for v in got.groups())
+    assert 2.0 <= t <= 3.5, text  # the page's own start takes some of the 3 s
+    log = np.load(d / "log.npz")
+    i = int(np.argmin(np.abs(log["t"] - t)))  # the readout's sample, 10 a second, shown to 0.1 s
+    near = np.abs(log["t"] - log["t"][i]) <= 0.051
+    speeds = np.linalg.norm(log["velocity"][near], axis=1)
+    errors = 1e3 * np.linalg.norm(log["position"][near] - log["reference_position"][near], axis=1)
+    assert speeds.min() - 0.006 <= speed <= speeds.max() + 0.006
+    assert errors.min() - 0.06 <= err <= errors.max() + 0.06
 
 
 def test_coverage_is_of_the_flown_path(tmp_path):

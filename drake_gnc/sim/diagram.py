@@ -200,6 +200,11 @@ def _ticks(mission, rate_hz):
     return round(mission.sensors.rate_hz / rate_hz)
 
 
+def lidar_period_s(mission):
+    """The lidar's scan period (s): whole controller ticks (its scans fall on the ticks)."""
+    return _ticks(mission, mission.sensors.lidar_rate_hz) * tick_period(mission.sensors.rate_hz)
+
+
 def _latency_ticks(mission):
     return round(mission.sensors.gnss_latency_s * mission.sensors.rate_hz)
 
@@ -265,8 +270,7 @@ def _add_replanner(b, plan, plant, ref, sensors: _Sensors, period):
     sens = mission.sensors
     if sens.model == "realistic":
         world = World.of(plan.field, obstacles)
-        lidar_ticks = _ticks(mission, sens.lidar_rate_hz)
-        lidar = b.AddSystem(Lidar(sens, world, lidar_ticks * period))
+        lidar = b.AddSystem(Lidar(sens, world, lidar_period_s(mission)))
         b.Connect(plant.get_state_output_port(), lidar.GetInputPort("plant_state"))
         ranges = b.AddSystem(Perception(lidar, world, sens, period))
         b.Connect(lidar.GetOutputPort("scan"), ranges.GetInputPort("scan"))

@@ -216,7 +216,10 @@ def lidar_scan(state, dirs, far, noise_std, world, seed, counter):
     """One scan from the plant state (signals.PLANT_STATE): the range of every beam (m,
     NaN: no return), each with white noise of noise_std."""
     clearance, origin, resolution, heights, dem, cylinders = world
-    R = rotation(state[PLANT_STATE.quaternion])
+    # The attitude the plant's geometry has: its quaternion state normalised (the integrator
+    # lets its norm drift by ~1e-9).
+    q = state[PLANT_STATE.quaternion]
+    R = rotation(q / math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]))
     o = state[PLANT_STATE.position].copy()
     n = dirs.shape[0]
     out = np.empty(n)
@@ -228,6 +231,11 @@ def lidar_scan(state, dirs, far, noise_std, world, seed, counter):
         r = cast_ray(o, d, far, clearance, origin, resolution, heights, dem, cylinders)
         out[k] = r + noise_std * noise[k]
     return out
+
+
+def scan_counter(scan_index):
+    """The noise counter of the lidar's scan `scan_index` (its own stream of the seed's)."""
+    return scan_index * 4 + _LIDAR_STREAM
 
 
 class Lidar(SeededSystem):
@@ -266,7 +274,7 @@ class Lidar(SeededSystem):
                 self._std,
                 self._world,
                 seed,
-                scan_index * 4 + _LIDAR_STREAM,
+                scan_counter(scan_index),
             )  # fmt: skip
         )
 
