@@ -21,7 +21,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from processes import CHROMIUM, screenshot
 
-from drake_gnc.campaign.report import wilson_interval
+from drake_gnc.campaign.report import base_field, wilson_interval
 from drake_gnc.campaign.spec import draw, load_campaign, prepare
 from drake_gnc.config import parse_mission
 from drake_gnc.planning.plan import plan_mission
@@ -553,13 +553,16 @@ def test_the_page_counts_the_flights_by_outcome():
         6: {"mission_completed": True},
         7: {"mission_completed": False, "failure": "ended 11.399 m from the last way-point"},
         8: {"mission_completed": False, "failure": "ended 0.151 m from the last way-point"},
+        9: {"mission_completed": False, "failure": coverage, "infeasible": "the start ..."},
+        10: {"mission_completed": True, "infeasible": None},
     }
     rows = outcomes(metrics)
-    assert rows[0] == ("completed, the whole path", [0, 6])
+    assert rows[0] == ("completed, the whole path", [0, 6, 10])
     assert rows[1] == ("completed, stretches left out (coverage_lost)", [1])
-    assert rows[2] == ("coverage", [2, 4])  # two each: then by name
-    assert rows[3] == ("ended # m from the last way-point", [7, 8])
-    assert {k: v for k, v in rows[4:]} == {
+    assert rows[2] == ("failed, infeasible by construction (the draw)", [9])
+    assert rows[3] == ("coverage", [2, 4])  # two each: then by name; 9 is not a real one
+    assert rows[4] == ("ended # m from the last way-point", [7, 8])
+    assert {k: v for k, v in rows[5:]} == {
         "battery": [3],
         "blocked: no route reaches the rest": [5],
     }
@@ -579,6 +582,16 @@ def test_the_success_interval_is_the_completed_flights():
     assert s["success_rate"] == 0.3
     np.testing.assert_allclose(s["success_rate_95ci"], [centre - half, centre + half], atol=1e-12)
     assert s["success_rate_95ci"][0] < 0.3 < s["success_rate_95ci"][1] < 0.7
+    # Two of the failures infeasible by construction: the feasible runs' rate is 3 of 8.
+    for r in (8, 9):
+        metrics[r]["infeasible"] = "the start is within a post's barrier"
+    s = summary(None, metrics, 1.0, 10, 1.0, 2)
+    assert s["success_rate"] == 0.3 and s["infeasible"] == 2
+    assert s["feasible_success_rate"] == 3 / 8
+    assert s["feasible_success_rate_95ci"] == wilson_interval(3, 8)
+    metrics = {r: {"mission_completed": False, "infeasible": "why"} for r in range(3)}
+    s = summary(None, metrics, 1.0, 3, 1.0, 2)
+    assert s["feasible_success_rate"] is None and s["feasible_success_rate_95ci"] is None
 
 
 @settings(max_examples=80, deadline=None)
@@ -616,6 +629,40 @@ def test_the_page_lists_constant_keys_once_and_counts_its_percentiles(tmp_path):
     assert "Against controller.k_i" not in page and "Against seed" in page
     rows = dict((r[0], r[1]) for r in table_rows(tmp_path / "c.html", "summary"))
     assert rows["max tracking error p50 (mm, n = 5 runs)"] == "3.00"
+
+
+def test_the_page_sets_the_infeasible_failures_apart_and_maps_where_flights_failed(tmp_path):
+    """Of two failed runs, the one whose draw no flight could complete (metrics'
+    `infeasible`) is listed apart with its reason, the other among the real failures; the
+    summary gives the feasible runs' success rate; the failure map marks each failed run's
+    end over the field: the two markers' colours are in the map's picture."""
+    from PIL import Image
+
+    from drake_gnc.campaign.report import failure_map, summary, write_campaign_report
+
+    prepared = prepare(load_campaign(_campaign(tmp_path, runs=4)))
+    metrics = {r: {"mission_completed": True, "max_position_error_m": 0.001,
+                   "end_position": [20.0, 10.0, 2.0]} for r in range(4)}  # fmt: skip
+    metrics[1].update(mission_completed=False, failure="ended 3.000 m from the last way-point",
+                      end_position=[10.0, 3.0, 2.0])  # fmt: skip
+    why = "the start (0.85, -1.38) is within obstacle 0's barrier"
+    metrics[3].update(mission_completed=False, failure="battery: ...", infeasible=why,
+                      end_position=[5.0, 5.0, 2.0])  # fmt: skip
+    s = summary(prepared, metrics, 1.0, 4, 1.0, 2)
+    write_campaign_report(tmp_path / "c.html", prepared, metrics, s, [])
+    real = table_rows(tmp_path / "c.html", "failures")
+    apart = table_rows(tmp_path / "c.html", "infeasible")
+    assert [r[0] for r in real] == ["1"] and [r[0] for r in apart] == ["3"]
+    assert "within obstacle 0's barrier" in apart[0][1]
+    rows = dict((r[0], r[1]) for r in table_rows(tmp_path / "c.html", "summary"))
+    assert rows["success rate of the feasible runs"].startswith("66.7 %")
+    assert rows["failed, infeasible by construction (the draw)"] == "1"
+    png = tmp_path / "map.png"
+    png.write_bytes(__import__("base64").b64decode(failure_map(base_field(prepared), prepared,
+                                                               metrics)))  # fmt: skip
+    img = np.asarray(Image.open(png).convert("RGB")).astype(int)
+    for colour in ((31, 119, 180), (255, 127, 14)):  # tab:blue, tab:orange: the two kinds
+        assert (np.abs(img - colour).sum(axis=2) < 30).sum() > 20, colour
 
 
 def test_the_campaigns_figures_are_those_of_its_runs():

@@ -367,6 +367,31 @@ def test_what_no_flight_can_reach_is_the_barrier_of_a_post_too_tall(flat_plan, p
     assert blocked(points).tolist() == [True, False, True, True, False, False, False, False]
 
 
+@pytest.mark.parametrize("off_m", [-0.01, 0.01])
+@pytest.mark.parametrize("past_ceiling_m", [-0.01, 0.01])
+def test_a_draw_is_infeasible_exactly_when_a_post_too_tall_holds_the_start(
+    flat_plan, off_m, past_ceiling_m
+):
+    """A post (r 0.2 m) beside the path's start, its barrier's edge `off_m` beyond the start
+    (negative: the start inside), its top plus the barrier `past_ceiling_m` over the ceiling
+    (altitude_agl + max_climb): infeasible only with the start inside and the post too tall,
+    the message naming the start in the map frame and the post."""
+    from drake_gnc.sim.verdict import infeasible_by_construction
+
+    m = flat_plan.mission
+    barrier = flat_plan.barrier_m
+    h = m.altitude_agl_m + m.replanner.max_climb_m - barrier + past_ceiling_m
+    x, y = flat_plan.path.vertices[0][:2]
+    d = 0.2 + barrier + off_m  # the post's centre from the start, across the headland
+    plan = _with_posts(flat_plan, Obstacle(6.0, 6.0, 0.2, 1.0), Obstacle(x, y - d, 0.2, h))
+    why = infeasible_by_construction(plan)
+    if off_m < 0 and past_ceiling_m > 0:
+        at = plan.field.to_map(np.array([x, y]))
+        assert why.startswith(f"the start ({at[0]:.2f}, {at[1]:.2f}) is within obstacle 1's")
+    else:
+        assert why is None
+
+
 @pytest.mark.parametrize("past_height_m", [-0.01, 0.01])
 def test_the_end_out_of_reach_begins_where_the_path_meets_the_posts_barrier(
     flat_plan, past_height_m

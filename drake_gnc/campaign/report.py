@@ -11,7 +11,9 @@ import re
 
 import numpy as np
 
-from drake_gnc.outputs.report import figure_png, figures_html, html_page, plt
+from drake_gnc.config import parse_mission
+from drake_gnc.outputs.report import figure_png, figures_html, html_page, map_axes, plt
+from drake_gnc.world.field import load_field
 
 WORST = 3  # completed flights with the largest tracking error also get their folders
 # A failure's kind, for the page's outcomes: the re-planner's sentences (planning.replanner)
@@ -51,6 +53,8 @@ def summary(prepared, metrics: dict, wall_s, flown, fly_wall_s, workers) -> dict
     start is left out, the workers' first imports are in)."""
     ms = [metrics[r] for r in sorted(metrics)]
     ok = sum(bool(m.get("mission_completed")) for m in ms)
+    infeasible = len(infeasible_runs(metrics))
+    feasible = len(ms) - infeasible
     err = _values(ms, "max_position_error_m")
     err = err[np.isfinite(err)]
     sim = sum(m.get("flight_time_s") or 0.0 for m in ms)
@@ -59,6 +63,9 @@ def summary(prepared, metrics: dict, wall_s, flown, fly_wall_s, workers) -> dict
         "completed": ok,
         "success_rate": ok / len(ms),
         "success_rate_95ci": wilson_interval(ok, len(ms)),
+        "infeasible": infeasible,
+        "feasible_success_rate": ok / feasible if feasible else None,
+        "feasible_success_rate_95ci": wilson_interval(ok, feasible) if feasible else None,
         "max_position_error_mm_percentiles": {
             f"p{q}": float(np.percentile(err, q)) * 1e3 for q in (50, 90, 99, 100)
         }
@@ -90,19 +97,66 @@ def failure_kind(failure):
     return re.sub(r"[-+]?\d[\d.]*", "#", head)  # "ended # m from the last way-point"
 
 
+def infeasible_runs(metrics: dict):
+    """The failed runs no flight could have completed as drawn (metrics' `infeasible`)."""
+    failed = (r for r in sorted(metrics) if not metrics[r].get("mission_completed"))
+    return [r for r in failed if metrics[r].get("infeasible")]
+
+
 def outcomes(metrics: dict):
     """The flights by outcome: (kind, runs) rows, completed first (those that left stretches
-    of the coverage path out apart), then each kind of failure, most frequent first."""
+    of the coverage path out apart), then the failures infeasible by construction, then each
+    kind of real failure, most frequent first."""
     done = [r for r in sorted(metrics) if metrics[r].get("mission_completed")]
     skipped = [r for r in done if metrics[r].get("coverage_lost")]
     rows = [("completed, the whole path", [r for r in done if r not in skipped])]
     rows.append(("completed, stretches left out (coverage_lost)", skipped))
+    infeasible = infeasible_runs(metrics)
+    rows.append(("failed, infeasible by construction (the draw)", infeasible))
     kinds = {}
     for r in sorted(metrics):
-        if not metrics[r].get("mission_completed"):
+        if not metrics[r].get("mission_completed") and r not in infeasible:
             kinds.setdefault(failure_kind(metrics[r].get("failure")), []).append(r)
     rows += sorted(kinds.items(), key=lambda kv: (-len(kv[1]), str(kv[0])))
     return [(k, v) for k, v in rows if v]
+
+
+def failure_map(field, prepared, metrics: dict):
+    """Where each failed flight ended (metrics' `end_position`) over the base mission's map,
+    by kind (infeasible ones hollow), with the posts of the failed runs and the stretches the
+    completed ones left out: where in the field things go wrong."""
+    origin = np.asarray(field.frame_origin, float)[:2]
+    fig, ax = plt.subplots(figsize=(8, 6), dpi=80)
+    map_axes(ax, field)
+    for r in sorted(metrics):
+        m = metrics[r]
+        for e in m.get("coverage_lost") or []:
+            a, b = np.asarray(e["from"][:2]) - origin, np.asarray(e["to"][:2]) - origin
+            ax.plot([a[0], b[0]], [a[1], b[1]], color="magenta", lw=3, alpha=0.6)
+    infeasible = set(infeasible_runs(metrics))
+    kinds = [(k, rs) for k, rs in outcomes(metrics) if not str(k).startswith("completed")]
+    colours = plt.cm.tab10(np.arange(max(len(kinds), 1)) % 10)
+    for (kind, runs), colour in zip(kinds, colours, strict=False):
+        ends = [(r, metrics[r].get("end_position")) for r in runs]
+        ends = [(r, np.asarray(p[:2]) - origin) for r, p in ends if p is not None]
+        if not ends:
+            continue
+        xy = np.array([p for _, p in ends])
+        hollow = runs[0] in infeasible
+        ax.scatter(xy[:, 0], xy[:, 1], s=40, marker="s" if hollow else "X", zorder=4,
+                   facecolors="none" if hollow else [colour], edgecolors=[colour],
+                   label=f"{kind} (n = {len(runs)})")  # fmt: skip
+        for r, p in ends[:40]:
+            ax.annotate(str(r), tuple(p), fontsize=6, xytext=(3, 3), textcoords="offset points")
+        for r in runs:  # the run's own posts (map frame)
+            for c in prepared.missions[r].get("obstacles") or []:
+                centre = (float(c["x"]) - origin[0], float(c["y"]) - origin[1])
+                ax.add_patch(plt.Circle(centre, float(c["radius"]), fill=False, color=colour))
+    ax.set_title("Where the failed flights ended (magenta: stretches completed flights left out)")
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
+    fig.tight_layout()
+    return figure_png(fig)
 
 
 def _scalar(v):
@@ -204,6 +258,13 @@ def _history_rows(history):
     )
 
 
+def _rate(s, key):
+    if s.get(key) is None:
+        return "-"
+    lo, hi = s[f"{key}_95ci"]
+    return f"{100 * s[key]:.1f} % (95 % CI {100 * lo:.1f}-{100 * hi:.1f} %)"
+
+
 def _summary_table(metrics, s):
     lo, hi = s["success_rate_95ci"]
     n_err = sum(m.get("max_position_error_m") is not None for m in metrics.values())
@@ -214,6 +275,8 @@ def _summary_table(metrics, s):
             "success rate",
             f"{100 * s['success_rate']:.1f} % (95 % CI {100 * lo:.1f}-{100 * hi:.1f} %)",
         ),
+        ("failed, infeasible by construction (the draw)", s["infeasible"]),
+        ("success rate of the feasible runs", _rate(s, "feasible_success_rate")),
         *(
             (f"max tracking error {k} (mm, n = {n_err} runs)", f"{v:.2f}")
             for k, v in s["max_position_error_mm_percentiles"].items()
@@ -263,9 +326,22 @@ def _constant_list(prepared):
     return f'<p>The same in every run:</p>\n<ul id="constant">{items}</ul>'
 
 
-def write_campaign_report(path, prepared, metrics: dict, s: dict, history=()):
-    failed = [r for r in sorted(metrics) if not metrics[r].get("mission_completed")]
+def base_field(prepared):
+    """The base mission's field (its map and ground), for the failure map."""
+    return load_field(parse_mission(prepared.campaign.base, prepared.campaign.mission_path))
+
+
+def write_campaign_report(path, prepared, metrics: dict, s: dict, history=(), field=None):
+    """`DIR/campaign.html`; `field`: the base mission's (loaded from its map when None)."""
+    if field is None:
+        field = base_field(prepared)
+    infeasible = infeasible_runs(metrics)
+    failed = [r for r in sorted(metrics)
+              if not metrics[r].get("mission_completed") and r not in infeasible]  # fmt: skip
     fail_rows = _run_rows(prepared, failed, lambda r: html.escape(str(metrics[r].get("failure"))))
+    infeasible_rows = _run_rows(
+        prepared, infeasible, lambda r: html.escape(str(metrics[r].get("infeasible")))
+    )
     worst = sorted(
         (r for r in metrics if metrics[r].get("mission_completed")),
         key=lambda r: -(metrics[r].get("max_position_error_m") or 0.0),
@@ -296,9 +372,20 @@ def write_campaign_report(path, prepared, metrics: dict, s: dict, history=()):
 {_outcome_rows(metrics)}
 </table>
 <h2>Failures ({len(failed)})</h2>
+<p>Flights that could have been completed, and were not.</p>
 <table id="failures"><tr><td>run</td><td>reason</td><td>values</td></tr>
 {fail_rows}
 </table>
+<h2>Infeasible by construction ({len(infeasible)})</h2>
+<p>Failed flights that no flight could have completed as drawn (metrics' <code>infeasible</code>:
+the start within the barrier of a post too tall to fly over); not counted against the
+feasible runs' success rate.</p>
+<table id="infeasible"><tr><td>run</td><td>why</td><td>values</td></tr>
+{infeasible_rows}
+</table>
+<h2>Where flights failed</h2>
+<p>Over the base mission's map (a run's own map, if the campaign varies it, is not drawn).</p>
+{figures_html([("Failure map", failure_map(field, prepared, metrics))])}
 <h2>Worst completed flights by tracking error</h2>
 <table id="worst"><tr><td>run</td><td>max error (mm)</td><td>values</td></tr>
 {worst_rows}

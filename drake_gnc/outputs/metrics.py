@@ -16,6 +16,7 @@ from drake_gnc.sim.verdict import (
     KINDS,
     TRANSIENT_S,
     held_end,
+    infeasible_by_construction,
     mission_failure,
     surroundings,
     truly_blocked,
@@ -328,7 +329,8 @@ def flight_metrics(plan, log, wall_s, seed, failure=None, around=None, lost=(), 
     cut_off = truly_blocked(plan)  # once: the end's rule and the coverage both need it
     held = held_end(plan, cut_off)
     end = plan.waypoints.position[-1] if held is None else held
-    final_err = float(np.linalg.norm(read_rows(log, "position", n - 1, n)[0] - end))
+    last = read_rows(log, "position", n - 1, n)[0]
+    final_err = float(np.linalg.norm(last - end))
     around = surroundings(plan) if around is None else around
     got = _Pass(plan, log, around, cut_off)
     shares, blocked = got.corridors.shares(), got.corridors.blocked()
@@ -336,7 +338,9 @@ def flight_metrics(plan, log, wall_s, seed, failure=None, around=None, lost=(), 
     failure = mission_failure(failure, got.clearance.closest, final_err, t_end,
                               plan.trajectory.t_final, covered, plan.mission.verdict.min_coverage,
                               _missed(plan.path.corridors, shares), held is not None)  # fmt: skip
-    m = {"mission_completed": failure is None, "failure": failure}
+    m = {"mission_completed": failure is None, "failure": failure,
+         "infeasible": infeasible_by_construction(plan),
+         "end_position": np.round(plan.field.to_map(last), 4).tolist()}  # fmt: skip
     tracking = got.track.figures()
     m.update(_accuracy_figures(plan, around, got.clearance, got.peaks, tracking, got.flown_xy))
     m["corridor_coverage_fraction"] = covered

@@ -20,7 +20,9 @@ from drake_gnc.sim.verdict import TRANSIENT_S, evidence  # noqa: E402
 _MAP_PIXELS = 1200  # the map drawn at most this many pixels a side (a figure shows fewer)
 
 
-def _map_axes(ax, field):
+def map_axes(ax, field):
+    """The field's map on `ax` (local frame, m): free space white, the rows black, the strip
+    the airframe's centre may not take grey."""
     g = field.grid
     x0, x1, y0, y1 = g.extent
     f = max(1, -(-max(g.shape) // _MAP_PIXELS))
@@ -105,7 +107,7 @@ def _georeferenced_axes(ax, field):
 def plot_plan(plan, out_png):
     """Fig. 9: the coverage path and way-points over the map (inflation in grey)."""
     fig, ax = plt.subplots(figsize=(8, 6), dpi=110)
-    _map_axes(ax, plan.field)
+    map_axes(ax, plan.field)
     v = plan.path.vertices
     pieces = np.stack([v[:-1], v[1:]], axis=1)
     main = np.array([kind == "main" for kind in plan.path.kinds])
@@ -220,7 +222,7 @@ def flight_figures(plan, log):
 
 def _path_figure(plan, d):
     fig, ax = plt.subplots(figsize=(8, 6), dpi=90)
-    _map_axes(ax, plan.field)
+    map_axes(ax, plan.field)
     v = plan.path.vertices
     ax.plot(v[:, 0], v[:, 1], color="black", lw=1.0, label="ISOA path")
     w = plan.waypoints.position
@@ -318,7 +320,7 @@ def _directions_figure(d):
 
 def _replanning_figure(plan, d, planned):
     fig, ax = plt.subplots(figsize=(8, 6), dpi=90)
-    _map_axes(ax, plan.field)
+    map_axes(ax, plan.field)
     a = d["replanner_active"].astype(bool)
     ax.plot(d["position"][:, 0], d["position"][:, 1], color="tab:red", lw=0.6)
     ax.scatter(d["position"][a, 0], d["position"][a, 1], s=1, c="tab:purple", label="re-planned")
@@ -371,7 +373,7 @@ def sortie_sections(plan, log, metrics):
         p = take(log, "position", idx)
         err = np.linalg.norm(p - take(log, "reference_position", idx), axis=1)
         fig, ax = plt.subplots(figsize=(8, 5), dpi=80)
-        _map_axes(ax, plan.field)
+        map_axes(ax, plan.field)
         ax.plot(s.polyline[:, 0], s.polyline[:, 1], color="black", lw=0.6, label="planned")
         # Coloured up to the sortie's worst error after its take-off transient (saturated in it).
         top = fig_m["max_position_error_m"] or float(err.max())
@@ -584,7 +586,7 @@ def corridor_section(plan, log, metrics):
         return "<h2>Corridors</h2><p>No rows on the map: the ISOA covered the open ground.</p>"
     flown = {(c["corridor"], c["part"]): c["flown_coverage"] for c in metrics.get("corridors", [])}
     fig, ax = plt.subplots(figsize=(8, 6), dpi=90)
-    _map_axes(ax, plan.field)
+    map_axes(ax, plan.field)
     _flown_by_error(fig, ax, _decimate(log))
     _skipped(ax, plan, metrics)
     for c in corridors:

@@ -328,6 +328,23 @@ def held_end(plan, cut_off=None):
     return p[free[-1]] if len(free) else p[0]
 
 
+def infeasible_by_construction(plan):
+    """Why no flight can complete the mission as drawn (a campaign's draw, a user's posts), or
+    None: the start within the barrier of an obstacle too tall to fly over. (What such posts
+    cut off elsewhere is forgiven by the verdict's coverage and end rules: `truly_blocked`,
+    `held_end`.)"""
+    m = plan.mission
+    above_m, barrier = m.altitude_agl_m + m.replanner.max_climb_m, plan.barrier_m
+    start = np.asarray(plan.path.vertices[0][:2], float)
+    for k, c in enumerate(plan.obstacles()):  # the test of _barrier_discs, obstacle by obstacle
+        r = c.radius + barrier
+        if c.height + barrier > above_m and np.hypot(*(start - (c.x, c.y))) < r:
+            at = plan.field.to_map(start)
+            return (f"the start ({at[0]:.2f}, {at[1]:.2f}) is within obstacle {k}'s barrier "
+                    f"({r:.2f} m round it), and it is too tall to fly over")  # fmt: skip
+    return None
+
+
 def replanner_failure(state):
     """The re-planner's giving up (its `PlannerState` blocked), as a FlightError to end the
     flight with; None while it flies on."""
