@@ -1,6 +1,7 @@
 """Synthetic vineyards for the tests: occupancy grids built directly (no files), and the
 shipped hexagon moved into a CRS (files)."""
 
+import hashlib
 import shutil
 import subprocess
 import sys
@@ -110,3 +111,23 @@ def shifted_hexagon(dst, offset, crs=None, extra="", dem=None):
         text += f"crs: {crs}\n"
     (dst / "mission.yaml").write_text(text)
     return dst / "mission.yaml"
+
+
+_PLANNED = {}
+
+
+def planned(mission):
+    """plan_mission of the mission file, once per content of its folder (a test's copies of
+    one mission share it; mutation testing's forked runs inherit the plans made before the
+    fork, so each mutant of a later stage is tried without planning again)."""
+    from drake_gnc.config import load_mission
+    from drake_gnc.planning.plan import plan_mission
+
+    folder = Path(mission).parent
+    digest = hashlib.sha256()
+    for f in sorted(p for p in folder.iterdir() if p.is_file()):
+        digest.update(f.name.encode() + b"\0" + f.read_bytes())
+    key = digest.hexdigest()
+    if key not in _PLANNED:
+        _PLANNED[key] = plan_mission(load_mission(mission))
+    return _PLANNED[key]

@@ -61,14 +61,16 @@ TARGETS = {
         "tests/test_sorties.py::test_sorties_cover_every_corridor_once_from_home",
         "tests/test_sorties.py::test_bad_endurance_or_home_exits_2",
     ],
-    "outputs/exports.py": [
+    "outputs/exports.py": [  # in process, each mission planned once (fields.planned)
         "tests/test_exports.py::test_corners_keep_every_dropped_vertex_within_the_tolerance",
         "tests/test_exports.py::test_roi_lands_on_the_known_target",
         "tests/test_exports.py::test_max_items_is_a_limit_at_the_count",
-        "tests/test_exports.py::test_bad_export_keys",
         "tests/test_exports.py::test_mission_plan_has_qgroundcontrols_fields",
         "tests/test_exports.py::test_no_return_to_launch_home_at_mission_height_and_land",
         "tests/test_exports.py::test_files_agree_item_by_item",
+        "tests/test_exports.py::test_items_are_the_plans_corners_within_a_centimetre",
+        "tests/test_exports.py::test_altitude_reference_on_a_curved_field",
+        "tests/test_exports.py::test_sorties_export_one_autopilot_mission_a_battery",
     ],
     "config.py": [
         "tests/test_config.py",  # in process: test_cli's bad-input cases run a process each

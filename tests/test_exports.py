@@ -10,7 +10,7 @@ import pytest
 import rasterio
 import yaml
 from autopilot import FakeAutopilot, free_udp_port
-from fields import E0, N0, UTM32, run, shifted_hexagon
+from fields import E0, N0, UTM32, planned, run, shifted_hexagon
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from PIL import Image
@@ -19,7 +19,9 @@ from scipy.interpolate import RegularGridInterpolator
 from scipy.ndimage import distance_transform_edt
 from shapely.geometry import shape
 
-from drake_gnc.outputs.exports import corners
+from drake_gnc.errors import InputError
+from drake_gnc.outputs.exports import corners, export_line, plan_exports
+from drake_gnc.outputs.plan_files import write_plan
 
 TO_UTM = Transformer.from_crs("EPSG:4326", UTM32, always_xy=True)
 AGL = 2.0  # the hexagon's altitude_agl
@@ -28,11 +30,27 @@ POSITIONS = (16, 21, 22)  # NAV_WAYPOINT, NAV_LAND, NAV_TAKEOFF
 
 
 def _plan(tmp, name, extra="", dem=None):
+    """The hexagon in UTM with `extra`, planned in this process and its files written as
+    `plan` writes them (test_plan_command_writes_what_the_tests_read checks the command
+    writes the same); returns (mission, folder, the export line `plan` prints)."""
     mission = shifted_hexagon(tmp / name, (E0, N0), UTM32, extra=extra, dem=dem)
     out = tmp / f"{name}_out"
-    r = run("plan", mission, "--out", out)
+    out.mkdir()
+    plan = planned(mission)
+    missions = plan_exports(plan)
+    write_plan(plan, out, missions=missions)
+    return mission, out, export_line(missions)
+
+
+def test_plan_command_writes_what_the_tests_read(paper, tmp_path):
+    """`drake-gnc plan`, run as a user runs it, writes the same autopilot and GIS files as the
+    in-process planning the other tests read, and prints the same export line."""
+    mission = shifted_hexagon(tmp_path / "m", (E0, N0), UTM32)
+    r = run("plan", mission, "--out", tmp_path / "out")
     assert r.returncode == 0, r.stderr
-    return mission, out, r.stdout
+    assert paper[2] in r.stdout
+    for name in ("mission.plan", "mission.waypoints", "path.geojson", "waypoints.csv"):
+        assert (tmp_path / "out" / name).read_bytes() == (paper[1] / name).read_bytes(), name
 
 
 @pytest.fixture(scope="module")
@@ -268,11 +286,24 @@ def test_roi_lands_on_the_known_target(tmp_path):
 
 
 def test_max_items_is_a_limit_at_the_count(paper, tmp_path):
-    """A mission of N items plans with `export.max_items: N` and is refused with N - 1:
-    exit 2, one line naming the key and the count, no output folder."""
+    """A mission of N items plans with `export.max_items: N` and is refused with N - 1,
+    naming the key and the count (in process: the rule itself)."""
     n = len(_items(paper[1]))
     mission, out, _ = _plan(tmp_path, "at", f"export: {{max_items: {n}}}\n")
     assert len(_items(out)) == n
+    mission = shifted_hexagon(
+        tmp_path / "over", (E0, N0), UTM32, f"export: {{max_items: {n - 1}}}\n"
+    )
+    with pytest.raises(InputError) as e:
+        plan_exports(planned(mission))
+    assert (e.value.file, e.value.key) == (str(mission), "export.max_items")
+    assert f"needs {n} " in e.value.message and f"more than {n - 1}" in e.value.message
+
+
+def test_a_mission_over_max_items_is_refused_by_the_command(paper, tmp_path):
+    """The same refusal as `plan` gives it: exit 2, one line naming the file, the key and the
+    count, no output folder."""
+    n = len(_items(paper[1]))
     mission = shifted_hexagon(
         tmp_path / "over", (E0, N0), UTM32, f"export: {{max_items: {n - 1}}}\n"
     )

@@ -331,10 +331,8 @@ def base_field(prepared):
     return load_field(parse_mission(prepared.campaign.base, prepared.campaign.mission_path))
 
 
-def write_campaign_report(path, prepared, metrics: dict, s: dict, history=(), field=None):
-    """`DIR/campaign.html`; `field`: the base mission's (loaded from its map when None)."""
-    if field is None:
-        field = base_field(prepared)
+def _failure_sections(prepared, metrics, field):
+    """The page's failures: the real ones, those infeasible by construction, and their map."""
     infeasible = infeasible_runs(metrics)
     failed = [r for r in sorted(metrics)
               if not metrics[r].get("mission_completed") and r not in infeasible]  # fmt: skip
@@ -342,6 +340,25 @@ def write_campaign_report(path, prepared, metrics: dict, s: dict, history=(), fi
     infeasible_rows = _run_rows(
         prepared, infeasible, lambda r: html.escape(str(metrics[r].get("infeasible")))
     )
+    return f"""<h2>Failures ({len(failed)})</h2>
+<p>Flights that could have been completed, and were not.</p>
+<table id="failures"><tr><td>run</td><td>reason</td><td>values</td></tr>
+{fail_rows}
+</table>
+<h2>Infeasible by construction ({len(infeasible)})</h2>
+<p>Failed flights that no flight could have completed as drawn (metrics' <code>infeasible</code>:
+the start within the barrier of a post too tall to fly over); not counted against the
+feasible runs' success rate.</p>
+<table id="infeasible"><tr><td>run</td><td>why</td><td>values</td></tr>
+{infeasible_rows}
+</table>
+<h2>Where flights failed</h2>
+<p>Over the base mission's map (a run's own map, if the campaign varies it, is not drawn).</p>
+{figures_html([("Failure map", failure_map(field, prepared, metrics))])}"""
+
+
+def write_campaign_report(path, prepared, metrics: dict, s: dict, history=(), field=None):
+    """`DIR/campaign.html`; `field`: the base mission's (loaded from its map when None)."""
     worst = sorted(
         (r for r in metrics if metrics[r].get("mission_completed")),
         key=lambda r: -(metrics[r].get("max_position_error_m") or 0.0),
@@ -350,6 +367,7 @@ def write_campaign_report(path, prepared, metrics: dict, s: dict, history=(), fi
         prepared, worst, lambda r: f"{1e3 * metrics[r]['max_position_error_m']:.2f}"
     )
     name = html.escape(prepared.campaign.path.name)
+    field = base_field(prepared) if field is None else field
     body = f"""<h1>Campaign {name}: {s["completed"]} of {s["runs"]} flights completed</h1>
 <p>Base mission <code>{html.escape(str(prepared.campaign.mission_path))}</code>, campaign seed
 {prepared.campaign.seed}; every run's values and metrics are in <code>runs.csv</code>.</p>
@@ -371,21 +389,7 @@ def write_campaign_report(path, prepared, metrics: dict, s: dict, history=(), fi
 <table id="outcomes"><tr><td>outcome</td><td>flights</td><td>runs</td></tr>
 {_outcome_rows(metrics)}
 </table>
-<h2>Failures ({len(failed)})</h2>
-<p>Flights that could have been completed, and were not.</p>
-<table id="failures"><tr><td>run</td><td>reason</td><td>values</td></tr>
-{fail_rows}
-</table>
-<h2>Infeasible by construction ({len(infeasible)})</h2>
-<p>Failed flights that no flight could have completed as drawn (metrics' <code>infeasible</code>:
-the start within the barrier of a post too tall to fly over); not counted against the
-feasible runs' success rate.</p>
-<table id="infeasible"><tr><td>run</td><td>why</td><td>values</td></tr>
-{infeasible_rows}
-</table>
-<h2>Where flights failed</h2>
-<p>Over the base mission's map (a run's own map, if the campaign varies it, is not drawn).</p>
-{figures_html([("Failure map", failure_map(field, prepared, metrics))])}
+{_failure_sections(prepared, metrics, field)}
 <h2>Worst completed flights by tracking error</h2>
 <table id="worst"><tr><td>run</td><td>max error (mm)</td><td>values</td></tr>
 {worst_rows}
