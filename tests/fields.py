@@ -1,6 +1,7 @@
 """Synthetic vineyards for the tests: occupancy grids built directly (no files), and the
 shipped hexagon moved into a CRS (files)."""
 
+import dataclasses
 import hashlib
 import shutil
 import subprocess
@@ -128,6 +129,7 @@ def planned(mission):
     for f in sorted(p for p in folder.iterdir() if p.is_file()):
         digest.update(f.name.encode() + b"\0" + f.read_bytes())
     key = digest.hexdigest()
+    here = load_mission(mission)
     if key not in _PLANNED:
-        _PLANNED[key] = plan_mission(load_mission(mission))
-    return _PLANNED[key]
+        _PLANNED[key] = plan_mission(here)
+    return dataclasses.replace(_PLANNED[key], mission=here)  # its own path in messages

@@ -95,6 +95,9 @@ def _config(module, tests):
         'pytest_add_cli_args = ["-p", "no:cacheprovider", "-q", "-x"]\n'
         f"disable_mutation_types = {json.dumps(NOT_MUTATED)}\n"
         'also_copy = ["maps"]\n'
+        # A mutant that loops for ever is stopped at 6x its tests' time (mutmut: 2 x this x
+        # (time + 1 s) of CPU); its default 15 held a looping mutant of `corners` 6 minutes.
+        "timeout_multiplier = 3.0\n"
     )
 
 
