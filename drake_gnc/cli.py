@@ -56,8 +56,9 @@ def _plan(args):
 def _fly(args):
     with deferred_sigint():
         from drake_gnc.outputs.exports import export_line
-        from drake_gnc.outputs.flight_folder import ProgressBar, fly
+        from drake_gnc.outputs.flight_folder import fly
         from drake_gnc.outputs.plan_files import corridor_line
+        from drake_gnc.outputs.progress import ProgressBar
 
     # The notice once the mission is read: bad input is said alone.
     res = fly(args.mission, args.out, args.seed, ProgressBar(), loaded=_compile_notice)
@@ -83,8 +84,9 @@ def flight_line(m, out):
 
 def _campaign(args):
     with deferred_sigint():
-        from drake_gnc.campaign.runner import CampaignProgress, run_campaign
+        from drake_gnc.campaign.runner import run_campaign
         from drake_gnc.campaign.spec import load_campaign
+        from drake_gnc.outputs.progress import CampaignProgress
 
     total = load_campaign(args.campaign).runs
     _compile_notice()  # the workers compile, each in its process, the first time

@@ -148,30 +148,6 @@ def _write_atomic(path: Path, text: str):
     os.replace(tmp, path)
 
 
-class CampaignProgress:
-    """One line on stderr: runs done and failed of all, and the time left."""
-
-    def __init__(self, total, stream=sys.stderr):
-        self.total, self.stream = total, stream
-        self.tty = stream.isatty()
-        self.t0 = time.perf_counter()
-        self._last = -1e9
-
-    def __call__(self, done, failed, todo_done, todo):
-        wall = time.perf_counter() - self.t0
-        if not self.tty and todo_done < todo and wall - self._last < 15.0:
-            return  # a log file gets a line every 15 s, a terminal one line redrawn
-        self._last = wall
-        left = wall / todo_done * (todo - todo_done) if todo_done else float("nan")
-        frac = done / self.total
-        bar = "#" * int(30 * frac) + "-" * (30 - int(30 * frac))
-        line = f"[{bar}] runs {done}/{self.total}  failed {failed}  left {left:6.0f} s"
-        self.stream.write(("\r" if self.tty else "") + line + ("" if self.tty else "\n"))
-        if self.tty and done == self.total:
-            self.stream.write("\n")
-        self.stream.flush()
-
-
 # s to reach a given scheduler before the address is bad input (dask's default is 30 s).
 SCHEDULER_CONNECT_S = 5.0
 

@@ -13,7 +13,6 @@ import dataclasses
 import json
 import shutil
 import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -39,30 +38,6 @@ class FlightResult:
     report_time_s: float
     plan: object = None  # planning.plan.Plan
     exports: list = dataclasses.field(default_factory=list)  # exports.AutopilotMission
-
-
-class ProgressBar:
-    """One line on stderr: simulated time, real-time factor, time left."""
-
-    def __init__(self, stream=sys.stderr):
-        self.stream = stream
-        self.tty = stream.isatty()
-        self._last = -1e9
-
-    def __call__(self, t, t_end, wall):
-        # Not a terminal (a log file): a line every 20 s of flight, at most about 40 a flight.
-        if not self.tty and t < t_end and t - self._last < max(20.0, t_end / 40.0):
-            return
-        self._last = t
-        rtf = t / wall if wall > 0 else float("inf")
-        left = (t_end - t) / rtf if rtf > 0 else float("inf")
-        frac = t / t_end
-        bar = "#" * int(30 * frac) + "-" * (30 - int(30 * frac))
-        line = f"[{bar}] t {t:6.1f}/{t_end:.1f} s  RTF {rtf:5.1f}  left {left:5.1f} s"
-        self.stream.write(("\r" if self.tty else "") + line + ("" if self.tty else "\n"))
-        if self.tty and t >= t_end:
-            self.stream.write("\n")
-        self.stream.flush()
 
 
 def diagram_picture(diagram, folder):
