@@ -71,6 +71,8 @@ TARGETS = {
         "tests/test_exports.py::test_items_are_the_plans_corners_within_a_centimetre",
         "tests/test_exports.py::test_altitude_reference_on_a_curved_field",
         "tests/test_exports.py::test_sorties_export_one_autopilot_mission_a_battery",
+        "tests/test_exports.py::test_the_geojson_path_and_way_points_are_the_plans",
+        "tests/test_exports.py::test_each_item_is_what_docs_flying_md_says",
     ],
     "config.py": [
         "tests/test_config.py",  # in process: test_cli's bad-input cases run a process each

@@ -262,6 +262,96 @@ def test_files_agree_item_by_item(paper):
     assert all(y == "NaN" for y, c in zip(yaw, commands, strict=True) if c in POSITIONS)
 
 
+def test_the_geojson_path_and_way_points_are_the_plans(paper):
+    """path.geojson (read with shapely, back to UTM with pyproj): the coverage path on the
+    ground of the DEM (rasterio's) with its length summed here, every way-point of
+    waypoints.csv in order with its time and corner flag; and, given a flight's log, the
+    flown path at every `len // max_points`-th sample with the flight's duration."""
+    from drake_gnc.outputs.exports import path_geojson
+
+    mission, out, _ = paper
+    datum = json.loads((out / "plan.json").read_text())["georeference"]["height_datum_m"]
+    features = json.loads((out / "path.geojson").read_text())["features"]
+
+    def named(name):
+        return [f for f in features if f["properties"]["name"] == name]
+
+    (path,) = named("coverage path")
+    lon, lat, h = np.array(shape(path["geometry"]).coords).T
+    e, n = TO_UTM.transform(lon, lat)
+    np.testing.assert_allclose(h - datum, _dem(mission)(e, n), atol=0.01)
+    length = np.hypot(np.diff(e), np.diff(n)).sum()
+    assert path["properties"]["length_m"] == pytest.approx(length, abs=1e-3)
+    csv = _waypoints(out)
+    points = named("way-point")
+    assert len(points) == len(csv)
+    for k, (f, row) in enumerate(zip(points, csv, strict=True)):  # 1e-9 deg: 0.1 mm
+        p = shape(f["geometry"])
+        pe, pn = TO_UTM.transform(p.x, p.y)
+        assert math.hypot(pe - row[1], pn - row[2]) < 1e-4
+        assert p.z - datum == pytest.approx(row[3], abs=1e-6)
+        props = f["properties"]
+        assert props["index"] == k and props["t_s"] == pytest.approx(row[0], abs=1e-6)
+        assert props["corner"] is bool(row[10])
+    plan = planned(mission)
+    t = np.linspace(0.0, 9.9, 100)
+    position = plan.waypoints.position[0] + np.column_stack([t, 0.5 * t, 0.1 * t])
+    got = path_geojson(plan, log={"t": t, "position": position}, max_points=30)
+    (flown,) = [f for f in got["features"] if f["properties"]["name"] == "flown path"]
+    lon, lat, h = np.array(flown["geometry"]["coordinates"]).T
+    want = plan.field.to_map(position[::3])  # 100 // 30: every third sample
+    np.testing.assert_allclose(np.column_stack(TO_UTM.transform(lon, lat)), want[:, :2], atol=1e-4)
+    np.testing.assert_allclose(h - datum, want[:, 2], atol=1e-9)
+    assert flown["properties"]["duration_s"] == 9.9
+
+
+def test_each_item_is_what_docs_flying_md_says(paper):
+    """The `.plan`'s items by docs/flying.md, each command's params written out here: the
+    take-off at home (pyproj's latitude and longitude of waypoints.csv's first row), the ROI,
+    the cruise speed (ground speed, throttle unchanged), the way-points (no hold, no radii, yaw
+    NaN), ROI off, the landing at home on its ground; every later speed change a new,
+    positive ground speed; the geofence the field's edge, an open (lat, lon) ring holding
+    every way-point, of the area of the map's field (its free cells with the rows inside)."""
+    from scipy.ndimage import binary_fill_holes
+    from shapely.geometry import Point, Polygon
+
+    mission, out, _ = paper
+    plan = json.loads((out / "mission.plan").read_text())
+    items = plan["mission"]["items"]
+    csv = _waypoints(out)
+    to_wgs = Transformer.from_crs(UTM32, "EPSG:4326", always_xy=True)
+    home_lon, home_lat = to_wgs.transform(csv[0, 1], csv[0, 2])
+    nav = [0.0, 0.0, 0.0, None]
+    assert [i["command"] for i in items[:3]] == [22, 195, 178]
+    take, _, speed = items[:3]
+    assert take["frame"] == 3 and take["params"][:4] == nav
+    np.testing.assert_allclose(take["params"][4:6], [home_lat, home_lon], atol=1e-9)
+    cruise = yaml.safe_load(mission.read_text())["cruise_speed"]
+    assert (speed["frame"], speed["params"]) == (2, [1, cruise, -1, 0, 0, 0, 0])
+    current = cruise
+    for i in items[3:-2]:
+        if i["command"] == 16:
+            assert i["frame"] == 3 and i["params"][:4] == nav
+        elif i["command"] == 178:
+            v = i["params"][1]
+            assert i["params"][:1] + i["params"][2:] == [1, -1, 0, 0, 0, 0]
+            assert v > 0 and v != current
+            current = v
+    roi_off, land = items[-2:]
+    assert (roi_off["command"], roi_off["frame"], roi_off["params"]) == (197, 2, [0] * 7)
+    assert (land["command"], land["frame"]) == (21, 3) and land["params"][:4] == nav
+    np.testing.assert_allclose(land["params"][4:], [home_lat, home_lon, 0.0], atol=1e-9)
+    (poly,) = plan["geoFence"]["polygons"]
+    ring = np.array(poly["polygon"], float)
+    assert ring.shape[1] == 2 and tuple(ring[0]) != tuple(ring[-1])  # open
+    fence = Polygon(np.column_stack(TO_UTM.transform(ring[:, 1], ring[:, 0])))
+    assert all(fence.contains(Point(e, n)) for e, n in csv[:, 1:3])
+    ros = yaml.safe_load((mission.parent / "ogm.yaml").read_text())
+    img = np.asarray(Image.open(mission.parent / ros["image"]).convert("L"), float) / 255.0
+    field = binary_fill_holes((1.0 - img) <= ros["free_thresh"])
+    assert fence.area == pytest.approx(field.sum() * ros["resolution"] ** 2, rel=0.01)
+
+
 def test_roi_lands_on_the_known_target(tmp_path):
     """DO_SET_ROI_LOCATION is at the pointing target given in UTM: its latitude and
     longitude are pyproj's for that point, its height the target's over the home's ground,
