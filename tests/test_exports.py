@@ -20,7 +20,7 @@ from scipy.ndimage import distance_transform_edt
 from shapely.geometry import shape
 
 from drake_gnc.errors import InputError
-from drake_gnc.outputs.exports import corners, export_line, plan_exports
+from drake_gnc.outputs.exports import corners, export_line, plan_exports, write_exports
 from drake_gnc.outputs.plan_files import write_plan
 
 TO_UTM = Transformer.from_crs("EPSG:4326", UTM32, always_xy=True)
@@ -53,15 +53,17 @@ def test_plan_command_writes_what_the_tests_read(paper, tmp_path):
         assert (tmp_path / "out" / name).read_bytes() == (paper[1] / name).read_bytes(), name
 
 
-@pytest.fixture(scope="module")
-def paper(tmp_path_factory):
+# Each test writes its own files from the shared plan (fields.planned): the exports run inside
+# every test that reads them, so mutation testing runs each of them against the exports.
+@pytest.fixture
+def paper(tmp_path):
     """The hexagon in UTM flown as the paper flies it: from the first corner, no sorties."""
-    return _plan(tmp_path_factory.mktemp("exports"), "paper")
+    return _plan(tmp_path, "paper")
 
 
-@pytest.fixture(scope="module")
-def sorties(tmp_path_factory):
-    return _plan(tmp_path_factory.mktemp("exports"), "sorties", "endurance: 150\n")
+@pytest.fixture
+def sorties(tmp_path):
+    return _plan(tmp_path, "sorties", "endurance: 150\n")
 
 
 def _items(out, name="mission"):
@@ -303,6 +305,10 @@ def test_the_geojson_path_and_way_points_are_the_plans(paper):
     np.testing.assert_allclose(np.column_stack(TO_UTM.transform(lon, lat)), want[:, :2], atol=1e-4)
     np.testing.assert_allclose(h - datum, want[:, 2], atol=1e-9)
     assert flown["properties"]["duration_s"] == 9.9
+    write_exports(plan, out, log={"t": t, "position": position})  # as `fly` writes them
+    again = json.loads((out / "path.geojson").read_text())["features"]
+    (flown,) = [f for f in again if f["properties"]["name"] == "flown path"]
+    assert len(flown["geometry"]["coordinates"]) == 100  # under max_points: every sample
 
 
 def test_each_item_is_what_docs_flying_md_says(paper):

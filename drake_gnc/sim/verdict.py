@@ -245,6 +245,11 @@ def _barrier_discs(plan, above_m):
     return np.array(discs, float).reshape(-1, 3)
 
 
+def _ceiling_agl_m(mission):
+    """The highest the re-planner may take the vehicle over an obstacle's ground (m)."""
+    return mission.altitude_agl_m + mission.replanner.max_climb_m
+
+
 def _in_discs(points, discs):
     """Which points (K, >= 2) lie inside any of the discs."""
     inside = np.zeros(len(points), bool)
@@ -262,7 +267,7 @@ def truly_blocked(plan):
     The corridors' share there is not counted against a flight (verdict.min_coverage,
     docs/replanner.md [lost]). None when nothing is blocked."""
     m = plan.mission
-    discs = _barrier_discs(plan, m.altitude_agl_m + m.replanner.max_climb_m)
+    discs = _barrier_discs(plan, _ceiling_agl_m(m))
     if not len(discs):
         return None
     room = plan.field.clearance.inflated(plan.field.inflation_m)
@@ -334,7 +339,7 @@ def infeasible_by_construction(plan):
     cut off elsewhere is forgiven by the verdict's coverage and end rules: `truly_blocked`,
     `held_end`.)"""
     m = plan.mission
-    above_m, barrier = m.altitude_agl_m + m.replanner.max_climb_m, plan.barrier_m
+    above_m, barrier = _ceiling_agl_m(m), plan.barrier_m
     start = np.asarray(plan.path.vertices[0][:2], float)
     for k, c in enumerate(plan.obstacles()):  # the test of _barrier_discs, obstacle by obstacle
         r = c.radius + barrier
