@@ -73,6 +73,8 @@ TARGETS = {
         "tests/test_exports.py::test_sorties_export_one_autopilot_mission_a_battery",
         "tests/test_exports.py::test_the_geojson_path_and_way_points_are_the_plans",
         "tests/test_exports.py::test_each_item_is_what_docs_flying_md_says",
+        "tests/test_exports.py::test_a_vertex_exactly_at_the_tolerance_is_left_out",
+        "tests/test_exports.py::test_a_speed_item_comes_where_a_long_enough_leg_changes_the_speed_enough",
     ],
     "config.py": [
         "tests/test_config.py",  # in process: test_cli's bad-input cases run a process each

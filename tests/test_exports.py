@@ -114,13 +114,17 @@ def test_mission_plan_has_qgroundcontrols_fields(paper):
         assert key in m, key
     assert m["version"] == 2 and len(m["plannedHomePosition"]) == 3
     assert m["globalPlanAltitudeMode"] == 1  # relative to home
+    assert m["cruiseSpeed"] == yaml.safe_load(paper[0].read_text())["cruise_speed"]
+    assert plan["geoFence"]["version"] == 2 and plan["rallyPoints"] == {"version": 2, "points": []}
     for item in m["items"]:
-        assert item["type"] == "SimpleItem"
+        assert item["type"] == "SimpleItem" and item["autoContinue"] is True
         assert {"autoContinue", "command", "doJumpId", "frame", "params"} <= set(item)
         assert len(item["params"]) == 7
     assert [i["doJumpId"] for i in m["items"]] == list(range(1, len(m["items"]) + 1))
     (poly,) = plan["geoFence"]["polygons"]
-    assert poly["inclusion"] is True and len(poly["polygon"]) >= 3
+    assert poly["inclusion"] is True and len(poly["polygon"]) >= 3 and poly["version"] == 1
+    # What `plan` prints: one file of that many items.
+    assert f"1 file(s) of {len(m['items'])} items" in paper[2]
 
 
 def test_no_return_to_launch_home_at_mission_height_and_land(paper):
@@ -213,6 +217,30 @@ def test_corners_keep_every_dropped_vertex_within_the_tolerance(n, seed, tol):
     assert set(corners(line, tol, marks)) == {0, n - 1, *np.flatnonzero(marks)}
 
 
+def test_a_vertex_exactly_at_the_tolerance_is_left_out():
+    """corners' rule pinned: a vertex exactly `tol` off the line through its neighbours is
+    within the tolerance (left out), one 1e-9 m further is a corner; without marks the same
+    as with none set."""
+    tol = 0.5
+    for off, want in ((tol, [0, 2]), (tol + 1e-9, [0, 1, 2])):
+        p = np.array([[0.0, 0.0, 0.0], [1.0, off, 0.0], [2.0, 0.0, 0.0]])
+        assert list(corners(p, tol)) == want
+        assert list(corners(p, tol, np.zeros(3, bool))) == want
+
+
+def test_a_speed_item_comes_where_a_long_enough_leg_changes_the_speed_enough():
+    """The speed in force on each leg (docs/flying.md): a leg of at least 1 m whose planned
+    speed differs by more than 0.1 m/s from the one in force sets it; a shorter leg, or a
+    change of exactly 0.1 m/s, does not."""
+    from drake_gnc.outputs.exports import _commanded_speeds
+
+    # From 0 m/s in force (0.1 is exactly 0.1 away, in floating point as on paper).
+    planned = [0.1, 0.1 + 1e-6, 0.9, 0.9, 2.0]
+    legs = [5.0, 5.0, 1.0 - 1e-9, 1.0, 1.0]
+    got = _commanded_speeds(np.array(planned), np.array(legs), 0.0)
+    assert got.tolist() == [0.0, 0.1 + 1e-6, 0.1 + 1e-6, 0.9, 2.0]
+
+
 def test_files_agree_item_by_item(paper):
     """`.plan`, WPL (pymavlink's loader) and GeoJSON (shapely) carry the same items: commands,
     frames, positions, heights, params; a yaw left unset is null in the `.plan`, NaN in WPL
@@ -224,6 +252,13 @@ def test_files_agree_item_by_item(paper):
     items = _items(out)
     loader = mavwp.MAVWPLoader()
     assert loader.load(str(out / "mission.waypoints")) == len(items) + 1  # home first
+    home = loader.wp(0)  # the .plan's planned home, absolute; the current item
+    lat, lon, amsl = json.loads((out / "mission.plan").read_text())["mission"][
+        "plannedHomePosition"
+    ]
+    assert (home.current, home.frame, home.command) == (1, 0, 16)
+    assert (home.x, home.y, home.z) == pytest.approx((lat, lon, amsl), abs=1e-8)
+    assert all(loader.wp(k).current == 0 for k in range(1, len(items) + 1))
     cruise = json.loads((out / "mission.plan").read_text())["mission"]["cruiseSpeed"]
     features = [
         f
