@@ -60,8 +60,13 @@ def _fly(args):
         from drake_gnc.outputs.plan_files import corridor_line
         from drake_gnc.outputs.progress import ProgressBar
 
-    # The notice once the mission is read: bad input is said alone.
-    res = fly(args.mission, args.out, args.seed, ProgressBar(), loaded=_compile_notice)
+    # The notice once the mission is read: bad input is said alone. The bar ends before any
+    # last line (an interrupt's, an error's).
+    bar = ProgressBar()
+    try:
+        res = fly(args.mission, args.out, args.seed, bar, loaded=_compile_notice)
+    finally:
+        bar.close()
     print(corridor_line(res.plan))
     if res.exports:
         print(export_line(res.exports))
@@ -90,7 +95,11 @@ def _campaign(args):
 
     total = load_campaign(args.campaign).runs
     _compile_notice()  # the workers compile, each in its process, the first time
-    s = run_campaign(args.campaign, args.out, args.workers, args.scheduler, CampaignProgress(total))
+    bar = CampaignProgress(total)
+    try:
+        s = run_campaign(args.campaign, args.out, args.workers, args.scheduler, bar)
+    finally:
+        bar.close()
     lo, hi = s["success_rate_95ci"]
     print(
         f"campaign: {s['completed']}/{s['runs']} completed ({100 * s['success_rate']:.1f} %, "

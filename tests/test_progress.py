@@ -13,6 +13,7 @@ def test_a_flights_bar_in_a_log_file_is_a_few_lines_ending_at_the_flight_time():
     bar = ProgressBar(out)
     for t in range(1, 117):
         bar(float(t), 116.0, t / 20.0)  # 20 times real time
+    bar.close()  # as the command does when the flight is over
     text = out.getvalue()
     records = [r for r in text.split("\r") if r.strip()]
     assert len(records) == 2 and text.endswith("\n")
@@ -28,3 +29,17 @@ def test_a_resumed_campaigns_bar_counts_the_runs_on_disk():
     bar(3, 1, 2, 2)
     last = [r for r in out.getvalue().split("\r") if r.strip()][-1]
     assert "runs 3/3, failed 1" in last and "100%" in last
+
+
+def test_a_flight_past_its_planned_end_stays_at_its_total():
+    """A flight that runs past t_end (a hold at the end) is drawn at 100 %, not as a bar
+    whose total tqdm has dropped; a flight whose end moves (a detour) is drawn to it."""
+    out = io.StringIO()
+    bar = ProgressBar(out)
+    bar(100.0, 116.0, 5.0)
+    bar(120.0, 116.0, 6.0)
+    assert "t 116.0/116.0 s, RTF  20.0" in out.getvalue().split("\r")[-1]
+    # A detour moves the end: the bar's total follows.
+    bar(118.0, 130.0, 5.9)
+    bar(130.0, 130.0, 6.5)
+    assert "t 130.0/130.0 s, RTF  20.0" in out.getvalue().split("\r")[-1]

@@ -337,6 +337,11 @@ def lidar_returns(plan, log, seed):
     n = length(log)
     t_end = float(read_rows(log, "t", n - 1, n)[0])
     scans = np.arange(0, int(np.floor(t_end / lidar.period_s + 1e-9)) + 1)
+    flying = np.zeros(len(scans), bool)  # no scan over a battery swap
+    for a, b in sortie_rows(log).values():
+        t0, t1 = read_rows(log, "t", a, a + 1)[0], read_rows(log, "t", b - 1, b)[0]
+        flying |= (scans * lidar.period_s >= t0 - 1e-9) & (scans * lidar.period_s <= t1 + 1e-9)
+    scans = scans[flying]
     idx = rows_at(log, scans * lidar.period_s)
     pos, quat = take(log, "position", idx), take(log, "quaternion_wxyz", idx)
     times, points = [np.zeros(0)], [np.zeros((0, 3))]
