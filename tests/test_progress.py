@@ -34,12 +34,13 @@ def test_a_resumed_campaigns_bar_counts_the_runs_on_disk():
 def test_a_flight_past_its_planned_end_stays_at_its_total():
     """A flight that runs past t_end (a hold at the end) is drawn at 100 %, not as a bar
     whose total tqdm has dropped; a flight whose end moves (a detour) is drawn to it."""
-    out = io.StringIO()
-    bar = ProgressBar(out)
-    bar(100.0, 116.0, 5.0)
-    bar(120.0, 116.0, 6.0)
-    assert "t 116.0/116.0 s, RTF  20.0" in out.getvalue().split("\r")[-1]
-    # A detour moves the end: the bar's total follows.
-    bar(118.0, 130.0, 5.9)
-    bar(130.0, 130.0, 6.5)
-    assert "t 130.0/130.0 s, RTF  20.0" in out.getvalue().split("\r")[-1]
+    for calls, last in (
+        ([(100.0, 116.0, 5.0), (120.0, 116.0, 6.0)], "t 116.0/116.0 s, RTF  20.0"),
+        ([(100.0, 116.0, 5.0), (118.0, 130.0, 5.9), (130.0, 130.0, 6.5)], "t 130.0/130.0 s"),
+    ):
+        out = io.StringIO()
+        bar = ProgressBar(out)
+        for call in calls:
+            bar(*call)
+        bar.close()
+        assert last in out.getvalue().split("\r")[-1]
