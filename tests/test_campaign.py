@@ -298,13 +298,14 @@ def test_a_killed_worker_loses_no_run(tmp_path):
         )
         # Kill worker 0 once two runs have finished (each worker has flown one, as a rule).
         deadline = time.time() + 300
-        while len(list((out / "runs").glob("*/metrics.json"))) < 2 and time.time() < deadline:
+
+        def finished():  # the runs' folders, not a run's staging folder (.N.xxxx) renamed away
+            return [f for f in (out / "runs").glob("*/metrics.json") if f.parent.name.isdigit()]
+
+        while len(finished()) < 2 and time.time() < deadline:
             time.sleep(0.1)
         procs[1].send_signal(signal.SIGKILL)
-        written = {
-            f: (f.stat().st_ino, f.stat().st_mtime_ns)
-            for f in (out / "runs").glob("*/metrics.json")
-        }
+        written = {f: (f.stat().st_ino, f.stat().st_mtime_ns) for f in finished()}
         try:
             stdout, stderr = camp.communicate(timeout=600)
         except subprocess.TimeoutExpired:

@@ -29,6 +29,8 @@ import traceback
 import zlib
 from pathlib import Path
 
+from tqdm import tqdm
+
 from drake_gnc.campaign.spec import Prepared, _signature, load_campaign, prepare
 from drake_gnc.config import parse_mission
 from drake_gnc.errors import ClusterError, InputError
@@ -340,7 +342,9 @@ def _workers_now(client, before):
     """The scheduler's workers now; each one lost since `before` is announced."""
     now = set(client.scheduler_info().get("workers", {}))
     for gone in sorted(before - now):
-        print(f"campaign: lost worker {gone}; its runs are flown again elsewhere", file=sys.stderr)
+        # tqdm's write: on a line of its own, the progress bar drawn again below it.
+        tqdm.write(f"campaign: lost worker {gone}; its runs are flown again elsewhere",
+                   file=sys.stderr)  # fmt: skip
     return now
 
 
