@@ -186,6 +186,55 @@ def test_only_what_reaches_the_flights_height_is_a_disc():
     np.testing.assert_allclose(discs, [[3.0, 4.0, 0.3 + BARRIER_M + SETTLE_M]])
 
 
+def test_a_carrot_between_the_rooms_edge_and_a_routes_clearance_still_gets_a_route():
+    """The APF's room is the inflated free space (the airframe's radius plus the safety
+    radius from the canopy); a route keeps a few centimetres more. A carrot slid along the
+    room's edge before a tall post in a corridor (a campaign's flight on tilted_hexagon
+    ended "blocked" there) gets a route back through the headland, whose first piece comes
+    no nearer the canopy than the carrot is, and every later point of it keeps a route's
+    clearance, measured here by brute force from the map's occupied cells."""
+    import dataclasses
+
+    from drake_gnc.planning import replanner as rp
+    from drake_gnc.planning.plan import plan_mission
+
+    mission = load_mission(FLAT / "mission.yaml")
+    plan = plan_mission(mission)
+    w = plan.waypoints
+    setup = rp.ReplannerSetup.build(
+        plan.field, plan.trajectory, w.t[w.corner.astype(bool)], mission.altitude_agl_m,
+        plan.barrier_m, mission.replanner, 0.02,
+    )  # fmt: skip
+    post = Obstacle(3.5, 1.2375, 0.2, 3.0)  # ahead: the first corridor is flown westward
+    occ = np.argwhere(~plan.field.grid.free)
+    tree = cKDTree(np.column_stack(plan.field.grid.cell_centres(occ[:, 0], occ[:, 1])))
+    res = plan.field.grid.resolution
+    ts, P, _ = setup.ahead
+    k = int(np.argmin(np.hypot(P[:, 0] - 6.0, P[:, 1] - 1.2375) + 10.0 * (P[:, 2] < 1.0)))
+    # Between the first corridor's centre line and the row below it, 5 mm inside the room's
+    # edge (less what the cells cannot tell), where no piece of a route may pass (a route's
+    # clearance less half of SETTLE_M).
+    aim = plan.field.inflation_m - 0.5 * res + 0.005
+    ys = np.linspace(1.2375 - 0.95, 1.2375, 2000)
+    c = plan.field.clearance.at(np.column_stack([np.full_like(ys, 6.0), ys]))
+    start = (6.0, float(ys[np.argmin(np.abs(c - aim))]), float(P[k, 2]))
+    here = float(plan.field.clearance.at(np.array([start[:2]]))[0])
+    assert plan.field.inflation_m - 0.5 * res < here < setup.detour.least_m - 0.5 * SETTLE_M
+    s = dataclasses.replace(
+        rp.PlannerState(), mode=rp.Mode.AVOIDING, obstacles=(post,), obstacle=0,
+        carrot_end=start, carrot_t_s=float(ts[k]), from_t_s=float(ts[k]),
+        target_time_s=float(setup.corner_times[np.searchsorted(setup.corner_times, ts[k])]),
+    )  # fmt: skip
+    new = rp._search(setup, s, 0.0, "test")
+    assert new.mode != rp.Mode.BLOCKED, new.blocked_reason
+    assert new.goals, "a route: the corridor's far end only through the headland behind"
+    route = np.array([start[:2]] + [g[:2] for g in (new.target, *new.goals)])
+    first = _along(route[0], route[1], 0.005)
+    assert (tree.query(first)[0] - 0.5 * res).min() >= here - 0.5 * res - 1e-3
+    rest = np.concatenate([_along(a, b, 0.01) for a, b in zip(route[1:-1], route[2:], strict=True)])
+    assert (tree.query(rest)[0] - 0.5 * res).min() >= setup.detour.least_m - 0.5 * SETTLE_M - 0.011
+
+
 # --- flights ------------------------------------------------------------------------------
 
 

@@ -989,6 +989,7 @@ def _search(setup, s, t, why):
     p = np.asarray(s.carrot_end, float)
     discs, owners = blocking_discs(s.obstacles, setup.barrier, setup.altitude_agl_m)
     s, p = _out_of_discs(setup, s, p, discs)
+    s, p = _into_room(setup, s, p, discs)
     ts, P, S = setup.ahead
     k0 = min(int(np.searchsorted(ts, s.from_t_s)), len(ts) - 1)
     reach = reachable(setup.detour, discs, p[:2], P[k0:, :2])
@@ -1140,6 +1141,33 @@ def _out_of_discs(setup, s, p, discs):
             if piece_is_clear(setup.detour, np.zeros((0, 3)), p[:2], q):
                 return dataclasses.replace(s, carrot_t_s=-1.0), np.array([*q, p[2]])
             break
+    return s, p
+
+
+def _into_room(setup, s, p, discs):
+    """Where a search starts when the carrot stands nearer the canopy or the field's edge
+    than a route keeps (the APF's room is the inflated free space, a route keeps a few
+    centimetres more: a carrot slid along the room's edge can be between the two, where no
+    piece of a route may start): the nearest place, 2 cm steps out to a metre, that keeps a
+    route's clearance and lies outside the discs, reached by a straight piece that comes no
+    nearer the canopy than the carrot is, the reference first brought to rest there.
+    Returns (state, start)."""
+    dmap = setup.detour
+    here = float(dmap.clearance.at(p[None, :2])[0])
+    if here >= dmap.least_m:
+        return s, p
+    angles = np.linspace(0.0, 2.0 * math.pi, 72, endpoint=False)
+    ring = np.column_stack([np.cos(angles), np.sin(angles)])
+    for step in np.arange(0.02, 1.0 + 1e-9, 0.02):
+        qs = p[:2] + step * ring
+        room = dmap.clearance.at(qs)
+        fits = (room >= dmap.least_m) & (disc_clearance(qs, discs) >= _REJOIN_MARGIN_M)
+        for q in qs[fits][np.argsort(-room[fits], kind="stable")]:
+            pts = along(p[:2], q)
+            if (dmap.clearance.at(pts) >= here - 1e-3).all() and (
+                disc_clearance(pts, discs) >= 0.0
+            ).all():
+                return dataclasses.replace(s, carrot_t_s=-1.0), np.array([*q, p[2]])
     return s, p
 
 
