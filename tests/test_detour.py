@@ -48,11 +48,12 @@ BARRIER_M = RADIUS_M + SAFETY_M + ReplannerConfig().clearance_m
 
 
 def test_astar_finds_the_shortest_path_dijkstra_does():
-    """On random grids (8-connected, a diagonal step only between two free cells): A*'s
-    path is a chain of free neighbours from start to goal, exactly as long as scipy's
-    Dijkstra's shortest, and it finds none exactly when Dijkstra does not."""
+    """On random grids (8-connected, a diagonal step only between two free cells), guided by
+    coarse grids of 1-6 cells a side: A*'s path is a chain of free neighbours from start to
+    goal, exactly as long as scipy's Dijkstra's shortest, and it finds none exactly when
+    Dijkstra does not."""
     rng = np.random.default_rng(3)
-    for _ in range(60):
+    for _ in range(300):
         h, w = rng.integers(5, 40, size=2)
         free = rng.random((h, w)) > rng.uniform(0.1, 0.45)
         cells = np.argwhere(free)
@@ -62,7 +63,7 @@ def test_astar_finds_the_shortest_path_dijkstra_does():
         rows, cols, wts = grid_graph(free, corner_cutting=False)
         g = csr_matrix((wts, (rows, cols)), shape=(h * w, h * w))
         best = dijkstra(g, directed=False, indices=si * w + sj)[gi * w + gj]
-        path = _astar(free, si, sj, gi, gj)
+        path = _astar(free, si, sj, gi, gj, int(rng.integers(1, 7)))  # any coarse grid
         if not np.isfinite(best):
             assert len(path) == 0
             continue

@@ -126,26 +126,67 @@ def piece_is_clear(dmap: DetourMap, discs, a, b):
     return bool((disc_clearance(pts, discs) >= -_DISC_TOLERANCE_M).all())
 
 
+COARSE = 5  # search cells to a side of the coarse grid that guides the A* (0.5 m)
+
+
 @njit
-def _astar(free, si, sj, gi, gj):
+def _coarse_hops(free, gi, gj, k):
+    """Hops (8-connected, any step 1) from the goal's coarse cell to each coarse cell of
+    k x k search cells, a coarse cell passable when any of its cells is free; -1 where none
+    reaches. Optimistic: a way of free cells always has a coarse way beside it."""
+    H, W = free.shape
+    hc, wc = (H + k - 1) // k, (W + k - 1) // k
+    ok = np.zeros((hc, wc), np.bool_)
+    for i in range(H):
+        for j in range(W):
+            if free[i, j]:
+                ok[i // k, j // k] = True
+    hops = np.full((hc, wc), -1, np.int64)
+    queue = np.empty(hc * wc, np.int64)
+    queue[0] = (gi // k) * wc + gj // k
+    hops[gi // k, gj // k] = 0
+    head, tail = 0, 1
+    while head < tail:
+        u = queue[head]
+        head += 1
+        ui, uj = u // wc, u % wc
+        for vi in range(max(ui - 1, 0), min(ui + 2, hc)):
+            for vj in range(max(uj - 1, 0), min(uj + 2, wc)):
+                if ok[vi, vj] and hops[vi, vj] < 0:
+                    hops[vi, vj] = hops[ui, uj] + 1
+                    queue[tail] = vi * wc + vj
+                    tail += 1
+    return hops
+
+
+@njit
+def _astar(free, si, sj, gi, gj, k=COARSE):
     """Shortest 8-connected path of free cells from (si, sj) to (gi, gj) (a diagonal step
-    needs both cells beside it free), by A* with the octile distance: (K, 2) cells, empty
-    when there is none."""
+    needs both cells beside it free), by A*: (K, 2) cells, empty when there is none.
+
+    Its heuristic is the larger of the octile distance and k (h - 1), h the coarse hops to
+    the goal (_coarse_hops): k steps of a path move its coarse cell by one hop at most, so a
+    path from a cell h hops away is at least k (h - 1) long. Both are lower bounds, so the
+    path is the shortest; the coarse one sees the way round a row or back along a corridor
+    that the straight line misses, and keeps the search off the rest of the field. The
+    bound is not consistent, so a cell is expanded again when a shorter way to it is found."""
     H, W = free.shape
     n = H * W
+    hops = _coarse_hops(free, gi, gj, k)
     g = np.full(n, np.inf)
+    best_f = np.full(n, np.inf)
     parent = np.full(n, -1, np.int64)
-    done = np.zeros(n, np.bool_)
     start, goal = si * W + sj, gi * W + gj
+    if hops[si // k, sj // k] < 0:
+        return np.zeros((0, 2), np.int64)
     g[start] = 0.0
     heap = [(0.0, start)]
     while heap:
-        _, u = heapq.heappop(heap)
-        if done[u]:
-            continue
+        f, u = heapq.heappop(heap)
+        if f > best_f[u]:
+            continue  # a stale entry: a shorter way to u was pushed since
         if u == goal:
             break
-        done[u] = True
         ui, uj = u // W, u % W
         for di in range(-1, 2):
             for dj in range(-1, 2):
@@ -156,6 +197,9 @@ def _astar(free, si, sj, gi, gj):
                     continue
                 if di != 0 and dj != 0 and not (free[ui + di, uj] and free[ui, uj + dj]):
                     continue
+                h_coarse = hops[vi // k, vj // k]
+                if h_coarse < 0:
+                    continue  # no way of free cells from there reaches the goal
                 v = vi * W + vj
                 step = 1.4142135623730951 if di != 0 and dj != 0 else 1.0
                 new = g[u] + step
@@ -163,7 +207,8 @@ def _astar(free, si, sj, gi, gj):
                     g[v] = new
                     parent[v] = u
                     dx, dy = abs(vi - gi), abs(vj - gj)
-                    h = max(dx, dy) + 0.41421356237309515 * min(dx, dy)
+                    h = max(max(dx, dy) + 0.41421356237309515 * min(dx, dy), k * (h_coarse - 1.0))
+                    best_f[v] = new + h
                     heapq.heappush(heap, (new + h, v))
     if not np.isfinite(g[goal]):
         return np.zeros((0, 2), np.int64)
@@ -173,9 +218,9 @@ def _astar(free, si, sj, gi, gj):
         count += 1
     out = np.zeros((count, 2), np.int64)
     u = goal
-    for k in range(count - 1, -1, -1):
-        out[k, 0], out[k, 1] = u // W, u % W
-        if k:
+    for q in range(count - 1, -1, -1):
+        out[q, 0], out[q, 1] = u // W, u % W
+        if q:
             u = parent[u]
     return out
 
