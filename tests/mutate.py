@@ -48,6 +48,7 @@ TARGETS = {
         "tests/test_campaign.py::test_the_page_lists_constant_keys_once_and_counts_its_percentiles",
         "tests/test_campaign.py::test_the_campaigns_figures_are_those_of_its_runs",
         "tests/test_campaign.py::test_a_failures_kind_is_its_head_without_its_numbers",
+        "tests/test_campaign.py::test_the_page_sets_the_infeasible_failures_apart_and_maps_where_flights_failed",
     ],
     "planning/corridors.py": [
         "tests/test_corridors.py::test_the_same_field_at_three_cell_sizes_plans_the_same_corridors",
