@@ -717,3 +717,95 @@ def test_a_failures_kind_is_its_head_without_its_numbers():
     assert (
         failure_kind("flight: every re-plan failed: 6 searches") == "blocked: every re-plan failed"
     )
+
+
+def test_the_figures_show_each_groups_distribution_and_each_varied_key():
+    """figure_series by hand for four runs (two completed): each CDF panel holds its group's
+    finite values in the figure's unit, sorted, with the shares 1/n ... 1 (a run with no
+    figure left out); a varied vector is drawn by its magnitude, a list of posts by its
+    count, a key that took one value is not drawn against."""
+    from types import SimpleNamespace
+
+    from drake_gnc.campaign.report import FIGURES, figure_series
+
+    metrics = {
+        0: {"mission_completed": True, "max_position_error_m": 0.004, "realtime_factor": 20.0,
+            "min_airframe_clearance_m": 0.3},
+        1: {"mission_completed": False, "max_position_error_m": 0.010, "realtime_factor": 9.0,
+            "min_airframe_clearance_m": -0.1},
+        2: {"mission_completed": True, "max_position_error_m": 0.002, "realtime_factor": None,
+            "min_airframe_clearance_m": 0.5},
+        3: {"mission_completed": False, "max_position_error_m": None, "realtime_factor": 7.0,
+            "min_airframe_clearance_m": 0.2},
+    }  # fmt: skip
+    values = [
+        {"wind.mean": [3.0, 4.0, 0.0], "obstacles": [], "controller.k_i": 40.0},
+        {"wind.mean": [0.0, 1.0, 0.0], "obstacles": [{"x": 1}, {"x": 2}], "controller.k_i": 40.0},
+        {"wind.mean": [0.0, 0.0, 2.0], "obstacles": [{"x": 1}], "controller.k_i": 40.0},
+        {"wind.mean": [1.0, 0.0, 0.0], "obstacles": [], "controller.k_i": 40.0},
+    ]
+    prepared = SimpleNamespace(campaign=SimpleNamespace(vary=list(values[0])), values=values)
+    series = figure_series(prepared, metrics)
+    assert [title for title, _ in series] == [
+        "Distributions", "Against wind.mean", "Against obstacles"]  # fmt: skip
+    cdfs = dict(zip([f[0] for f in FIGURES], series[0][1], strict=True))
+    err = cdfs["max_position_error_m"]
+    assert err["xlabel"] == "max tracking error (mm)"
+    np.testing.assert_allclose(err["completed"][0], [2.0, 4.0])  # mm, sorted
+    np.testing.assert_allclose(err["completed"][1], [0.5, 1.0])
+    np.testing.assert_allclose(err["failed"][0], [10.0])  # run 3 has none
+    np.testing.assert_allclose(err["failed"][1], [1.0])
+    rtf = cdfs["realtime_factor"]
+    np.testing.assert_allclose(rtf["completed"][0], [20.0])
+    np.testing.assert_allclose(rtf["failed"][0], [7.0, 9.0])
+    np.testing.assert_allclose(rtf["failed"][1], [0.5, 1.0])
+    wind_err, wind_clear = series[1][1]
+    assert wind_err["xlabel"] == "wind.mean (magnitude)"
+    assert wind_err["ylabel"] == "max tracking error (mm)"
+    np.testing.assert_allclose(wind_err["completed"][0], [5.0, 2.0])  # runs 0 and 2
+    np.testing.assert_allclose(wind_err["completed"][1], [4.0, 2.0])
+    np.testing.assert_allclose(wind_err["failed"][0], [1.0, 1.0])  # runs 1 and 3
+    np.testing.assert_allclose(wind_clear["failed"][1], [-0.1, 0.2])
+    posts_err, _ = series[2][1]
+    assert posts_err["xlabel"] == "obstacles (count)"
+    np.testing.assert_allclose(posts_err["completed"][0], [0.0, 1.0])
+    np.testing.assert_allclose(posts_err["failed"][0], [2.0, 0.0])
+
+
+def test_the_failure_map_shows_where_each_failed_run_ended_with_its_posts():
+    """failure_layers by hand: the failed runs grouped by kind (the infeasible one hollow),
+    each run's end and its posts moved into the map's local frame (the field's origin taken
+    off), the completed runs' stretches left out, and no group for the completed runs."""
+    from types import SimpleNamespace
+
+    from drake_gnc.campaign.report import failure_layers
+
+    field = SimpleNamespace(frame_origin=np.array([100.0, 200.0, 0.0]))
+    metrics = {
+        0: {"mission_completed": True,
+            "coverage_lost": [{"from": [101.0, 202.0], "to": [104.0, 202.0]}]},
+        1: {"mission_completed": False, "failure": "ended 3.000 m from the last way-point",
+            "end_position": [110.0, 203.0, 2.0]},
+        2: {"mission_completed": False, "failure": "battery: ...", "infeasible": "the start",
+            "end_position": [105.0, 205.0, 2.0]},
+        3: {"mission_completed": False, "failure": "ended 1.000 m from the last way-point",
+            "end_position": None},
+    }  # fmt: skip
+    missions = {
+        0: {"obstacles": [{"x": 150.0, "y": 250.0, "radius": 0.2, "height": 2.0}]},
+        1: {"obstacles": [{"x": 111.0, "y": 204.0, "radius": 0.3, "height": 3.0}]},
+        2: {},
+        3: {"obstacles": [{"x": 112.0, "y": 206.0, "radius": 0.25, "height": 1.0}]},
+    }
+    layers = failure_layers(field, SimpleNamespace(missions=missions), metrics)
+    assert layers["lost"] == [((1.0, 2.0), (4.0, 2.0))]
+    groups = {g["kind"]: g for g in layers["groups"]}
+    assert set(groups) == {"failed, infeasible by construction (the draw)",
+                           "ended # m from the last way-point"}  # fmt: skip
+    ended = groups["ended # m from the last way-point"]
+    assert ended["runs"] == [1, 3] and not ended["hollow"]
+    assert ended["ends"] == [(1, (10.0, 3.0))]  # run 3 has no end
+    assert ended["posts"] == [(11.0, 4.0, 0.3), (12.0, 6.0, 0.25)]
+    infeasible = groups["failed, infeasible by construction (the draw)"]
+    assert infeasible["hollow"] and infeasible["ends"] == [(2, (5.0, 5.0))]
+    assert infeasible["posts"] == []

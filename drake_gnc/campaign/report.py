@@ -121,42 +121,103 @@ def outcomes(metrics: dict):
     return [(k, v) for k, v in rows if v]
 
 
+def failure_layers(field, prepared, metrics: dict) -> dict:
+    """What the failure map shows, in the base map's local frame (m): `lost`, the stretches
+    completed flights left out ((x, y) pairs); `groups`, a kind of failure each (infeasible
+    ones `hollow`), with its runs, where each ended (`ends`: (run, (x, y))) and the posts of
+    its runs (`posts`: (x, y, radius))."""
+    origin = np.asarray(field.frame_origin, float)[:2]
+    lost = [
+        (tuple(np.asarray(e["from"][:2]) - origin), tuple(np.asarray(e["to"][:2]) - origin))
+        for r in sorted(metrics)
+        for e in metrics[r].get("coverage_lost") or []
+    ]
+    infeasible = set(infeasible_runs(metrics))
+    groups = []
+    for kind, runs in outcomes(metrics):
+        if str(kind).startswith("completed"):
+            continue
+        ends = [(r, metrics[r].get("end_position")) for r in runs]
+        posts = [
+            (float(c["x"]) - origin[0], float(c["y"]) - origin[1], float(c["radius"]))
+            for r in runs
+            for c in prepared.missions[r].get("obstacles") or []
+        ]
+        groups.append({
+            "kind": kind,
+            "runs": runs,
+            "hollow": runs[0] in infeasible,
+            "ends": [(r, tuple(np.asarray(q[:2]) - origin)) for r, q in ends if q is not None],
+            "posts": posts,
+        })  # fmt: skip
+    return {"lost": lost, "groups": groups}
+
+
 def failure_map(field, prepared, metrics: dict):
     """Where each failed flight ended (metrics' `end_position`) over the base mission's map,
     by kind (infeasible ones hollow), with the posts of the failed runs and the stretches the
-    completed ones left out: where in the field things go wrong."""
-    origin = np.asarray(field.frame_origin, float)[:2]
+    completed ones left out: where in the field things go wrong (failure_layers, drawn)."""
+    return _draw_failure_map(field, failure_layers(field, prepared, metrics))
+
+
+# pragma: no mutate start
+# The drawing of what failure_layers and figure_series compute: sizes, colours and fonts
+# are not rules a user relies on (docs/testing.md [mutation]).
+def _draw_failure_map(field, layers):
     fig, ax = plt.subplots(figsize=(8, 6), dpi=80)
     map_axes(ax, field)
-    for r in sorted(metrics):
-        m = metrics[r]
-        for e in m.get("coverage_lost") or []:
-            a, b = np.asarray(e["from"][:2]) - origin, np.asarray(e["to"][:2]) - origin
-            ax.plot([a[0], b[0]], [a[1], b[1]], color="magenta", lw=3, alpha=0.6)
-    infeasible = set(infeasible_runs(metrics))
-    kinds = [(k, rs) for k, rs in outcomes(metrics) if not str(k).startswith("completed")]
-    colours = plt.cm.tab10(np.arange(max(len(kinds), 1)) % 10)
-    for (kind, runs), colour in zip(kinds, colours, strict=False):
-        ends = [(r, metrics[r].get("end_position")) for r in runs]
-        ends = [(r, np.asarray(p[:2]) - origin) for r, p in ends if p is not None]
-        if not ends:
-            continue
-        xy = np.array([p for _, p in ends])
-        hollow = runs[0] in infeasible
-        ax.scatter(xy[:, 0], xy[:, 1], s=40, marker="s" if hollow else "X", zorder=4,
-                   facecolors="none" if hollow else [colour], edgecolors=[colour],
-                   label=f"{kind} (n = {len(runs)})")  # fmt: skip
-        for r, p in ends[:40]:
-            ax.annotate(str(r), tuple(p), fontsize=6, xytext=(3, 3), textcoords="offset points")
-        for r in runs:  # the run's own posts (map frame)
-            for c in prepared.missions[r].get("obstacles") or []:
-                centre = (float(c["x"]) - origin[0], float(c["y"]) - origin[1])
-                ax.add_patch(plt.Circle(centre, float(c["radius"]), fill=False, color=colour))
+    for a, b in layers["lost"]:
+        ax.plot([a[0], b[0]], [a[1], b[1]], color="magenta", lw=3, alpha=0.6)
+    groups = layers["groups"]
+    colours = plt.cm.tab10(np.arange(max(len(groups), 1)) % 10)
+    for g, colour in zip(groups, colours, strict=False):
+        if g["ends"]:
+            xy = np.array([q for _, q in g["ends"]])
+            hollow = g["hollow"]
+            ax.scatter(xy[:, 0], xy[:, 1], s=40, marker="s" if hollow else "X", zorder=4,
+                       facecolors="none" if hollow else [colour], edgecolors=[colour],
+                       label=f"{g['kind']} (n = {len(g['runs'])})")  # fmt: skip
+            for r, q in g["ends"][:40]:
+                ax.annotate(str(r), q, fontsize=6, xytext=(3, 3), textcoords="offset points")
+            for x, y, radius in g["posts"]:
+                ax.add_patch(plt.Circle((x, y), radius, fill=False, color=colour))
     ax.set_title("Where the failed flights ended (magenta: stretches completed flights left out)")
     if ax.get_legend_handles_labels()[0]:
         ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
     fig.tight_layout()
     return figure_png(fig)
+
+
+def _draw_figures(series):
+    figs = []
+    for title, panels in series:
+        fig, axs = plt.subplots(1, len(panels), figsize=(3.0 * len(panels), 3.2), dpi=80)
+        for ax, panel in zip(np.atleast_1d(axs), panels, strict=True):
+            for name, colour, (x, y) in (
+                ("completed", "tab:blue", panel["completed"]),
+                ("failed", "tab:red", panel["failed"]),
+            ):
+                if panel["kind"] == "cdf" and len(x):
+                    ax.step(x, y, where="post", color=colour, label=f"{name} (n = {len(x)})")
+                elif panel["kind"] == "scatter":
+                    ax.scatter(x, y, s=10 if name == "completed" else 14, c=colour,
+                               marker="o" if name == "completed" else "x", label=name)  # fmt: skip
+            ax.set_xlabel(panel["xlabel"])
+            if panel["kind"] == "cdf":
+                ax.set_ylim(0, 1.02)
+            else:
+                ax.set_ylabel(panel["ylabel"])
+            if ax.get_legend_handles_labels()[0] and (panel["kind"] == "cdf" or ax is axs[0]):
+                ax.legend(fontsize=7)
+        if panels[0]["kind"] == "cdf":
+            axs[0].set_ylabel("share of the group's runs at or below")
+            fig.suptitle("Empirical distributions (CDFs), completed and failed runs each to 1")
+        fig.tight_layout()
+        figs.append((title, figure_png(fig)))
+    return figs
+
+
+# pragma: no mutate end
 
 
 def _scalar(v):
@@ -194,47 +255,38 @@ def constant_keys(prepared) -> dict:
     return out
 
 
-def _figures(prepared, metrics):
+def figure_series(prepared, metrics: dict):
+    """What the page's figures show: (title, panels), each panel's completed and failed runs'
+    (x, y). "Distributions": each of FIGURES' empirical CDF (x the figure in its unit, y the
+    share of the group at or below). "Against KEY" for each key that varies: the tracking
+    error (mm) and the airframe clearance (m) against the key's value (_scalar: a vector's
+    magnitude, a list's length; a value with no number, its place among the values drawn)."""
     ms = [metrics[r] for r in sorted(metrics)]
-    ok = np.array([bool(m.get("mission_completed")) for m in ms])
-    figs = []
-    fig, axs = plt.subplots(1, len(FIGURES), figsize=(15, 3.2), dpi=80)
-    for ax, (key, label, scale) in zip(axs, FIGURES, strict=True):
+    ok = np.array([bool(m.get("mission_completed")) for m in ms], bool)
+    cdfs = []
+    for key, label, scale in FIGURES:
         v = _values(ms, key) * scale
-        for sel, colour, name in ((ok, "tab:blue", "completed"), (~ok, "tab:red", "failed")):
-            x, f = empirical_cdf(v[sel])
-            if len(x):
-                ax.step(x, f, where="post", color=colour, label=f"{name} (n = {len(x)})")
-        ax.set_xlabel(label)
-        ax.set_ylim(0, 1.02)
-        if ax.get_lines():
-            ax.legend(fontsize=7)
-    axs[0].set_ylabel("share of the group's runs at or below")
-    fig.suptitle("Empirical distributions (CDFs), completed and failed runs each to 1")
-    fig.tight_layout()
-    figs.append(("Distributions", figure_png(fig)))
+        completed, failed = empirical_cdf(v[ok]), empirical_cdf(v[~ok])
+        cdfs.append({"kind": "cdf", "xlabel": label, "completed": completed, "failed": failed})
+    series = [("Distributions", cdfs)]
     fixed = constant_keys(prepared)
     for key in prepared.campaign.vary:
         if key in fixed:
             continue
-        x = np.array([_scalar(prepared.values[r][key]) for r in sorted(metrics)], dtype=object)
+        drawn = [prepared.values[r][key] for r in sorted(metrics)]
+        x = [_scalar(v) for v in drawn]
         if any(v is None for v in x):
-            labels = sorted({json.dumps(prepared.values[r][key]) for r in sorted(metrics)})
-            x = np.array(
-                [labels.index(json.dumps(prepared.values[r][key])) for r in sorted(metrics)]
-            )
-        x = x.astype(float)
-        fig, axs = plt.subplots(1, 2, figsize=(10, 3.2), dpi=80)
-        for ax, (mkey, label, scale) in zip(axs, FIGURES[:2], strict=True):
+            labels = sorted({json.dumps(v) for v in drawn})
+            x = [labels.index(json.dumps(v)) for v in drawn]
+        x = np.asarray(x, float)
+        panels = []
+        for mkey, label, scale in FIGURES[:2]:
             y = _values(ms, mkey) * scale
-            ax.scatter(x[ok], y[ok], s=10, c="tab:blue", label="completed")
-            ax.scatter(x[~ok], y[~ok], s=14, c="tab:red", marker="x", label="failed")
-            ax.set_xlabel(f"{key}{_unit_of(prepared.values[0][key])}")
-            ax.set_ylabel(label)
-        axs[0].legend(fontsize=7)
-        fig.tight_layout()
-        figs.append((f"Against {key}", figure_png(fig)))
-    return figs
+            panels.append({"kind": "scatter", "xlabel": f"{key}{_unit_of(drawn[0])}",
+                           "ylabel": label, "completed": (x[ok], y[ok]),
+                           "failed": (x[~ok], y[~ok])})  # fmt: skip
+        series.append((f"Against {key}", panels))
+    return series
 
 
 def _history_rows(history):
@@ -395,7 +447,7 @@ def write_campaign_report(path, prepared, metrics: dict, s: dict, history=(), fi
 {worst_rows}
 </table>
 <h2>Figures</h2>
-{figures_html(_figures(prepared, metrics))}"""
+{figures_html(_draw_figures(figure_series(prepared, metrics)))}"""
     tmp = path.with_name(f".{path.name}.tmp")
     tmp.write_text(html_page(f"drake_gnc campaign: {prepared.campaign.path.name}", body, 72))
     tmp.replace(path)
