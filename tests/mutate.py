@@ -51,6 +51,7 @@ TARGETS = {
         "tests/test_campaign.py::test_the_page_sets_the_infeasible_failures_apart_and_maps_where_flights_failed",
         "tests/test_campaign.py::test_the_figures_show_each_groups_distribution_and_each_varied_key",
         "tests/test_campaign.py::test_the_failure_map_shows_where_each_failed_run_ended_with_its_posts",
+        "tests/test_campaign.py::test_the_pages_tables_say_what_the_runs_and_the_commands_did",
     ],
     "planning/corridors.py": [
         "tests/test_corridors.py::test_the_same_field_at_three_cell_sizes_plans_the_same_corridors",

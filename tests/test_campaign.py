@@ -809,3 +809,53 @@ def test_the_failure_map_shows_where_each_failed_run_ended_with_its_posts():
     infeasible = groups["failed, infeasible by construction (the draw)"]
     assert infeasible["hollow"] and infeasible["ends"] == [(2, (5.0, 5.0))]
     assert infeasible["posts"] == []
+
+
+def test_the_pages_tables_say_what_the_runs_and_the_commands_did(tmp_path):
+    """campaign.html's tables read back by the standard library's parser, against figures
+    worked out here: 45 runs, 41 failing one way (the outcome lists the first 40 and says
+    more follow), each failed run's reason, the three worst completed runs by tracking error
+    in mm, the success rate with its Wilson interval by the formula, and the history of two
+    commands (one resumed, with no throughput) with their totals."""
+    from drake_gnc.campaign.report import summary, write_campaign_report
+
+    prepared = prepare(load_campaign(_campaign(tmp_path, runs=45)))
+    metrics = {r: {"mission_completed": False, "end_position": [5.0, 5.0, 2.0],
+                   "failure": f"ended {r}.000 m from the last way-point"}
+               for r in range(41)}  # fmt: skip
+    for r, err in zip(range(41, 45), (0.001, 0.004, 0.002, 0.003), strict=True):
+        metrics[r] = {"mission_completed": True, "max_position_error_m": err,
+                      "corridor_coverage_fraction": 0.9 + 0.01 * r - 0.41}  # fmt: skip
+    s = summary(prepared, metrics, 100.0, 45, 90.0, 2)
+    history = [
+        {"ended_utc": "2026-12-22T06:00:00", "cluster": "LocalCluster(2)", "flown": 30,
+         "wall_s": 70.0, "flying_wall_s": 60.0, "flights_per_minute": 30.0,
+         "flights_per_core_hour": 900.0},
+        {"ended_utc": "2026-12-22T07:00:00", "cluster": "tcp://h:8786", "flown": 15,
+         "wall_s": 30.25, "flying_wall_s": 30.0, "flights_per_minute": None,
+         "flights_per_core_hour": None},
+    ]  # fmt: skip
+    page = tmp_path / "c.html"
+    write_campaign_report(page, prepared, metrics, s, history, field=base_field(prepared))
+    (ended,) = [r for r in table_rows(page, "outcomes") if r[0].startswith("ended")]
+    assert ended[1] == "41"
+    assert ended[2] == ", ".join(str(r) for r in range(40)) + " ..."
+    failures = {r[0]: r[1] for r in table_rows(page, "failures")}
+    assert failures["7"] == "ended 7.000 m from the last way-point" and len(failures) == 41
+    worst = [(r[0], r[1]) for r in table_rows(page, "worst")]
+    assert worst == [("42", "4.00"), ("44", "3.00"), ("43", "2.00")]
+    z, n, p = 1.959963984540054, 45, 4 / 45
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    rows = dict((r[0], r[1]) for r in table_rows(page, "summary"))
+    assert rows["success rate"] == (
+        f"{100 * p:.1f} % (95 % CI {100 * (centre - half):.1f}-{100 * (centre + half):.1f} %)"
+    )
+    assert rows["success rate of the feasible runs"] == rows["success rate"]  # none infeasible
+    # Runs 41-44 covered 0.90-0.93 of their corridors; the failed ones are not counted.
+    assert "least corridor coverage of a completed flight: 0.900." in page.read_text()
+    assert table_rows(page, "history") == [
+        ["1", "2026-12-22T06:00:00", "LocalCluster(2)", "30", "70.0", "60.0", "30.00", "900"],
+        ["2", "2026-12-22T07:00:00", "tcp://h:8786", "15", "30.2", "30.0", "-", "-"],
+        ["all", "", "", "45", "100.2", "90.0", f"{60.0 * 45 / 90.0:.2f}", ""],
+    ]
