@@ -236,6 +236,35 @@ def test_a_carrot_between_the_rooms_edge_and_a_routes_clearance_still_gets_a_rou
     assert (tree.query(rest)[0] - 0.5 * res).min() >= setup.detour.least_m - 0.5 * SETTLE_M - 0.011
 
 
+def test_the_path_before_a_post_seen_from_its_far_side_is_flown_not_skipped():
+    """A tall post in the first corridor and the vehicle on its far (west) side, the path
+    still to fly up to the post's east edge: the route reaches that stop round a row's end,
+    in from the corridor's other end (a straight piece cannot), then goes on to its end, every
+    piece out of the post's disc (a campaign's flight skipped the stop and left 5.4 m of the
+    corridor unflown and unsaid)."""
+    from drake_gnc.planning import replanner as rp
+    from drake_gnc.planning.detour import blocking_discs, disc_clearance
+    from drake_gnc.planning.plan import plan_mission
+
+    mission = load_mission(FLAT / "mission.yaml")
+    plan = plan_mission(mission)
+    w = plan.waypoints
+    setup = rp.ReplannerSetup.build(
+        plan.field, plan.trajectory, w.t[w.corner.astype(bool)], mission.altitude_agl_m,
+        plan.barrier_m, mission.replanner, 0.02,
+    )  # fmt: skip
+    post = Obstacle(10.0, 1.2375, 0.2, 3.0)
+    discs, _ = blocking_discs([post], setup.barrier, setup.altitude_agl_m)
+    start, stop, end = np.array([7.5, 1.2375]), np.array([12.5, 1.2375]), np.array([7.0, 1.2375])
+    route = rp._route_via(setup, start, [stop], end, discs)
+    assert route is not None
+    assert np.hypot(*(route - stop).T).min() < 1e-9  # the stop itself is on the route
+    np.testing.assert_allclose(route[[0, -1]], [start, end])
+    pts = np.concatenate([_along(a, b, 0.01) for a, b in zip(route[:-1], route[1:], strict=True)])
+    assert disc_clearance(pts, discs).min() >= -0.006
+    assert np.abs(pts[:, 1] - 1.2375).max() > 2.0  # out of the corridor, round a row's end
+
+
 # --- flights ------------------------------------------------------------------------------
 
 

@@ -21,10 +21,12 @@ from drake_gnc.sim.mission import simulate_mission
 from drake_gnc.systems.perception import (
     Lidar,
     Perception,
+    Track,
     World,
     beam_directions,
     cast_ray,
     fit_circle,
+    track_obstacle,
 )
 from drake_gnc.world.clearance import Clearance
 from drake_gnc.world.dem import Terrain
@@ -165,6 +167,34 @@ def test_obstacles_are_estimated_from_the_returns():
     assert sensed.ranges[sensed.obstacles.index(low)] == pytest.approx(
         math.hypot(2.0, 0.0) - 0.2, abs=0.06
     )
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    seed=st.integers(0, 10_000),
+    bearing=st.floats(0.0, 2.0 * math.pi),
+    distance=st.floats(3.0, 8.0),
+    count=st.integers(6, 12),
+)
+def test_a_short_arc_seen_from_afar_stays_a_post_of_its_size(seed, bearing, distance, count):
+    """6-12 returns, 2 cm noise, off the 30 degrees of a 0.22 m post that face a lidar 3-8 m
+    away (a campaign's flight saw such an arc and made of it a cylinder of 10.7 m, which
+    closed the field): the cylinder is never wider than lidar_max_obstacle_radius, and it
+    holds the returns' middle within the post's size, its centre within half a metre."""
+    rng = np.random.default_rng(seed)
+    post, radius = np.array([10.0, 5.0]), 0.22
+    viewer = post + distance * np.array([math.cos(bearing), math.sin(bearing)])
+    a = bearing + np.radians(rng.uniform(-15.0, 15.0, count))
+    xy = post + radius * np.column_stack([np.cos(a), np.sin(a)])
+    xy += rng.normal(0.0, 0.02, xy.shape)
+    points = np.column_stack([xy, rng.uniform(0.5, 2.3, count)])
+    track = Track(points, np.tile(viewer, (count, 1)), False, 0.5)
+    world = World.of(_field(), [])
+    c = track_obstacle(track, world, 0.02, SensorConfig().lidar_max_obstacle_radius_m)
+    assert c.radius <= SensorConfig().lidar_max_obstacle_radius_m
+    assert math.hypot(c.x - post[0], c.y - post[1]) < 0.5
+    middle = xy.mean(axis=0)
+    assert math.hypot(*(middle - (c.x, c.y))) <= c.radius + 0.1
 
 
 def test_a_post_behind_a_row_is_not_seen():

@@ -1172,14 +1172,19 @@ def _into_room(setup, s, p, discs):
 
 
 def _route_via(setup, start, stops, end, discs):
-    """The route from start through `stops` (reached by a clear straight piece, or skipped)
-    to end, or None."""
+    """The route from start through `stops` (reached by a clear straight piece, else by a
+    searched one: the path before a blocked stretch seen from its far side is flown from
+    its own end, not left out unsaid; a stop no route reaches is skipped) to end, or None."""
     pts = [np.asarray(start, float)]
     for q in stops:
-        if math.dist(pts[-1], q) > setup.cfg.reach_m and piece_is_clear(
-            setup.detour, discs, pts[-1], q
-        ):
+        if math.dist(pts[-1], q) <= setup.cfg.reach_m:
+            continue
+        if piece_is_clear(setup.detour, discs, pts[-1], q):
             pts.append(np.asarray(q, float))
+            continue
+        leg = find_route(setup.detour, pts[-1], q, discs)
+        if leg is not None:
+            pts.extend(np.asarray(leg[1:], float))
     route = find_route(setup.detour, pts[-1], end, discs)
     if route is None and len(pts) > 1:
         pts = pts[:1]

@@ -371,14 +371,18 @@ def _kasa(xy):
 def track_obstacle(track: Track, world: World, noise_std, max_radius_m):
     """The cylinder a track's returns stand for [fit]: the circle fit to them, its radius
     widened by three times the fit's standard error; where the fit is ill-posed (a short
-    arc seen from one side) a circle of the returns' spread behind them, seen from where they
+    arc seen from one side: no circle, or one narrower than the returns, or wider, widened,
+    than `max_radius_m`) a circle of the returns' spread behind them, seen from where they
     were seen, widened by twice the noise; its top the highest return plus the channels' gap
     there, or unknown (tall) if the top channel hits it."""
     xy = track.points[:, :2]
     fit = fit_circle(xy)
     mean = xy.mean(axis=0)
     spread = float(np.linalg.norm(xy - mean, axis=1).max())
-    if fit is None or not (spread * 0.5 <= fit[1] <= max_radius_m):
+    # A fit whose widened radius is over the largest obstacle modelled is as ill-posed as
+    # one that is itself: a few returns off a short arc fit a 1 m circle give or take 3 m,
+    # and a 10 m cylinder would close the field round a 0.2 m post.
+    if fit is None or not (spread * 0.5 <= fit[1] and fit[1] + 3.0 * fit[2] <= max_radius_m):
         radius = max(spread, 0.05)
         away = mean - track.viewpoints.mean(axis=0)
         centre = mean + radius * away / max(float(np.linalg.norm(away)), 1e-9)
