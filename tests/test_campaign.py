@@ -689,6 +689,9 @@ def test_the_campaigns_figures_are_those_of_its_runs():
     assert s["workers"] == 2 and s["wall_s"] == 40.0 and s["flying_wall_s"] == 35.0
     resumed = summary(None, metrics, 1.0, 0, 0.0, 2)
     assert "flights_per_minute" not in resumed and "flights_per_core_hour" not in resumed
+    # Nothing flown with time spent (a resume that found all done), and a quick command.
+    assert "flights_per_minute" not in summary(None, metrics, 40.0, 0, 35.0, 2)
+    assert summary(None, metrics, 1.0, 7, 0.5, 2)["flights_per_minute"] == pytest.approx(840.0)
     on_a_scheduler = summary(None, metrics, 40.0, 7, 35.0, None)
     assert "workers" not in on_a_scheduler and "flights_per_core_hour" not in on_a_scheduler
     assert on_a_scheduler["flights_per_minute"] == pytest.approx(12.0)
@@ -739,15 +742,26 @@ def test_the_figures_show_each_groups_distribution_and_each_varied_key():
             "min_airframe_clearance_m": 0.2},
     }  # fmt: skip
     values = [
-        {"wind.mean": [3.0, 4.0, 0.0], "obstacles": [], "controller.k_i": 40.0},
-        {"wind.mean": [0.0, 1.0, 0.0], "obstacles": [{"x": 1}, {"x": 2}], "controller.k_i": 40.0},
-        {"wind.mean": [0.0, 0.0, 2.0], "obstacles": [{"x": 1}], "controller.k_i": 40.0},
-        {"wind.mean": [1.0, 0.0, 0.0], "obstacles": [], "controller.k_i": 40.0},
-    ]
+        {"wind.mean": [3.0, 4.0, 0.0], "obstacles": [], "controller.k_i": 40.0,
+         "sensors.model": "paper", "flag": True},
+        {"wind.mean": [0.0, 1.0, 0.0], "obstacles": [{"x": 1}, {"x": 2}], "controller.k_i": 40.0,
+         "sensors.model": "realistic", "flag": False},
+        {"wind.mean": [0.0, 0.0, 2.0], "obstacles": [{"x": 1}], "controller.k_i": 40.0,
+         "sensors.model": "paper", "flag": False},
+        {"wind.mean": [1.0, 0.0, 0.0], "obstacles": [], "controller.k_i": 40.0,
+         "sensors.model": "paper", "flag": True},
+    ]  # fmt: skip
     prepared = SimpleNamespace(campaign=SimpleNamespace(vary=list(values[0])), values=values)
     series = figure_series(prepared, metrics)
     assert [title for title, _ in series] == [
-        "Distributions", "Against wind.mean", "Against obstacles"]  # fmt: skip
+        "Distributions", "Against wind.mean", "Against obstacles", "Against sensors.model",
+        "Against flag"]  # fmt: skip
+    model_err, _ = series[3][1]  # a choice: its place among the sorted values drawn
+    assert model_err["xlabel"] == "sensors.model"
+    np.testing.assert_allclose(model_err["completed"][0], [0.0, 0.0])  # "paper" twice
+    np.testing.assert_allclose(model_err["failed"][0], [1.0, 0.0])  # "realistic", "paper"
+    flag_err, _ = series[4][1]
+    np.testing.assert_allclose(flag_err["completed"][0], [1.0, 0.0])
     cdfs = dict(zip([f[0] for f in FIGURES], series[0][1], strict=True))
     err = cdfs["max_position_error_m"]
     assert err["xlabel"] == "max tracking error (mm)"
