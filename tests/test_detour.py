@@ -187,6 +187,21 @@ def test_only_what_reaches_the_flights_height_is_a_disc():
     np.testing.assert_allclose(discs, [[3.0, 4.0, 0.3 + BARRIER_M + SETTLE_M]])
 
 
+def _flat_setup():
+    """maps/flat_rectangle's plan and the re-planner's setup for it, as the diagram builds it."""
+    from drake_gnc.planning.plan import plan_mission
+    from drake_gnc.planning.replanner import ReplannerSetup
+
+    mission = load_mission(FLAT / "mission.yaml")
+    plan = plan_mission(mission)
+    w = plan.waypoints
+    setup = ReplannerSetup.build(
+        plan.field, plan.trajectory, w.t[w.corner.astype(bool)], mission.altitude_agl_m,
+        plan.barrier_m, mission.replanner, 0.02,
+    )  # fmt: skip
+    return plan, setup
+
+
 def test_a_carrot_between_the_rooms_edge_and_a_routes_clearance_still_gets_a_route():
     """The APF's room is the inflated free space (the airframe's radius plus the safety
     radius from the canopy); a route keeps a few centimetres more. A carrot slid along the
@@ -197,15 +212,8 @@ def test_a_carrot_between_the_rooms_edge_and_a_routes_clearance_still_gets_a_rou
     import dataclasses
 
     from drake_gnc.planning import replanner as rp
-    from drake_gnc.planning.plan import plan_mission
 
-    mission = load_mission(FLAT / "mission.yaml")
-    plan = plan_mission(mission)
-    w = plan.waypoints
-    setup = rp.ReplannerSetup.build(
-        plan.field, plan.trajectory, w.t[w.corner.astype(bool)], mission.altitude_agl_m,
-        plan.barrier_m, mission.replanner, 0.02,
-    )  # fmt: skip
+    plan, setup = _flat_setup()
     post = Obstacle(3.5, 1.2375, 0.2, 3.0)  # ahead: the first corridor is flown westward
     occ = np.argwhere(~plan.field.grid.free)
     tree = cKDTree(np.column_stack(plan.field.grid.cell_centres(occ[:, 0], occ[:, 1])))
@@ -244,15 +252,8 @@ def test_the_path_before_a_post_seen_from_its_far_side_is_flown_not_skipped():
     corridor unflown and unsaid)."""
     from drake_gnc.planning import replanner as rp
     from drake_gnc.planning.detour import blocking_discs, disc_clearance
-    from drake_gnc.planning.plan import plan_mission
 
-    mission = load_mission(FLAT / "mission.yaml")
-    plan = plan_mission(mission)
-    w = plan.waypoints
-    setup = rp.ReplannerSetup.build(
-        plan.field, plan.trajectory, w.t[w.corner.astype(bool)], mission.altitude_agl_m,
-        plan.barrier_m, mission.replanner, 0.02,
-    )  # fmt: skip
+    plan, setup = _flat_setup()
     post = Obstacle(10.0, 1.2375, 0.2, 3.0)
     discs, _ = blocking_discs([post], setup.barrier, setup.altitude_agl_m)
     start, stop, end = np.array([7.5, 1.2375]), np.array([12.5, 1.2375]), np.array([7.0, 1.2375])
