@@ -212,6 +212,12 @@ def _astar(free, si, sj, gi, gj, k=COARSE):
                     heapq.heappush(heap, (new + h, v))
     if not np.isfinite(g[goal]):
         return np.zeros((0, 2), np.int64)
+    return _cells_back(parent, start, goal, W)
+
+
+@njit
+def _cells_back(parent, start, goal, W):
+    """The cells (K, 2) from start to goal, following `parent` back from the goal."""
     count, u = 1, goal
     while u != start:
         u = parent[u]
